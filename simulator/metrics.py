@@ -1,0 +1,100 @@
+"""Episode metrics (reference spec §7): collisions, time headway, speed, merging, digest.
+
+Time headway of a CAV = (d - L) / max(vx, 1 m/s), d the centre-to-centre x distance to the
+nearest vehicle ahead on its lane or its next lane (the next lane is not used on the merge lane),
+capped at 60 m, or to the obstacle if it is ahead within |dy| <= 2 m. `min_headway_s` samples it
+at decisions (after each decision's 3 ticks) as the paper; `min_headway_tick_s` at every tick.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, asdict
+
+import numpy as np
+
+from v2x_mass import roadmap
+from v2x_mass.dynamics import LENGTH_M
+
+HEADWAY_CAP_M = 60.0
+_NEXT = np.array([ln.next for ln in roadmap.LANES])
+
+
+def headways(world) -> np.ndarray:
+    """Time headway [s] of every CAV (in `world.cav_ids` order)."""
+    x, y, lane = world.x, world.y, world.lane
+    ids = np.asarray(world.cav_ids)
+    xi, li = x[ids][:, None], lane[ids][:, None]
+    nxt = np.where(li == roadmap.MERGE_LANE, -1, _NEXT[li])
+    dx = x[None, :] - xi
+    same = (lane[None, :] == li) | (lane[None, :] == nxt)
+    valid = same & (dx > 0)
+    d = np.where(valid, dx, HEADWAY_CAP_M).min(axis=1)
+    d = np.minimum(d, HEADWAY_CAP_M)
+    ob = world.obstacle
+    dxo = ob.x - x[ids]
+    obst = (dxo > 0) & (np.abs(ob.y - y[ids]) <= 2.0)
+    d = np.where(obst, np.minimum(d, dxo), d)
+    vx = world.speed[ids] * np.cos(world.heading[ids])
+    return (d - LENGTH_M) / np.maximum(vx, 1.0)
+
+
+@dataclass
+class EpisodeMetrics:
+    seed: int
+    n_cavs: int
+    n_ramp_cavs: int
+    collisions: int
+    min_headway_s: float
+    min_headway_tick_s: float
+    mean_speed_mps: float
+    merge_percent: float
+    ticks: int
+    digest: str
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class MetricsRecorder:
+    """Accumulates one episode's metrics tick by tick."""
+
+    def __init__(self, world):
+        self.world = world
+        self.min_tick = np.inf
+        self.min_decision = np.inf
+        self.speeds: list[float] = []
+
+    def after_tick(self, decision_boundary: bool) -> None:
+        w = self.world
+        h = float(headways(w).min())
+        self.min_tick = min(self.min_tick, h)
+        if decision_boundary:
+            self.min_decision = min(self.min_decision, h)
+            self.speeds.append(float(w.speed[w.is_cav].mean()))
+
+    def finish(self) -> EpisodeMetrics:
+        w = self.world
+        if not self.speeds:   # a crash before the first decision ended
+            self.speeds.append(float(w.speed[w.is_cav].mean()))
+            self.min_decision = self.min_tick
+        return EpisodeMetrics(
+            seed=w.seed, n_cavs=int(w.is_cav.sum()),
+            n_ramp_cavs=int((w.on_ramp_at_start & w.is_cav).sum()),
+            collisions=int(w.collisions), min_headway_s=float(self.min_decision),
+            min_headway_tick_s=float(self.min_tick), mean_speed_mps=float(np.mean(self.speeds)),
+            merge_percent=float(w.merge_percent()), ticks=int(w.tick), digest=w.digest)
+
+
+def summarise(episodes: list[EpisodeMetrics]) -> dict:
+    """The `summary` object of the JSON document."""
+    if not episodes:
+        return {"episodes": 0}
+    return {
+        "episodes": len(episodes),
+        "crashed_episodes": sum(1 for e in episodes if e.collisions > 0),
+        "collisions": sum(e.collisions for e in episodes),
+        "min_headway_s": min(e.min_headway_s for e in episodes),
+        "min_headway_tick_s": min(e.min_headway_tick_s for e in episodes),
+        "mean_speed_mps": float(np.mean([e.mean_speed_mps for e in episodes])),
+        "merge_percent": float(np.mean([e.merge_percent for e in episodes])),
+    }

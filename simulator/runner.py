@@ -1,0 +1,119 @@
+"""The in-process runner: one loop drives the world and every vehicle core, tick by tick.
+
+Each tick: sense -> every CAV publishes State -> (decision ticks) the policy picks meta-actions
+-> cores prepare and resolve in topological order (front to rear), each receiving its parents'
+SafeInput/GParam of this tick through an in-memory bus with a perfect channel -> the world
+integrates the commands. An episode is 100 decisions = 300 ticks (the reference simulates only
+one tick of its last decision; we simulate all three) and ends early when a CAV crashes.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+from v2x_mass.dynamics import TICKS_PER_DECISION, TICKS_PER_EPISODE
+from v2x_mass.vehicle import VehicleCore
+
+from . import observation
+from .metrics import EpisodeMetrics, MetricsRecorder
+from .world import World
+
+SHIELDS = ("none", "hss", "mass", "cs")
+
+
+class ConfigError(ValueError):
+    """A bad run configuration (unknown shield, traffic, ...)."""
+
+
+@dataclass
+class EpisodeConfig:
+    traffic: str = "dense"
+    shield: str = "mass"
+    mixed: bool = False
+
+
+class Episode:
+    """One episode, advanced one decision (3 ticks) at a time."""
+
+    def __init__(self, seed: int, config: EpisodeConfig):
+        if config.shield not in SHIELDS:
+            raise ConfigError(f"unknown shield {config.shield!r}; choose one of {', '.join(SHIELDS)}")
+        self.config = config
+        self.seed = seed
+        self.world = World(config.traffic, seed, config.mixed)
+        core_shield = "none" if config.shield == "cs" else config.shield
+        self.cores = {i: VehicleCore(i, core_shield) for i in self.world.cav_ids}
+        self.metrics = MetricsRecorder(self.world)
+        self.supervisor = None
+        if config.shield == "cs":
+            from .supervisor import PrioritySupervisor
+            self.supervisor = PrioritySupervisor()
+        self.done = False
+        self.frames: list = []
+
+    @property
+    def tick(self) -> int:
+        return self.world.tick
+
+    def observations(self):
+        return observation.observe(self.world)
+
+    def step_decision(self, actions: dict[int, int], on_tick=None) -> None:
+        """Apply one meta-action per CAV and simulate the decision's ticks."""
+        if self.supervisor is not None:
+            actions = self.supervisor.filter(self.world, self.cores, actions)
+        for k in range(TICKS_PER_DECISION):
+            self._tick(actions if k == 0 else None)
+            if on_tick is not None:
+                on_tick(self)
+            if self.done:
+                return
+
+    def _tick(self, actions: dict[int, int] | None) -> None:
+        w = self.world
+        tick = w.tick
+        sensed = w.sense_all()
+        cores = self.cores
+        states = [cores[i].sense(tick, w.observed(i), sensed[i]) for i in w.cav_ids]
+        for core in cores.values():
+            for st in states:
+                core.on_message(st)
+        if actions is not None:
+            for i, a in actions.items():
+                cores[i].decide(a)
+        order = sorted(w.cav_ids, key=lambda i: (-w.x[i], i))
+        published: dict[int, tuple] = {}
+        commands = {}
+        for i in order:
+            core = cores[i]
+            for p in core.prepare():
+                msgs = published.get(p)
+                if msgs is not None:
+                    core.on_message(msgs[0])
+                    core.on_message(msgs[1])
+            cmd, si, gp = core.resolve()
+            published[i] = (si, gp)
+            commands[i] = cmd
+        w.step(commands)
+        self.metrics.after_tick(decision_boundary=w.tick % TICKS_PER_DECISION == 0)
+        if w.any_cav_crashed or w.tick >= TICKS_PER_EPISODE:
+            self.done = True
+
+    def finish(self) -> EpisodeMetrics:
+        return self.metrics.finish()
+
+
+def run_episode(seed: int, config: EpisodeConfig, policy, on_tick=None) -> EpisodeMetrics:
+    """Run one episode with `policy` (a policy object; each CAV gets its own copy)."""
+    ep = Episode(seed, config)
+    policies = {}
+    for i in ep.world.cav_ids:
+        p = copy.copy(policy)
+        p.reset(seed, i)
+        policies[i] = p
+    while not ep.done:
+        obs = ep.observations()
+        actions = {i: policies[i].act(obs[k]) for k, i in enumerate(ep.world.cav_ids)}
+        ep.step_decision(actions, on_tick)
+    return ep.finish()

@@ -1,0 +1,7 @@
+"""v2x-mass runtime: messages, topology, shields and the sans-IO vehicle core.
+
+This package knows nothing of highway-env's world objects (DESIGN §1); the simulator depends on
+it, never the other way round.
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,35 @@
+"""Footprints and collision tests: rotated rectangles by the separating-axis theorem."""
+
+from __future__ import annotations
+
+import math
+
+
+def corners(x: float, y: float, heading: float, length: float, width: float):
+    c, s = math.cos(heading), math.sin(heading)
+    hl, hw = length / 2.0, width / 2.0
+    return [(x + dx * c - dy * s, y + dx * s + dy * c)
+            for dx, dy in ((hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw))]
+
+
+def rectangles_overlap(a: tuple, b: tuple) -> bool:
+    """Whether two rectangles (x, y, heading, length, width) intersect (touching counts)."""
+    ca, cb = corners(*a), corners(*b)
+    for heading in (a[2], b[2]):
+        for ax, ay in ((math.cos(heading), math.sin(heading)),
+                       (-math.sin(heading), math.cos(heading))):
+            pa = [px * ax + py * ay for px, py in ca]
+            pb = [px * ax + py * ay for px, py in cb]
+            if max(pa) < min(pb) or max(pb) < min(pa):
+                return False
+    return True
+
+
+def half_extent_x(heading: float, length: float, width: float) -> float:
+    """Half the footprint's extent along x [m]."""
+    return abs(length / 2.0 * math.cos(heading)) + abs(width / 2.0 * math.sin(heading))
+
+
+def half_extent_y(heading: float, length: float, width: float) -> float:
+    """Half the footprint's extent along y [m]."""
+    return abs(length / 2.0 * math.sin(heading)) + abs(width / 2.0 * math.cos(heading))

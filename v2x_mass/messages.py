@@ -1,0 +1,106 @@
+"""The wire schema: every message of a run as msgspec Structs (the schema is the code).
+
+V2V messages (State, SafeInput, GParam) carry sender, tick, sequence number and the virtual time
+at which they were sent. They form one tagged union (tag field "kind") with a schema version;
+`decode` validates types, finiteness and ranges and rejects with `MessageError(reason)`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Union
+
+import msgspec
+
+SCHEMA_VERSION = 1
+
+
+class _V2V(msgspec.Struct, tag_field="kind", frozen=True, kw_only=True):
+    v: int = SCHEMA_VERSION
+    sender: int
+    tick: int
+    seq: int
+    send_time: float          # virtual seconds
+
+
+class State(_V2V, tag="state"):
+    """A CAV's pose, speed, lane and intent."""
+
+    x: float
+    y: float
+    heading: float
+    speed: float
+    course: float             # heading + slip angle of the command in effect
+    lane: int
+    hl_action: int            # last meta-action (0..4), -1 before the first decision
+    target_lane: int
+
+
+class SafeInput(_V2V, tag="safe_input"):
+    """The safe input a CAV applies this tick."""
+
+    accel: float
+    next_speed: float
+    steering: float
+
+
+class GParam(_V2V, tag="gparam"):
+    """The actuated-dynamics coefficient g = cos(psi + beta) for this tick."""
+
+    g: float
+
+
+V2VMessage = Union[State, SafeInput, GParam]
+_encoder = msgspec.msgpack.Encoder()
+_decoder = msgspec.msgpack.Decoder(V2VMessage)
+
+
+class MessageError(ValueError):
+    """A message that failed validation; `reason` is a short counter key."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+def encode(msg: V2VMessage) -> bytes:
+    return _encoder.encode(msg)
+
+
+_FLOATS = {"state": ("x", "y", "heading", "speed", "course", "send_time"),
+           "safe_input": ("accel", "next_speed", "steering", "send_time"),
+           "gparam": ("g", "send_time")}
+
+
+def validate(msg: V2VMessage) -> V2VMessage:
+    """Range checks beyond the types; raises MessageError."""
+    if msg.v != SCHEMA_VERSION:
+        raise MessageError("version", f"schema {msg.v} != {SCHEMA_VERSION}")
+    kind = type(msg).__struct_config__.tag
+    for name in _FLOATS[kind]:
+        if not math.isfinite(getattr(msg, name)):
+            raise MessageError("non-finite", name)
+    if msg.sender < 0 or msg.tick < 0 or msg.seq < 0 or msg.send_time < 0:
+        raise MessageError("range", "negative sender, tick, seq or time")
+    if isinstance(msg, State):
+        if msg.speed < 0 or msg.speed > 100 or not 0 <= msg.lane < 6 or not 0 <= msg.target_lane < 6:
+            raise MessageError("range", "state out of range")
+        if not -1 <= msg.hl_action < 5:
+            raise MessageError("range", "hl_action")
+    elif isinstance(msg, SafeInput):
+        if msg.next_speed < 0 or msg.next_speed > 100 or abs(msg.accel) > 100:
+            raise MessageError("range", "safe input out of range")
+    elif isinstance(msg, GParam) and abs(msg.g) > 1.0 + 1e-9:
+        raise MessageError("range", "g outside [-1, 1]")
+    return msg
+
+
+def decode(data: bytes) -> V2VMessage:
+    """Bytes -> validated message; raises MessageError with a counter reason."""
+    try:
+        msg = _decoder.decode(data)
+    except msgspec.ValidationError as e:
+        raise MessageError("schema", str(e)) from None
+    except msgspec.DecodeError as e:
+        raise MessageError("garbage", str(e)) from None
+    return validate(msg)

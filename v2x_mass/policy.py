@@ -1,0 +1,127 @@
+"""Lane-change policies that a vehicle can run: idle, random, and trained actors.
+
+A trained actor is an `.npz` file holding a small MLP (the MAPPO actor's weights, exported from
+torch): `w0, b0, w1, b1, ..., wK, bK` with ReLU between layers and argmax (greedy) or a sample
+over the output logits. Inference is numpy, one observation row at a time, so an agent process
+never imports torch and gives the same action as the in-process runner whatever the batch.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from .control import IDLE, N_ACTIONS
+
+OBS_SIZE = 30
+FORMAT = "v2x-mass-actor-1"
+
+
+class PolicyError(ValueError):
+    """A policy that cannot be loaded: unknown name, missing, corrupt or incompatible file."""
+
+
+def _stream(episode_seed: int, vehicle_id: int) -> np.random.Generator:
+    return np.random.default_rng([episode_seed, vehicle_id, 0x5EED])
+
+
+class IdlePolicy:
+    name = "idle"
+
+    def reset(self, episode_seed: int, vehicle_id: int) -> None:
+        pass
+
+    def act(self, obs: np.ndarray) -> int:
+        return IDLE
+
+
+class RandomPolicy:
+    """Uniform meta-actions from a Generator keyed by (episode seed, vehicle id)."""
+
+    name = "random"
+
+    def reset(self, episode_seed: int, vehicle_id: int) -> None:
+        self.rng = _stream(episode_seed, vehicle_id)
+
+    def act(self, obs: np.ndarray) -> int:
+        return int(self.rng.integers(N_ACTIONS))
+
+
+class ActorPolicy:
+    """A trained MLP actor; greedy by default, or sampled from a per-vehicle Generator."""
+
+    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]], name: str, greedy: bool = True):
+        self.layers = layers
+        self.name = name
+        self.greedy = greedy
+
+    def reset(self, episode_seed: int, vehicle_id: int) -> None:
+        self.rng = _stream(episode_seed, vehicle_id)
+
+    def logits(self, obs: np.ndarray) -> np.ndarray:
+        h = np.asarray(obs, dtype=np.float64).reshape(-1)
+        for k, (w, b) in enumerate(self.layers):
+            h = h @ w + b
+            if k < len(self.layers) - 1:
+                h = np.maximum(h, 0.0)
+        return h
+
+    def act(self, obs: np.ndarray) -> int:
+        z = self.logits(obs)
+        if self.greedy:
+            return int(np.argmax(z))
+        p = np.exp(z - z.max())
+        p /= p.sum()
+        return int(self.rng.choice(N_ACTIONS, p=p))
+
+
+def save_actor(path: str | Path, layers: list[tuple[np.ndarray, np.ndarray]]) -> None:
+    arrays = {"format": np.array(FORMAT)}
+    for k, (w, b) in enumerate(layers):
+        arrays[f"w{k}"], arrays[f"b{k}"] = w, b
+    np.savez(path, **arrays)
+
+
+def load_actor(path: str | Path, greedy: bool = True) -> ActorPolicy:
+    p = Path(path)
+    if not p.is_file():
+        raise PolicyError(f"policy file {p} not found")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            if "format" not in z.files or str(z["format"]) != FORMAT:
+                raise PolicyError(f"{p}: not a {FORMAT} file")
+            layers = []
+            k = 0
+            while f"w{k}" in z.files:
+                layers.append((z[f"w{k}"].astype(np.float64), z[f"b{k}"].astype(np.float64)))
+                k += 1
+    except PolicyError:
+        raise
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as e:
+        raise PolicyError(f"{p}: corrupt policy file ({e.__class__.__name__})") from None
+    if not layers:
+        raise PolicyError(f"{p}: no layers")
+    dim = OBS_SIZE
+    for k, (w, b) in enumerate(layers):
+        if w.ndim != 2 or w.shape[0] != dim or b.shape != (w.shape[1],):
+            raise PolicyError(f"{p}: layer {k} has shape {w.shape}, expected ({dim}, ...)")
+        if not (np.isfinite(w).all() and np.isfinite(b).all()):
+            raise PolicyError(f"{p}: layer {k} holds non-finite weights")
+        dim = w.shape[1]
+    if dim != N_ACTIONS:
+        raise PolicyError(f"{p}: output size {dim}, expected {N_ACTIONS}")
+    return ActorPolicy(layers, name=p.stem, greedy=greedy)
+
+
+BUILTIN = {"idle": IdlePolicy, "random": RandomPolicy}
+
+
+def make_policy(spec: str):
+    """A policy by name (idle, random) or by actor file path."""
+    if spec in BUILTIN:
+        return BUILTIN[spec]()
+    if spec.endswith(".npz") or Path(spec).exists():
+        return load_actor(spec)
+    raise PolicyError(f"unknown policy {spec!r}; use idle, random or a path to an actor .npz")

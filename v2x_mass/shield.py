@@ -1,0 +1,323 @@
+"""Control-barrier-function safety shields HSS and MASS: barriers, the QP and its solvers.
+
+One call per CAV per tick. Plain numbers in, a safe input and diagnostics out; the same function
+serves the in-process runner and the distributed agents.
+
+Decision variable: the ego's next speed u = v_nom + dv (v_nom = v + a_nom dt), plus a slack eps
+penalised with weight 1e6 (reference: 1e18, needlessly ill-conditioned). Hard bounds from the
+acceleration limits: u in [max(0, v - 12.5 dt), v + 6 dt].
+
+Each vehicle j ahead of the ego that the ego must stay behind (a "front") contributes two rows:
+
+1. **The paper's CBF row** (spec §3.5, reproduced literally): h = x_j - x_e - tau vx_e - c,
+   c = (L_e + L_j)/2 + d0, and h(x+) >= (1 - eta) h(x) - eps with x+ = x + g u dt for ego and
+   front. HSS takes the front's worst-case next speed (braking at 12.5 m/s^2); MASS takes a
+   parent's actual safe next speed and g-parameter from its messages.
+2. **The braking barrier** (ours; this is what makes the promise provable). The world integrates
+   positions with the speed at the start of a tick, so the ego's next position is already fixed;
+   u decides the future. H(x+) >= 0 requires that if from the next tick the front brakes at
+   12.5 m/s^2 and the ego does too, the bumper gap stays >= tau v_e + d0 at every future instant:
+       A = gap+ - d0 - m,   H = A - tau u - max(0, u - w - tau b)(u + w - tau b) / (2 b),
+   w = g_j v_j+ the front's x-speed, b = 12.5 m/s^2, m = u_max dt / 2 + b dt^2 the explicit-Euler
+   excess of a discrete braking run over the continuous one. H is decreasing in u, so the row is
+   u <= U_b with U_b = A / tau if A / tau <= w + tau b, else sqrt(w^2 + 2 b A - (b tau)^2).
+   If H >= 0 held at the last tick, braking at the maximum keeps it >= 0 (the braking run from
+   the next tick is the tail of the one already proven), so the row is always feasible as long as
+   every front behaves no worse than the prediction: it never brakes harder than 12.5 m/s^2
+   (HSS) or it applies the safe input it announced (MASS).
+   H >= 0 implies bumper gap >= tau v + d0, i.e. a time headway >= tau = 0.5 s.
+
+Rows with `optional=True` (MASS yielding to a vehicle that merges into the ego's lane) are
+dropped when even the strongest braking cannot satisfy them: yielding is cooperation, not safety.
+
+The closed form: with every row of the form coef * dv - eps <= rhs (coef > 0), the optimum is
+dv = min(0, min_j rhs_j / coef_j, hi) if that is >= lo, eps = 0; else dv = lo (strongest
+braking) and eps = max_j (coef_j lo - rhs_j). It is proven equal to Clarabel on random instances
+by a property test; Clarabel (solver reused, data updated in place) stays selectable.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from .dynamics import A_MAX_MPS2, A_MIN_MPS2, DT_S, LENGTH_M
+from .geometry import half_extent_x
+
+TAU_S = 0.5                                 # time headway
+ETA = 0.03125                               # CBF decay per tick (reference configs)
+BRAKE_MPS2 = -A_MIN_MPS2                    # 12.5
+# The reference's buffer is (a_max + 0.1) dt tau with an unexplained 0.1; ours is the growth of
+# tau v in one tick at maximum acceleration, tau a_max dt = 0.2 m.
+BUFFER_M = TAU_S * A_MAX_MPS2 * DT_S
+STANDSTILL_GAP_M = LENGTH_M + BUFFER_M      # d0 for vehicles: the reference's d_safe at v = 0
+# The obstacle at the merge lane's end: a CAV that is not changing lane stops 10 m short of it,
+# room enough to steer out later (reaching 2.5 m lateral offset takes ~8 m of travel with the
+# lane controller); while a permitted lane change is under way the gap may shrink to 1 m.
+OBSTACLE_STOP_GAP_M = 10.0
+OBSTACLE_PASS_GAP_M = 1.0
+SLACK_WEIGHT = 1e6
+MIN_COEF = 1e-3 * DT_S
+
+
+class ShieldInputError(ValueError):
+    """Bad input to the shield: NaN, inf, negative speed, unknown lane, ..."""
+
+
+@dataclass(frozen=True, slots=True)
+class Ego:
+    x: float
+    y: float
+    heading: float
+    speed: float
+    g: float                  # cos(psi + beta) with this tick's steering
+    length: float = LENGTH_M
+    width: float = 2.0
+
+
+@dataclass(frozen=True, slots=True)
+class Front:
+    """A vehicle (or the obstacle) ahead that the ego must stay behind."""
+
+    id: int
+    x: float
+    y: float
+    heading: float
+    speed: float
+    g: float                  # its x-speed share this tick (GParam or measured course)
+    next_speed: float         # its next speed: announced safe input, or worst case
+    standstill_gap: float = STANDSTILL_GAP_M
+    length: float = LENGTH_M
+    width: float = 2.0
+    cooperative: bool = False  # next_speed and g come from its own messages (MASS)
+    optional: bool = False     # a yield row (cooperation), dropped when infeasible
+    role: str = "leader"
+
+
+@dataclass(slots=True)
+class Row:
+    coef: float
+    rhs: float
+    front: int
+    kind: str                 # "cbf" | "brake"
+    optional: bool
+
+
+@dataclass(slots=True)
+class SafeResult:
+    accel: float              # m/s^2, applied this tick
+    next_speed: float         # m/s
+    nominal_next_speed: float
+    slack: float
+    feasible: bool
+    active: list = field(default_factory=list)     # [(front id, kind)]
+    cooperative: dict = field(default_factory=dict)  # front id -> used cooperatively?
+    fallback: str | None = None                     # why the strongest braking was used
+
+
+def worst_case_next_speed(speed: float) -> float:
+    """A vehicle's next speed if it brakes as hard as a CAV can."""
+    return max(0.0, speed - BRAKE_MPS2 * DT_S)
+
+
+def braking_bound(gap_next: float, w_front: float, d0: float, margin: float) -> float:
+    """Largest follower next speed u with H >= 0 (see module docstring)."""
+    a = gap_next - d0 - margin
+    w = max(w_front, 0.0)
+    u1 = a / TAU_S
+    if u1 <= w + TAU_S * BRAKE_MPS2:
+        return u1
+    return math.sqrt(w * w + 2.0 * BRAKE_MPS2 * a - (BRAKE_MPS2 * TAU_S) ** 2)
+
+
+def braking_barrier(gap_next: float, u: float, w_front: float, d0: float, margin: float) -> float:
+    """H for follower next speed u: >= 0 iff both can brake with the headway kept."""
+    w = max(w_front, 0.0)
+    tb = TAU_S * BRAKE_MPS2
+    return (gap_next - d0 - margin - TAU_S * u
+            - max(0.0, u - w - tb) * (u + w - tb) / (2.0 * BRAKE_MPS2))
+
+
+def discretisation_margin(speed: float) -> float:
+    """Explicit-Euler excess of a discrete braking run from speed <= speed + a_max dt [m]."""
+    return (speed + A_MAX_MPS2 * DT_S) * DT_S / 2.0 + BRAKE_MPS2 * DT_S * DT_S
+
+
+def next_gap(rear_x: float, rear_heading: float, rear_speed: float, rear_g: float,
+             rear_length: float, rear_width: float, f: Front) -> float:
+    """Bumper gap [m] between a rear vehicle and front f after this tick (positions are fixed)."""
+    xr = rear_x + rear_speed * rear_g * DT_S
+    xf = f.x + f.speed * f.g * DT_S
+    return (xf - xr - half_extent_x(rear_heading, rear_length, rear_width)
+            - half_extent_x(f.heading, f.length, f.width))
+
+
+def _check(values: Sequence[float]) -> None:
+    for v in values:
+        if not math.isfinite(v):
+            raise ShieldInputError(f"non-finite shield input {v!r}")
+
+
+def build_rows(ego: Ego, nominal_next_speed: float, fronts: Sequence[Front]) -> list[Row]:
+    """Every barrier row, each of the form coef * dv - eps <= rhs."""
+    _check((ego.x, ego.y, ego.heading, ego.speed, ego.g, nominal_next_speed))
+    if ego.speed < 0.0:
+        raise ShieldInputError(f"negative ego speed {ego.speed}")
+    coef = max(ego.g, 0.0) * DT_S
+    coef = coef if coef > MIN_COEF else MIN_COEF
+    vx = ego.speed * math.cos(ego.heading)
+    margin = discretisation_margin(ego.speed)
+    rows: list[Row] = []
+    for f in fronts:
+        _check((f.x, f.y, f.heading, f.speed, f.g, f.next_speed))
+        if f.speed < 0.0 or f.next_speed < 0.0:
+            raise ShieldInputError(f"negative speed of vehicle {f.id}")
+        c = (ego.length + f.length) / 2.0 + f.standstill_gap
+        h = f.x - ego.x - TAU_S * vx - c
+        rhs = ETA * h + (f.g * f.next_speed - ego.g * nominal_next_speed) * DT_S
+        rows.append(Row(coef, rhs, f.id, "cbf", f.optional))
+        gap = next_gap(ego.x, ego.heading, ego.speed, ego.g, ego.length, ego.width, f)
+        ub = braking_bound(gap, f.g * f.next_speed, f.standstill_gap, margin)
+        rows.append(Row(1.0, ub - nominal_next_speed, f.id, "brake", f.optional))
+    return rows
+
+
+def solve_closed_form(rows: Sequence[Row], lo: float, hi: float) -> tuple[float, float]:
+    """(dv, eps) minimising dv^2 + K eps^2 subject to the rows and lo <= dv <= hi."""
+    ub = hi
+    for r in rows:
+        b = r.rhs / r.coef
+        if b < ub:
+            ub = b
+    if ub >= lo:
+        return (0.0 if ub >= 0.0 else ub), 0.0
+    eps = max(r.coef * lo - r.rhs for r in rows)
+    return lo, max(eps, 0.0)
+
+
+class ClarabelQP:
+    """The same QP through Clarabel, one solver reused with in-place data updates.
+
+    Variables z = [dv, eps]; P = diag(1, K); rows: barrier rows [coef, -1] z <= rhs (padded to
+    `max_rows` with slack ones), dv <= hi, -dv <= -lo, -eps <= 0.
+    """
+
+    def __init__(self, max_rows: int = 16):
+        import clarabel
+        import scipy.sparse as sp
+
+        self._clarabel = clarabel
+        self.max_rows = max_rows
+        m = max_rows + 3
+        a = np.zeros((m, 2))
+        a[:max_rows, 0] = 1.0
+        a[:max_rows, 1] = -1.0
+        a[max_rows, 0] = 1.0
+        a[max_rows + 1, 0] = -1.0
+        a[max_rows + 2, 1] = -1.0
+        self.A = sp.csc_matrix(a)
+        self.P = sp.csc_matrix(np.diag([1.0, SLACK_WEIGHT]))
+        self.b = np.full(m, 1e6)
+        self.b[max_rows + 2] = 0.0
+        st = clarabel.DefaultSettings()
+        st.verbose = False
+        st.presolve_enable = False
+        self.solver = clarabel.DefaultSolver(self.P, np.zeros(2), self.A, self.b,
+                                             [clarabel.NonnegativeConeT(m)], st)
+        # CSC order: column 0 rows 0..max_rows+1, then column 1 rows 0..max_rows-1, max_rows+2
+        self._adata = self.A.data.copy()
+
+    def explicit(self, rows: Sequence[Row], lo: float, hi: float):
+        """(P, q, A, b) of the QP as dense numpy arrays, for inspection and tests."""
+        n = len(rows)
+        a = np.zeros((n + 3, 2))
+        b = np.zeros(n + 3)
+        for k, r in enumerate(rows):
+            a[k] = (r.coef, -1.0)
+            b[k] = r.rhs
+        a[n], b[n] = (1.0, 0.0), hi
+        a[n + 1], b[n + 1] = (-1.0, 0.0), -lo
+        a[n + 2], b[n + 2] = (0.0, -1.0), 0.0
+        return np.diag([1.0, SLACK_WEIGHT]), np.zeros(2), a, b
+
+    def solve(self, rows: Sequence[Row], lo: float, hi: float) -> tuple[float, float, str]:
+        if len(rows) > self.max_rows:
+            raise ShieldInputError(f"{len(rows)} barrier rows exceed the solver's {self.max_rows}")
+        mr = self.max_rows
+        ad = self._adata
+        ad[:mr] = 1.0
+        self.b[:mr] = 1e6
+        for k, r in enumerate(rows):
+            ad[k] = r.coef
+            self.b[k] = r.rhs
+        self.b[mr] = hi
+        self.b[mr + 1] = -lo
+        if not (np.isfinite(ad).all() and np.isfinite(self.b).all()):
+            return lo, 0.0, "NonFinite"
+        self.solver.update(A=ad, b=self.b)
+        sol = self.solver.solve()
+        status = str(sol.status)
+        if sol.status != self._clarabel.SolverStatus.Solved:
+            return lo, 0.0, status
+        return float(sol.x[0]), float(sol.x[1]), status
+
+
+def safe_input(ego: Ego, nominal_accel: float, fronts: Sequence[Front],
+               qp: ClarabelQP | None = None) -> SafeResult:
+    """The safe acceleration of one CAV this tick (HSS or MASS: the fronts say which)."""
+    _check((nominal_accel,))
+    v = ego.speed
+    v_min = max(0.0, v + A_MIN_MPS2 * DT_S)
+    v_max = v + A_MAX_MPS2 * DT_S
+    v_nom = min(max(v + nominal_accel * DT_S, v_min), v_max)
+    rows = build_rows(ego, v_nom, fronts)
+    lo, hi = v_min - v_nom, v_max - v_nom
+    rows = [r for r in rows if not r.optional or r.rhs / r.coef >= lo]
+    fallback = None
+    if qp is None:
+        dv, eps = solve_closed_form(rows, lo, hi) if rows else (0.0, 0.0)
+    else:
+        dv, eps, status = qp.solve(rows, lo, hi)
+        if status != "Solved":
+            fallback = f"solver:{status}"
+            dv, eps = lo, 0.0
+    dv = min(max(dv, lo), hi)
+    u = v_nom + dv
+    feasible = eps <= 1e-9 and fallback is None
+    if eps > 1e-9 and fallback is None:
+        fallback = "infeasible"
+    active = [(r.front, r.kind) for r in rows if r.coef * dv - eps >= r.rhs - 1e-9]
+    coop = {f.id: f.cooperative for f in fronts}
+    return SafeResult(accel=(u - v) / DT_S, next_speed=u, nominal_next_speed=v_nom,
+                      slack=eps, feasible=feasible, active=active, cooperative=coop,
+                      fallback=fallback)
+
+
+def lane_change_allowed(ego: Ego, adj_front: Front | None,
+                        adj_rear: Front | None) -> tuple[bool, str]:
+    """Lane-change permission: adjacent front and adjacent rear barriers safe and viable.
+
+    `adj_rear` describes the rear vehicle in the target lane (its own kinematics, with
+    next_speed = its worst case for us: accelerating at +6 m/s^2). The ego is assumed to brake at
+    the maximum (the worst case for its rear), the adjacent front to brake at the maximum.
+    """
+    v_min = worst_case_next_speed(ego.speed)
+    if adj_front is not None:
+        gap = next_gap(ego.x, ego.heading, ego.speed, ego.g, ego.length, ego.width, adj_front)
+        h = braking_barrier(gap, v_min, adj_front.g * adj_front.next_speed,
+                            adj_front.standstill_gap, discretisation_margin(ego.speed))
+        if h < 0.0:
+            return False, "adjacent-front"
+    if adj_rear is not None:
+        me = Front(id=-2, x=ego.x, y=ego.y, heading=ego.heading, speed=ego.speed, g=ego.g,
+                   next_speed=v_min, length=ego.length, width=ego.width)
+        gap = next_gap(adj_rear.x, adj_rear.heading, adj_rear.speed, adj_rear.g,
+                       adj_rear.length, adj_rear.width, me)
+        h = braking_barrier(gap, adj_rear.next_speed, ego.g * v_min, adj_rear.standstill_gap,
+                            discretisation_margin(adj_rear.speed))
+        if h < 0.0:
+            return False, "adjacent-rear"
+    return True, "ok"

@@ -1,0 +1,281 @@
+"""The sans-IO vehicle core: one CAV's knowledge, decisions and safe input, fed with events.
+
+Per tick (DESIGN §3): `sense` (own exact state and what the sensors see) -> State message to
+publish; `on_message` for other CAVs' State / SafeInput / GParam; `decide` on decision ticks
+(meta-action -> set-points); `prepare` (nominal command, lane-change permission, barrier set,
+parents by Algorithm 1) -> the parents whose SafeInput/GParam of this tick it waits for;
+`resolve` -> the command for the world plus its own SafeInput and GParam. No I/O, no clock: the
+asyncio agent and the in-process runner are shells around it.
+
+A parent whose messages of this tick are missing is worst case for that parent only (it brakes at
+the maximum from its last known state): MASS degrades to HSS for that constraint. A neighbour
+known only from an old message is predicted worst case over the message's age.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+from . import control, roadmap, shield, topology
+from .dynamics import A_MAX_MPS2, DT_S, LENGTH_M, WIDTH_M, course_cos
+from .geometry import half_extent_y
+from .messages import GParam, SafeInput, State
+
+SHIELDS = ("none", "hss", "mass")
+PERCEPTION_M = 180.0          # the paper's perception / communication distance
+LATERAL_MARGIN_M = 0.5        # a vehicle this close laterally (beyond footprints) is a front
+OBSTACLE_ID = -1
+VIRTUAL_ID = -3
+
+
+@dataclass(frozen=True, slots=True)
+class Observed:
+    """What a CAV knows of one vehicle (or the obstacle)."""
+
+    id: int
+    x: float
+    y: float
+    heading: float
+    speed: float
+    course: float            # heading + slip angle of its command in effect
+    lane: int
+    length: float = LENGTH_M
+    width: float = WIDTH_M
+    is_cav: bool = True
+    age_ticks: int = 0       # 0: sensed this tick; k: from a message k ticks old
+
+
+def predict_worst_front(o: Observed, ticks: int) -> Observed:
+    """o after `ticks` ticks of braking at the maximum (the worst case for a follower)."""
+    x, v = o.x, o.speed
+    g = math.cos(o.course)
+    for _ in range(ticks):
+        x += v * g * DT_S
+        v = shield.worst_case_next_speed(v)
+    return replace(o, x=x, speed=v, age_ticks=0)
+
+
+def predict_worst_rear(o: Observed, ticks: int) -> Observed:
+    """o after `ticks` ticks of accelerating at the maximum (the worst case for a leader)."""
+    x, v = o.x, o.speed
+    for _ in range(ticks):
+        x += v * DT_S
+        v += A_MAX_MPS2 * DT_S
+    return replace(o, x=x, speed=v, age_ticks=0)
+
+
+@dataclass(slots=True)
+class Plan:
+    """The outcome of `prepare`, consumed by `resolve`."""
+
+    accel: float
+    steering: float
+    g: float
+    fronts: list                      # [(Observed, role, optional, standstill_gap)]
+    parents: tuple[int, ...]
+    lane_change: str | None = None    # None, "ok" or the abort reason
+
+
+@dataclass
+class Diagnostics:
+    """Per-tick shield diagnostics of one CAV."""
+
+    slack: float = 0.0
+    feasible: bool = True
+    active: list = field(default_factory=list)
+    cooperative: dict = field(default_factory=dict)
+    fallback: str | None = None
+    lane_change: str | None = None
+
+
+class VehicleCore:
+    """One CAV. `shield` is "none", "hss" or "mass"."""
+
+    def __init__(self, vid: int, shield_mode: str = "mass", qp: shield.ClarabelQP | None = None):
+        if shield_mode not in SHIELDS:
+            raise ValueError(f"unknown shield {shield_mode!r}; choose one of {', '.join(SHIELDS)}")
+        self.id = vid
+        self.shield = shield_mode
+        self.qp = qp
+        self.tick = 0
+        self.seq = 0
+        self.hl_action = -1
+        self.own: Observed | None = None
+        self.targets: control.Targets | None = None
+        self.known: dict[int, Observed] = {}
+        self.intent: dict[int, int] = {}
+        self.inputs: dict[int, SafeInput] = {}
+        self.gparams: dict[int, GParam] = {}
+        self.plan: Plan | None = None
+        self.diagnostics = Diagnostics()
+
+    # -- events ------------------------------------------------------------------------------
+    def sense(self, tick: int, own: Observed, seen: list[Observed]) -> State:
+        """Start of a tick: own exact state and the sensed neighbours. Returns own State."""
+        self.tick = tick
+        self.own = own
+        if self.targets is None:
+            self.targets = control.initial_targets(own.lane, own.speed)
+        self.known = {o.id: o for o in seen}
+        self.inputs.clear()
+        self.gparams.clear()
+        self.plan = None
+        return State(sender=self.id, tick=tick, seq=self._next_seq(), send_time=tick * DT_S,
+                     x=own.x, y=own.y, heading=own.heading, speed=own.speed, course=own.course,
+                     lane=own.lane, hl_action=self.hl_action, target_lane=self.targets.lane)
+
+    def on_message(self, msg) -> None:
+        """A validated V2V message from another CAV."""
+        if msg.sender == self.id:
+            return
+        if isinstance(msg, State):
+            self.intent[msg.sender] = msg.target_lane
+            age = self.tick - msg.tick
+            if msg.sender not in self.known and 0 <= age:
+                o = Observed(msg.sender, msg.x, msg.y, msg.heading, msg.speed, msg.course,
+                             msg.lane, age_ticks=age)
+                if age:
+                    o = predict_worst_front(o, age)
+                    o = replace(o, age_ticks=age)
+                self.known[msg.sender] = o
+        elif msg.tick == self.tick:
+            if isinstance(msg, SafeInput):
+                self.inputs[msg.sender] = msg
+            elif isinstance(msg, GParam):
+                self.gparams[msg.sender] = msg
+
+    def decide(self, action: int) -> None:
+        """A meta-action from the policy (decision ticks only)."""
+        own = self.own
+        self.hl_action = int(action)
+        self.targets = control.apply_meta_action(self.targets, int(action), own.x, own.y,
+                                                 own.speed)
+
+    # -- computation -------------------------------------------------------------------------
+    def prepare(self) -> tuple[int, ...]:
+        """Nominal command, lane-change permission, fronts and parents. Returns the parents."""
+        own, t = self.own, self.targets
+        t = control.Targets(control.follow_road(t.lane, own.x), t.speed)
+        a, steer = control.nominal_command(t, own.x, own.y, own.heading, own.speed)
+        me = self._node(own, t.lane)
+        lane_change = None
+        if self.shield != "none" and topology.is_changing_lane(me):
+            ok, lane_change = self._lane_change_allowed(own, t.lane, steer)
+            if not ok:     # abort: keep the current lane until the policy asks again
+                t = control.Targets(control.follow_road(own.lane, own.x), t.speed)
+                steer = control.steering_control(t.lane, own.x, own.y, own.heading, own.speed)
+                me = self._node(own, t.lane)
+        self.targets = t
+        g = course_cos(own.heading, steer)
+        if self.shield == "none":
+            self.plan = Plan(a, steer, g, [], (), lane_change)
+            return ()
+        others = [self._node(o, self.intent.get(o.id)) for o in self.known.values()
+                  if o.id >= 0]
+        links = topology.parents_of(me, others)
+        parents = links.parents if self.shield == "mass" else ()
+        fronts = self._fronts(own, t, me, links)
+        self.plan = Plan(a, steer, g, fronts, parents, lane_change)
+        return parents
+
+    def resolve(self) -> tuple[tuple[float, float], SafeInput, GParam]:
+        """Safe command for the world, plus own SafeInput and GParam of this tick."""
+        own, p = self.own, self.plan
+        if self.shield == "none":
+            accel = p.accel
+            next_speed = max(0.0, own.speed + accel * DT_S)
+            self.diagnostics = Diagnostics(lane_change=p.lane_change)
+        else:
+            ego = shield.Ego(own.x, own.y, own.heading, own.speed, p.g, own.length, own.width)
+            fronts = [self._front(o, role, optional, gap, p.parents)
+                      for o, role, optional, gap in p.fronts]
+            r = shield.safe_input(ego, p.accel, fronts, self.qp)
+            accel, next_speed = r.accel, r.next_speed
+            self.diagnostics = Diagnostics(r.slack, r.feasible, r.active, r.cooperative,
+                                           r.fallback, p.lane_change)
+        t = self.tick * DT_S
+        si = SafeInput(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t,
+                       accel=accel, next_speed=next_speed, steering=p.steering)
+        gp = GParam(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t, g=p.g)
+        return (accel, p.steering), si, gp
+
+    # -- helpers -----------------------------------------------------------------------------
+    def _next_seq(self) -> int:
+        self.seq += 1
+        return self.seq
+
+    @staticmethod
+    def _node(o: Observed, target_lane: int | None) -> topology.Node:
+        return topology.Node(o.id, o.x, o.lane, target_lane)
+
+    def _lane_change_allowed(self, own: Observed, target: int, steer: float) -> tuple[bool, str]:
+        front_lanes = roadmap.DOWNSTREAM[target]
+        rear_lanes = frozenset(l for l in range(roadmap.N_LANES) if target in roadmap.DOWNSTREAM[l]
+                               and l != own.lane)
+        me = self._node(own, target)
+        adj_front = adj_rear = None
+        for o in self.known.values():
+            if o.id < 0:
+                continue
+            n = self._node(o, None)
+            if o.lane in front_lanes and topology.ahead(n, me):
+                if adj_front is None or o.x < adj_front.x:
+                    adj_front = o
+            elif o.lane in rear_lanes and topology.ahead(me, n):
+                if adj_rear is None or o.x > adj_rear.x:
+                    adj_rear = o
+        ego = shield.Ego(own.x, own.y, own.heading, own.speed, course_cos(own.heading, steer),
+                         own.length, own.width)
+        f = None if adj_front is None else self._front(adj_front, "adjacent", False,
+                                                       shield.STANDSTILL_GAP_M, ())
+        r = None
+        if adj_rear is not None:
+            rr = predict_worst_rear(adj_rear, adj_rear.age_ticks) if adj_rear.age_ticks else adj_rear
+            r = shield.Front(rr.id, rr.x, rr.y, rr.heading, rr.speed, math.cos(rr.course),
+                             rr.speed + A_MAX_MPS2 * DT_S, shield.STANDSTILL_GAP_M, rr.length,
+                             rr.width)
+        return shield.lane_change_allowed(ego, f, r)
+
+    def _fronts(self, own: Observed, t: control.Targets, me: topology.Node,
+                links: topology.Parents) -> list:
+        """The vehicles the ego must stay behind, each with its role."""
+        out: dict[int, tuple] = {}
+        hy_e = half_extent_y(own.heading, own.length, own.width)
+        changing = topology.is_changing_lane(me)
+        for o in self.known.values():
+            if o.id == OBSTACLE_ID:
+                continue
+            n = self._node(o, self.intent.get(o.id))
+            if not topology.ahead(n, me):
+                continue
+            if o.id == links.leader:
+                out[o.id] = (o, "leader", False, shield.STANDSTILL_GAP_M)
+            elif abs(o.y - own.y) < hy_e + half_extent_y(o.heading, o.length, o.width) \
+                    + LATERAL_MARGIN_M:
+                out[o.id] = (o, "overlap", False, shield.STANDSTILL_GAP_M)
+            elif changing and o.id == links.adjacent_leader:
+                out[o.id] = (o, "target-front", False, shield.STANDSTILL_GAP_M)
+            elif (self.shield == "mass" and o.lane in roadmap.ADJACENT[own.lane]
+                  and topology.merging_into(n, own.lane)):
+                out[o.id] = (o, "yield", True, shield.STANDSTILL_GAP_M)
+        ob = self.known.get(OBSTACLE_ID)
+        if ob is not None and ob.x > own.x and (
+                own.lane in (4, 5) or abs(ob.y - own.y) < hy_e + ob.width / 2 + LATERAL_MARGIN_M):
+            stays_on_ramp = t.lane in roadmap.RAMP_LANES
+            gap = shield.OBSTACLE_STOP_GAP_M if stays_on_ramp else shield.OBSTACLE_PASS_GAP_M
+            out[OBSTACLE_ID] = (ob, "obstacle", False, gap)
+        if links.leader is None:   # unknown vehicles beyond the perception edge: stopped
+            edge = Observed(VIRTUAL_ID, own.x + PERCEPTION_M + 1.0, own.y, 0.0, 0.0, 0.0, own.lane)
+            out[VIRTUAL_ID] = (edge, "virtual", False, shield.STANDSTILL_GAP_M)
+        return list(out.values())
+
+    def _front(self, o: Observed, role: str, optional: bool, gap: float,
+               parents: tuple[int, ...]) -> shield.Front:
+        si, gp = self.inputs.get(o.id), self.gparams.get(o.id)
+        if o.id in parents and si is not None and gp is not None:
+            return shield.Front(o.id, o.x, o.y, o.heading, o.speed, gp.g, si.next_speed, gap,
+                                o.length, o.width, True, optional, role)
+        nxt = 0.0 if o.id in (OBSTACLE_ID, VIRTUAL_ID) else shield.worst_case_next_speed(o.speed)
+        return shield.Front(o.id, o.x, o.y, o.heading, o.speed, math.cos(o.course), nxt, gap,
+                            o.length, o.width, False, optional, role)
