@@ -109,6 +109,7 @@ class VehicleCore:
         self.gparams: dict[int, GParam] = {}
         self.plan: Plan | None = None
         self.diagnostics = Diagnostics()
+        self.last_call: tuple | None = None    # (ego, nominal accel, fronts, SafeResult)
 
     # -- events ------------------------------------------------------------------------------
     def sense(self, tick: int, own: Observed, seen: list[Observed]) -> State:
@@ -191,6 +192,7 @@ class VehicleCore:
             fronts = [self._front(o, role, optional, gap, p.parents)
                       for o, role, optional, gap in p.fronts]
             r = shield.safe_input(ego, p.accel, fronts, self.qp)
+            self.last_call = (ego, p.accel, fronts, r)
             accel, next_speed = r.accel, r.next_speed
             self.diagnostics = Diagnostics(r.slack, r.feasible, r.active, r.cooperative,
                                            r.fallback, p.lane_change)

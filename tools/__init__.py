@@ -1,0 +1,1 @@
+"""Operator commands behind the `v2x-mass` console script."""

@@ -1,0 +1,108 @@
+"""Benchmarks behind `v2x-mass bench`: medians and p99s, never asserted in tests."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+
+def bench_sim(config, policy_name: str, episodes: int) -> dict:
+    """Decision steps per second of the in-process runner (dense, one process)."""
+    from simulator.runner import run_episode
+    from v2x_mass.policy import make_policy
+
+    policy = make_policy(policy_name)
+    rates, steps_total, t_total = [], 0, 0.0
+    for k in range(episodes):
+        t0 = time.perf_counter()
+        m = run_episode(1000 + k, config, policy)
+        dt = time.perf_counter() - t0
+        steps = m.ticks / 3
+        rates.append(steps / dt)
+        steps_total += steps
+        t_total += dt
+    return {"decision_steps_per_s": steps_total / t_total,
+            "median_episode_steps_per_s": float(np.median(rates)),
+            "episodes": episodes, "shield": config.shield, "policy": policy_name}
+
+
+def recorded_shield_calls(n_episodes: int = 3, shield_mode: str = "mass") -> list:
+    """(ego, nominal accel, fronts) of every shield call in a few random-policy episodes."""
+    from simulator.runner import Episode, EpisodeConfig
+    from v2x_mass import shield
+    from v2x_mass.policy import RandomPolicy
+
+    calls = []
+    orig = shield.safe_input
+
+    def spy(ego, a, fronts, qp=None):
+        calls.append((ego, a, list(fronts)))
+        return orig(ego, a, fronts, qp)
+
+    shield.safe_input = spy
+    try:
+        for s in range(n_episodes):
+            ep = Episode(500 + s, EpisodeConfig(shield=shield_mode))
+            pols = {}
+            for i in ep.world.cav_ids:
+                pols[i] = RandomPolicy()
+                pols[i].reset(500 + s, i)
+            while not ep.done:
+                ep.step_decision({i: pols[i].act(None) for i in ep.world.cav_ids})
+    finally:
+        shield.safe_input = orig
+    return calls
+
+
+def _latency(fn, calls, n: int) -> np.ndarray:
+    out = np.empty(n)
+    pc = time.perf_counter_ns
+    m = len(calls)
+    for k in range(n):
+        ego, a, fronts = calls[k % m]
+        t0 = pc()
+        fn(ego, a, fronts)
+        out[k] = pc() - t0
+    return out / 1000.0
+
+
+def bench_shield(n_calls: int) -> dict:
+    """Per-call latency of one shield call (rows + solve), closed form and Clarabel."""
+    from v2x_mass import shield
+
+    calls = recorded_shield_calls()
+    closed = _latency(shield.safe_input, calls, n_calls)
+    qp = shield.ClarabelQP()
+    clar = _latency(lambda e, a, f: shield.safe_input(e, a, f, qp), calls, min(n_calls, 20_000))
+    gap = mean_joint_gap(n_episodes=2)
+    return {"p50_us": float(np.median(closed)), "p99_us": float(np.percentile(closed, 99)),
+            "clarabel_p50_us": float(np.median(clar)),
+            "clarabel_p99_us": float(np.percentile(clar, 99)),
+            "calls": n_calls, "recorded_instances": len(calls), "joint_gap": gap}
+
+
+def mean_joint_gap(n_episodes: int = 2, seed: int = 700) -> dict:
+    """Joint-gap statistics over random-policy MASS episodes (every 5th tick)."""
+    from simulator.runner import Episode, EpisodeConfig
+    from v2x_mass.joint import tick_gap
+    from v2x_mass.policy import RandomPolicy
+
+    gaps, viol = [], []
+    for s in range(n_episodes):
+        ep = Episode(seed + s, EpisodeConfig(shield="mass"))
+        pols = {i: RandomPolicy() for i in ep.world.cav_ids}
+        for i, p in pols.items():
+            p.reset(seed + s, i)
+
+        def hook(e):
+            if e.tick % 5 == 0:
+                r = tick_gap({i: c.last_call for i, c in e.cores.items() if c.last_call})
+                if r is not None:
+                    gaps.append(r[0])
+                    viol.append(r[1])
+        while not ep.done:
+            ep.step_decision({i: pols[i].act(None) for i in ep.world.cav_ids}, hook)
+    return {"ticks": len(gaps), "mean": float(np.mean(gaps)) if gaps else 0.0,
+            "max": float(np.max(gaps)) if gaps else 0.0,
+            "max_decentralised_violation": float(np.max(viol)) if viol else 0.0}
