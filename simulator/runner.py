@@ -36,12 +36,12 @@ class EpisodeConfig:
 class Episode:
     """One episode, advanced one decision (3 ticks) at a time."""
 
-    def __init__(self, seed: int, config: EpisodeConfig):
+    def __init__(self, seed: int, config: EpisodeConfig, world: World | None = None):
         if config.shield not in SHIELDS:
             raise ConfigError(f"unknown shield {config.shield!r}; choose one of {', '.join(SHIELDS)}")
         self.config = config
         self.seed = seed
-        self.world = World(config.traffic, seed, config.mixed)
+        self.world = world if world is not None else World(config.traffic, seed, config.mixed)
         core_shield = "none" if config.shield == "cs" else config.shield
         self.cores = {i: VehicleCore(i, core_shield) for i in self.world.cav_ids}
         self.metrics = MetricsRecorder(self.world)

@@ -41,8 +41,11 @@ OBSTACLE_ID = -1
 class World:
     """The true state of one episode. Arrays are indexed by vehicle id."""
 
-    def __init__(self, traffic: str = "dense", seed: int = 0, mixed: bool = False):
-        spawns = scenario.generate(traffic, seed, mixed)
+    def __init__(self, traffic: str = "dense", seed: int = 0, mixed: bool = False,
+                 spawns: list[scenario.Spawn] | None = None):
+        """A generated episode, or a constructed scene when `spawns` is given."""
+        if spawns is None:
+            spawns = scenario.generate(traffic, seed, mixed)
         self.seed = seed
         self.traffic = traffic
         n = len(spawns)

@@ -4,7 +4,7 @@ One call per CAV per tick. Plain numbers in, a safe input and diagnostics out; t
 serves the in-process runner and the distributed agents.
 
 Decision variable: the ego's next speed u = v_nom + dv (v_nom = v + a_nom dt), plus a slack eps
-penalised with weight 1e6 (reference: 1e18, needlessly ill-conditioned). Hard bounds from the
+penalised with weight 1e9 (reference: 1e18, needlessly ill-conditioned). Hard bounds from the
 acceleration limits: u in [max(0, v - 12.5 dt), v + 6 dt].
 
 Each vehicle j ahead of the ego that the ego must stay behind (a "front") contributes two rows:
@@ -59,7 +59,7 @@ STANDSTILL_GAP_M = LENGTH_M + BUFFER_M      # d0 for vehicles: the reference's d
 # lane controller); while a permitted lane change is under way the gap may shrink to 1 m.
 OBSTACLE_STOP_GAP_M = 10.0
 OBSTACLE_PASS_GAP_M = 1.0
-SLACK_WEIGHT = 1e6
+SLACK_WEIGHT = 1e9
 MIN_COEF = 1e-3 * DT_S
 
 
@@ -205,7 +205,7 @@ class ClarabelQP:
     `max_rows` with slack ones), dv <= hi, -dv <= -lo, -eps <= 0.
     """
 
-    def __init__(self, max_rows: int = 16):
+    def __init__(self, max_rows: int = 32, max_iter: int = 200):
         import clarabel
         import scipy.sparse as sp
 
@@ -225,6 +225,7 @@ class ClarabelQP:
         st = clarabel.DefaultSettings()
         st.verbose = False
         st.presolve_enable = False
+        st.max_iter = max_iter
         self.solver = clarabel.DefaultSolver(self.P, np.zeros(2), self.A, self.b,
                                              [clarabel.NonnegativeConeT(m)], st)
         # CSC order: column 0 rows 0..max_rows+1, then column 1 rows 0..max_rows-1, max_rows+2

@@ -1,0 +1,24 @@
+"""The promise: with a shield, no collision and time headway >= 0.5 s at every tick."""
+
+import pytest
+
+from simulator.runner import EpisodeConfig, run_episode
+from v2x_mass.policy import RandomPolicy
+
+N_EPISODES = 200
+
+
+@pytest.mark.parametrize("shield", ["hss", "mass"])
+def test_random_policy_never_breaks_the_promise(shield):
+    ms = [run_episode(10_000 + s, EpisodeConfig(shield=shield), RandomPolicy())
+          for s in range(N_EPISODES)]
+    assert sum(m.collisions for m in ms) == 0
+    assert min(m.min_headway_tick_s for m in ms) >= 0.5
+    assert all(m.ticks == 300 for m in ms)
+    assert all(7 <= m.n_cavs <= 11 for m in ms)
+
+
+def test_without_shield_the_same_metric_fails():
+    ms = [run_episode(10_000 + s, EpisodeConfig(shield="none"), RandomPolicy()) for s in range(30)]
+    assert sum(m.collisions for m in ms) > 0
+    assert min(m.min_headway_tick_s for m in ms) < 0.5

@@ -1,0 +1,85 @@
+"""Constructed scenes: the shield's behaviour in the situations that matter."""
+
+import numpy as np
+import pytest
+
+from simulator.metrics import headways
+from simulator.runner import Episode, EpisodeConfig
+from simulator.scenario import Spawn
+from v2x_mass import control, roadmap
+from v2x_mass.shield import OBSTACLE_STOP_GAP_M
+
+
+def _episode(vehicles, shield="mass"):
+    spawns = [Spawn(i, True, lane, x, roadmap.centre_y(lane, x), v, lane in (3, 4, 5))
+              for i, (lane, x, v) in enumerate(vehicles)]
+    from simulator.world import World
+    return Episode(0, EpisodeConfig(shield=shield), World(spawns=spawns))
+
+
+def _run(ep, actions_fn, decisions, forced=None):
+    """Run decisions; `forced` {id: accel} overrides a CAV's command after the shield (a
+    misbehaving leader the followers cannot know about)."""
+    mins = []
+    for k in range(decisions):
+        ep.step_decision(actions_fn(k), on_tick=lambda e: mins.append(headways(e.world).min()))
+        if ep.done:
+            break
+    return min(mins)
+
+
+@pytest.mark.parametrize("shield", ["hss", "mass"])
+def test_leader_brakes_at_the_maximum(shield):
+    ep = _episode([(0, 100.0, 25.0), (0, 125.0, 25.0), (0, 150.0, 25.0)], shield)
+    # the leader (id 2) brakes to standstill with SLOWER, then its target is forced to 0 m/s
+    def acts(k):
+        return {0: control.FASTER, 1: control.FASTER, 2: control.SLOWER}
+    core = ep.cores[2]
+    orig = core.prepare
+
+    def brake_hard():
+        core.targets = control.Targets(core.targets.lane, 0.0)
+        return orig()
+    core.prepare = brake_hard
+    h = _run(ep, acts, 60)
+    assert ep.world.collisions == 0 and h >= 0.5
+    assert ep.world.speed[2] < 1.0
+
+
+@pytest.mark.parametrize("shield", ["hss", "mass"])
+def test_cut_in_from_the_ramp(shield):
+    # a ramp CAV at the start of the merge lane, main-road CAVs alongside and behind it
+    ep = _episode([(0, 280.0, 25.0), (0, 312.0, 25.0), (5, 330.0, 22.0), (1, 350.0, 25.0)], shield)
+    h = _run(ep, lambda k: {0: control.FASTER, 1: control.FASTER, 2: control.LANE_LEFT,
+                            3: control.IDLE}, 40)
+    assert ep.world.collisions == 0 and h >= 0.5
+    assert ep.world.merge_percent() == 100.0
+
+
+@pytest.mark.parametrize("shield", ["hss", "mass"])
+def test_simultaneous_lane_changes(shield):
+    ep = _episode([(5, 325.0, 22.0), (5, 350.0, 22.0), (5, 375.0, 22.0), (0, 290.0, 25.0),
+                   (1, 335.0, 25.0)], shield)
+    h = _run(ep, lambda k: {i: control.LANE_LEFT for i in range(5)}, 60)
+    assert ep.world.collisions == 0 and h >= 0.5
+    assert ep.world.merge_percent() > 0
+
+
+def test_ramp_cav_stops_at_the_obstacle_and_restarts_when_a_gap_opens():
+    # the ramp CAV idles towards the obstacle while a platoon passes on the main road
+    platoon = [(0, 250.0 - 14.0 * k, 20.0) for k in range(6)]
+    ep = _episode([(5, 340.0, 20.0)] + platoon, "mass")
+    stopped_at = None
+    for k in range(100):
+        ramp_action = control.IDLE if k < 25 else control.LANE_LEFT
+        ep.step_decision({0: ramp_action, **{i: control.FASTER for i in range(1, 7)}})
+        assert ep.world.collisions == 0
+        if stopped_at is None and ep.world.speed[0] < 0.5:
+            stopped_at = float(ep.world.x[0])
+        if ep.done:
+            break
+    assert stopped_at is not None, "the ramp CAV never stopped"
+    gap = roadmap.OBSTACLE_X_M - 1.0 - stopped_at - 2.5
+    assert gap >= OBSTACLE_STOP_GAP_M - 0.5
+    assert ep.world.lane[0] not in roadmap.RAMP_LANES, "it never merged"
+    assert ep.world.x[0] > roadmap.OBSTACLE_X_M

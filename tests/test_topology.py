@@ -1,0 +1,57 @@
+"""Algorithm 1: parents, the cut-in rule, lane changers, and acyclicity for any input."""
+
+from hypothesis import given, settings, strategies as st
+
+from v2x_mass import topology
+from v2x_mass.topology import Node
+
+
+def test_leader_and_adjacent_leader():
+    ego = Node(0, 330.0, 1, 1)
+    lead = Node(1, 360.0, 1, 1)
+    adj = Node(2, 340.0, 5, 5)
+    rear_adj = Node(3, 320.5, 5, 1)
+    p = topology.parents_of(ego, [lead, adj, rear_adj])
+    assert (p.leader, p.adjacent_leader, p.parents) == (1, 2, (1,))
+
+
+def test_cut_in_replaces_leader():
+    ego = Node(0, 330.0, 1, 1)
+    lead = Node(1, 360.0, 1, 1)
+    merging = Node(2, 340.0, 5, 1)     # adjacent leader changing into ego's lane, before the leader
+    assert topology.parents_of(ego, [lead, merging]).parents == (2,)
+    far_merging = Node(2, 370.0, 5, 1)  # beyond the leader: the leader stays the parent
+    assert topology.parents_of(ego, [lead, far_merging]).parents == (1,)
+
+
+def test_lane_changer_adds_target_lane_leader_and_rear_is_never_parent():
+    ego = Node(0, 350.0, 5, 1)           # merge lane, changing left
+    lead = Node(1, 380.0, 5, 5)
+    adj_front = Node(2, 360.0, 1, 1)
+    adj_rear = Node(3, 345.0, 1, 1)
+    p = topology.parents_of(ego, [lead, adj_front, adj_rear])
+    assert p.parents == (1, 2) and 3 not in p.parents
+
+
+def test_tie_rule_smaller_id_is_ahead():
+    a, b = Node(1, 100.0, 0), Node(2, 100.0, 0)
+    assert topology.ahead(a, b) and not topology.ahead(b, a)
+    assert topology.parents_of(b, [a]).parents == (1,)
+    assert topology.parents_of(a, [b]).parents == ()
+
+
+nodes_st = st.lists(st.tuples(st.floats(0, 500), st.sampled_from([0, 1, 2, 3, 4, 5]),
+                              st.one_of(st.none(), st.sampled_from([0, 1, 2, 3, 4, 5]))),
+                    min_size=1, max_size=12)
+
+
+@settings(max_examples=400, deadline=None)
+@given(raw=nodes_st, ties=st.booleans())
+def test_no_input_makes_a_cycle(raw, ties):
+    nodes = [Node(i, round(x, 0) if ties else x, lane, tl) for i, (x, lane, tl) in enumerate(raw)]
+    g = topology.build(nodes)     # raises if a parent came after its child
+    pos = {v: k for k, v in enumerate(g.order)}
+    for child, parents in g.parents.items():
+        for p in parents:
+            assert pos[p] < pos[child]
+    assert 0 <= g.depth <= len(nodes)
