@@ -30,6 +30,17 @@ Each vehicle j ahead of the ego that the ego must stay behind (a "front") contri
 Rows with `optional=True` (MASS yielding to a vehicle that merges into the ego's lane) are
 dropped when even the strongest braking cannot satisfy them: yielding is cooperation, not safety.
 
+Reference bugs (spec §9) fixed, not copied:
+* standstill trap: the reference clamps vx >= 1 m/s in the nominal input, so a CAV below
+  0.6 m/s can never restart; here v_nom = v + a_nom dt, unclamped, and a stopped CAV restarts.
+* unshielded first ticks: the reference skips the shield while its history has < 2 entries; here
+  the shield runs from tick 0 (it needs no history: fronts are read at the current tick).
+* corner-test override (HEAD): not used; MASS yields to an adjacent leader that announces (State
+  `target_lane`) a lane change into the ego's lane - the paper-time rule.
+* magic numbers: ADJ_BUFFER 2.0134 dropped (no derivation exists); buffer without the 0.1; the
+  181 m virtual vehicles become one stopped virtual front at the perception edge (180 m + 1 m);
+  the obstacle stop gap is derived from the steering room needed to leave the merge lane.
+
 The closed form: with every row of the form coef * dv - eps <= rhs (coef > 0), the optimum is
 dv = min(0, min_j rhs_j / coef_j, hi) if that is >= lo, eps = 0; else dv = lo (strongest
 braking) and eps = max_j (coef_j lo - rhs_j). It is proven equal to Clarabel on random instances

@@ -114,6 +114,11 @@ class VehicleCore:
     # -- events ------------------------------------------------------------------------------
     def sense(self, tick: int, own: Observed, seen: list[Observed]) -> State:
         """Start of a tick: own exact state and the sensed neighbours. Returns own State."""
+        for o in (own, *seen):
+            if not 0 <= o.lane < roadmap.N_LANES and o.id != OBSTACLE_ID:
+                raise shield.ShieldInputError(f"vehicle {o.id} on unknown lane {o.lane}")
+            if not (math.isfinite(o.x) and math.isfinite(o.y) and math.isfinite(o.speed)):
+                raise shield.ShieldInputError(f"non-finite state of vehicle {o.id}")
         self.tick = tick
         self.own = own
         if self.targets is None:
