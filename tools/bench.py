@@ -27,31 +27,27 @@ def bench_sim(config, policy_name: str, episodes: int) -> dict:
             "episodes": episodes, "shield": config.shield, "policy": policy_name}
 
 
-def recorded_shield_calls(n_episodes: int = 3, shield_mode: str = "mass") -> list:
-    """(ego, nominal accel, fronts) of every shield call in a few random-policy episodes."""
+def _random_episodes(n_episodes: int, seed: int, shield_mode: str, on_tick) -> None:
+    """Run random-policy episodes in-process, calling on_tick(episode) after every tick."""
     from simulator.runner import Episode, EpisodeConfig
-    from v2x_mass import shield
     from v2x_mass.policy import RandomPolicy
 
+    for s in range(n_episodes):
+        ep = Episode(seed + s, EpisodeConfig(shield=shield_mode))
+        pols = {i: RandomPolicy() for i in ep.world.cav_ids}
+        for i, p in pols.items():
+            p.reset(seed + s, i)
+        while not ep.done:
+            ep.step_decision({i: pols[i].act(None) for i in ep.world.cav_ids}, on_tick)
+
+
+def recorded_shield_calls(n_episodes: int = 3, shield_mode: str = "mass") -> list:
+    """(ego, nominal accel, fronts) of every shield call in a few random-policy episodes."""
     calls = []
-    orig = shield.safe_input
 
-    def spy(ego, a, fronts, qp=None):
-        calls.append((ego, a, list(fronts)))
-        return orig(ego, a, fronts, qp)
-
-    shield.safe_input = spy
-    try:
-        for s in range(n_episodes):
-            ep = Episode(500 + s, EpisodeConfig(shield=shield_mode))
-            pols = {}
-            for i in ep.world.cav_ids:
-                pols[i] = RandomPolicy()
-                pols[i].reset(500 + s, i)
-            while not ep.done:
-                ep.step_decision({i: pols[i].act(None) for i in ep.world.cav_ids})
-    finally:
-        shield.safe_input = orig
+    def hook(ep):
+        calls.extend(c.last_call[:3] for c in ep.cores.values() if c.last_call)
+    _random_episodes(n_episodes, 500, shield_mode, hook)
     return calls
 
 
@@ -84,25 +80,17 @@ def bench_shield(n_calls: int) -> dict:
 
 def mean_joint_gap(n_episodes: int = 2, seed: int = 700) -> dict:
     """Joint-gap statistics over random-policy MASS episodes (every 5th tick)."""
-    from simulator.runner import Episode, EpisodeConfig
     from v2x_mass.joint import tick_gap
-    from v2x_mass.policy import RandomPolicy
 
     gaps, viol = [], []
-    for s in range(n_episodes):
-        ep = Episode(seed + s, EpisodeConfig(shield="mass"))
-        pols = {i: RandomPolicy() for i in ep.world.cav_ids}
-        for i, p in pols.items():
-            p.reset(seed + s, i)
 
-        def hook(e):
-            if e.tick % 5 == 0:
-                r = tick_gap({i: c.last_call for i, c in e.cores.items() if c.last_call})
-                if r is not None:
-                    gaps.append(r[0])
-                    viol.append(r[1])
-        while not ep.done:
-            ep.step_decision({i: pols[i].act(None) for i in ep.world.cav_ids}, hook)
+    def hook(e):
+        if e.tick % 5 == 0:
+            r = tick_gap({i: c.last_call for i, c in e.cores.items() if c.last_call})
+            if r is not None:
+                gaps.append(r[0])
+                viol.append(r[1])
+    _random_episodes(n_episodes, seed, "mass", hook)
     return {"ticks": len(gaps), "mean": float(np.mean(gaps)) if gaps else 0.0,
             "max": float(np.max(gaps)) if gaps else 0.0,
             "max_decentralised_violation": float(np.max(viol)) if viol else 0.0}
