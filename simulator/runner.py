@@ -12,7 +12,8 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass
 
-from v2x_mass.dynamics import TICKS_PER_DECISION, TICKS_PER_EPISODE
+from v2x_mass import channel as chan
+from v2x_mass.dynamics import DT_S, TICKS_PER_DECISION, TICKS_PER_EPISODE
 from v2x_mass.vehicle import VehicleCore
 
 from . import observation
@@ -31,6 +32,8 @@ class EpisodeConfig:
     traffic: str = "dense"
     shield: str = "mass"
     mixed: bool = False
+    faults: chan.FaultSpec = chan.FaultSpec()
+    sensing_range: float = 180.0          # 0: V2V-only awareness
 
 
 class Episode:
@@ -43,7 +46,11 @@ class Episode:
         self.seed = seed
         self.world = world if world is not None else World(config.traffic, seed, config.mixed)
         core_shield = "none" if config.shield == "cs" else config.shield
-        self.cores = {i: VehicleCore(i, core_shield) for i in self.world.cav_ids}
+        spec = config.faults
+        self.cores = {i: VehicleCore(i, core_shield, compute_s=spec.compute)
+                      for i in self.world.cav_ids}
+        self.channel = chan.Channel(spec, seed)
+        self.inboxes = {i: chan.Inbox(self.channel, i, DT_S) for i in self.world.cav_ids}
         self.metrics = MetricsRecorder(self.world)
         self.supervisor = None
         if config.shield == "cs":
@@ -73,12 +80,16 @@ class Episode:
     def _tick(self, actions: dict[int, int] | None) -> None:
         w = self.world
         tick = w.tick
-        sensed = w.sense_all()
-        cores = self.cores
+        sensed = w.sense_all(self.config.sensing_range)
+        cores, inboxes = self.cores, self.inboxes
         states = [cores[i].sense(tick, w.observed(i), sensed[i]) for i in w.cav_ids]
-        for core in cores.values():
+        for r in w.cav_ids:
+            box = inboxes[r]
             for st in states:
-                core.on_message(st)
+                if st.sender != r:
+                    box.receive_state(st)
+            for arrival, st in box.states_due(tick):
+                cores[r].on_message(st, arrival)
         if actions is not None:
             for i, a in actions.items():
                 cores[i].decide(a)
@@ -87,11 +98,12 @@ class Episode:
         commands = {}
         for i in order:
             core = cores[i]
+            box = inboxes[i]
             for p in core.prepare():
-                msgs = published.get(p)
-                if msgs is not None:
-                    core.on_message(msgs[0])
-                    core.on_message(msgs[1])
+                for msg in published.get(p, ()):
+                    arrival = box.admit(msg, tick)
+                    if arrival is not None:
+                        core.on_message(msg, arrival)
             cmd, si, gp = core.resolve()
             published[i] = (si, gp)
             commands[i] = cmd

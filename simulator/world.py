@@ -154,20 +154,18 @@ class World:
                         is_cav=False, age_ticks=0)
 
     def sense_all(self, sensor_range: float = SENSOR_RANGE_M) -> dict[int, list[Observed]]:
-        """For each CAV, the exact states of the vehicles (and the obstacle) within range."""
+        """For each CAV, the exact states of the vehicles within range, plus the obstacle (a fixed
+        part of the road map, known at any range)."""
         obs = [self.observed(i) for i in range(self.n)]
         dx = self.x[:, None] - self.x[None, :]
         dy = self.y[:, None] - self.y[None, :]
         within = (dx * dx + dy * dy) < sensor_range * sensor_range
         np.fill_diagonal(within, False)
-        ob = self.obstacle
-        near_ob = ((self.x - ob.x) ** 2 + (self.y - ob.y) ** 2) < sensor_range * sensor_range
         obstacle = self.obstacle_observed()
         out = {}
         for i in self.cav_ids:
             seen = [obs[j] for j in np.nonzero(within[i])[0].tolist()]
-            if near_ob[i]:
-                seen.append(obstacle)
+            seen.append(obstacle)
             out[i] = seen
         return out
 

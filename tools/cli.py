@@ -34,6 +34,11 @@ def _add_world_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default="random",
                    help="idle | random | PATH.npz (a trained actor); default random")
     p.add_argument("--mixed", action="store_true", help="keep HDVs (IDM) instead of all-CAV traffic")
+    p.add_argument("--faults", default="", metavar="SPEC",
+                   help="V2V fault spec, e.g. 'drop=0.2,latency=10ms,jitter=5ms' or 'ge=0.05:0.5' "
+                        "(grammar: python -c 'import v2x_mass.channel as c; help(c)')")
+    p.add_argument("--sensing-range", type=float, default=180.0, metavar="M",
+                   help="onboard sensor range in m (default 180); 0 = V2V-only awareness")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -112,7 +117,16 @@ def _config(args):
         raise CliError(f"unknown traffic {args.traffic!r}; choose one of {', '.join(TRAFFIC)}")
     if args.shield not in SHIELDS:
         raise CliError(f"unknown shield {args.shield!r}; choose one of {', '.join(SHIELDS)}")
-    return EpisodeConfig(traffic=args.traffic, shield=args.shield, mixed=args.mixed)
+    from v2x_mass import channel
+    try:
+        faults = channel.parse(getattr(args, "faults", ""))
+    except channel.FaultSpecError as e:
+        raise CliError(f"bad --faults: {e}") from None
+    rng = getattr(args, "sensing_range", 180.0)
+    if not rng >= 0:
+        raise CliError(f"--sensing-range must be >= 0, got {rng}")
+    return EpisodeConfig(traffic=args.traffic, shield=args.shield, mixed=args.mixed,
+                         faults=faults, sensing_range=rng)
 
 
 def _print_table(doc: dict, title: str) -> None:

@@ -92,19 +92,24 @@ class Diagnostics:
 class VehicleCore:
     """One CAV. `shield` is "none", "hss" or "mass"."""
 
-    def __init__(self, vid: int, shield_mode: str = "mass", qp: shield.ClarabelQP | None = None):
+    def __init__(self, vid: int, shield_mode: str = "mass", qp: shield.ClarabelQP | None = None,
+                 compute_s: float = 0.0005):
         if shield_mode not in SHIELDS:
             raise ValueError(f"unknown shield {shield_mode!r}; choose one of {', '.join(SHIELDS)}")
         self.id = vid
         self.shield = shield_mode
         self.qp = qp
+        self.compute_s = compute_s      # modelled solve time before SafeInput is sent [s]
         self.tick = 0
         self.seq = 0
         self.hl_action = -1
         self.own: Observed | None = None
         self.targets: control.Targets | None = None
         self.known: dict[int, Observed] = {}
+        self.sensed: dict[int, Observed] = {}
+        self.last_state: dict[int, State] = {}   # newest State per sender, kept across ticks
         self.intent: dict[int, int] = {}
+        self.arrival: dict[int, float] = {}      # virtual arrival time of a parent's messages
         self.inputs: dict[int, SafeInput] = {}
         self.gparams: dict[int, GParam] = {}
         self.plan: Plan | None = None
@@ -123,33 +128,41 @@ class VehicleCore:
         self.own = own
         if self.targets is None:
             self.targets = control.initial_targets(own.lane, own.speed)
-        self.known = {o.id: o for o in seen}
+        self.sensed = {o.id: o for o in seen}
+        self.known = self.sensed
         self.inputs.clear()
         self.gparams.clear()
+        self.arrival.clear()
         self.plan = None
         return State(sender=self.id, tick=tick, seq=self._next_seq(), send_time=tick * DT_S,
                      x=own.x, y=own.y, heading=own.heading, speed=own.speed, course=own.course,
                      lane=own.lane, hl_action=self.hl_action, target_lane=self.targets.lane)
 
-    def on_message(self, msg) -> None:
-        """A validated V2V message from another CAV."""
+    def on_message(self, msg, arrival: float | None = None) -> None:
+        """A validated V2V message from another CAV, usable now (`arrival`: virtual time)."""
         if msg.sender == self.id:
             return
         if isinstance(msg, State):
-            self.intent[msg.sender] = msg.target_lane
-            age = self.tick - msg.tick
-            if msg.sender not in self.known and 0 <= age:
-                o = Observed(msg.sender, msg.x, msg.y, msg.heading, msg.speed, msg.course,
-                             msg.lane, age_ticks=age)
-                if age:
-                    o = predict_worst_front(o, age)
-                    o = replace(o, age_ticks=age)
-                self.known[msg.sender] = o
+            old = self.last_state.get(msg.sender)
+            if old is None or msg.tick >= old.tick:
+                self.last_state[msg.sender] = msg
+                self.intent[msg.sender] = msg.target_lane
         elif msg.tick == self.tick:
             if isinstance(msg, SafeInput):
                 self.inputs[msg.sender] = msg
             elif isinstance(msg, GParam):
                 self.gparams[msg.sender] = msg
+            t = msg.send_time if arrival is None else arrival
+            self.arrival[msg.sender] = max(self.arrival.get(msg.sender, 0.0), t)
+
+    def _knowledge(self) -> dict[int, Observed]:
+        """Sensed vehicles, plus vehicles known only from (possibly old) State messages."""
+        known = dict(self.sensed)
+        for vid, st in self.last_state.items():
+            if vid not in known and st.tick <= self.tick:
+                known[vid] = Observed(vid, st.x, st.y, st.heading, st.speed, st.course, st.lane,
+                                      age_ticks=self.tick - st.tick)
+        return known
 
     def decide(self, action: int) -> None:
         """A meta-action from the policy (decision ticks only)."""
@@ -162,6 +175,7 @@ class VehicleCore:
     def prepare(self) -> tuple[int, ...]:
         """Nominal command, lane-change permission, fronts and parents. Returns the parents."""
         own, t = self.own, self.targets
+        self.known = self._knowledge()
         t = control.Targets(control.follow_road(t.lane, own.x), t.speed)
         a, steer = control.nominal_command(t, own.x, own.y, own.heading, own.speed)
         me = self._node(own, t.lane)
@@ -202,6 +216,10 @@ class VehicleCore:
             self.diagnostics = Diagnostics(r.slack, r.feasible, r.active, r.cooperative,
                                            r.fallback, p.lane_change)
         t = self.tick * DT_S
+        used = [self.arrival[j] for j in p.parents
+                if j in self.arrival and j in self.inputs and j in self.gparams]
+        if self.shield != "none":
+            t = max([t] + used) + self.compute_s
         si = SafeInput(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t,
                        accel=accel, next_speed=next_speed, steering=p.steering)
         gp = GParam(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t, g=p.g)
@@ -279,6 +297,8 @@ class VehicleCore:
 
     def _front(self, o: Observed, role: str, optional: bool, gap: float,
                parents: tuple[int, ...]) -> shield.Front:
+        if o.age_ticks:
+            o = predict_worst_front(o, o.age_ticks)
         si, gp = self.inputs.get(o.id), self.gparams.get(o.id)
         if o.id in parents and si is not None and gp is not None:
             return shield.Front(o.id, o.x, o.y, o.heading, o.speed, gp.g, si.next_speed, gap,

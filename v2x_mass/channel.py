@@ -1,0 +1,321 @@
+"""The V2V fault model (DESIGN §5): receiver-side, deterministic, independent of scheduling.
+
+Every V2V message physically arrives; the channel decides from a counter-based hash of
+(experiment seed, sender, receiver, kind, tick) whether it is lost and what latency it had, so
+the in-process runner and distributed agents see exactly the same faults.
+
+Fault spec grammar (comma-separated entries; later entries override earlier ones):
+
+    entry     := [scope ":"] key "=" value
+    scope     := "state" | "safe_input" | "gparam"          per-kind override
+               | SENDER ">" RECEIVER                         per-link override (vehicle ids)
+    key=value := drop=P                  Bernoulli loss probability, 0..1
+               | ge=P:R[:LB[:LG]]        Gilbert-Elliott: P good->bad, R bad->good per tick;
+                                         loss LB in bad (default 1), LG in good (default 0)
+               | latency=D               constant latency, e.g. 10ms, 0.01s, 500us
+               | latency=uniform:A:B     uniform in [A, B]
+               | latency=gamma:K:THETA   gamma with shape K and scale THETA (a duration)
+               | jitter=D                plus uniform [0, D]
+               | deadline=D              a tick's messages must arrive by tick start + D
+                                         (global only; default 50ms)
+               | compute=D               modelled solve time before a CAV sends (global only;
+                                         default 0.5ms)
+               | crash=ID@TICK           vehicle ID stops sending V2V messages from TICK
+                                         (global only; repeatable)
+
+Examples: `drop=0.2,latency=10ms,jitter=5ms`; `ge=0.05:0.5`; `safe_input:drop=0.5`;
+`3>5:drop=1`; `latency=gamma:2:5ms,crash=4@150`. An empty spec is a perfect channel.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field, replace
+
+KINDS = ("state", "safe_input", "gparam")
+_KIND_CODE = {"state": 1, "safe_input": 2, "gparam": 3}
+_MASK = (1 << 64) - 1
+
+
+class FaultSpecError(ValueError):
+    """A fault spec that does not parse."""
+
+
+@dataclass(frozen=True)
+class LinkModel:
+    drop: float = 0.0
+    ge: tuple[float, float, float, float] | None = None   # (p, r, loss_bad, loss_good)
+    latency: tuple = ("const", 0.0)                       # ("const", s) | ("uniform", a, b) | ("gamma", k, theta)
+    jitter: float = 0.0
+
+    @property
+    def perfect(self) -> bool:
+        return self.drop == 0 and self.ge is None and self.latency == ("const", 0.0) \
+            and self.jitter == 0
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    text: str = ""
+    base: LinkModel = LinkModel()
+    per_kind: dict = field(default_factory=dict)          # kind -> LinkModel
+    per_link: dict = field(default_factory=dict)          # (sender, receiver) -> LinkModel
+    deadline: float = 0.050
+    compute: float = 0.0005
+    crashes: dict = field(default_factory=dict)           # vehicle -> tick
+
+    def model(self, sender: int, receiver: int, kind: str) -> LinkModel:
+        m = self.per_link.get((sender, receiver))
+        if m is not None:
+            return m
+        return self.per_kind.get(kind, self.base)
+
+    @property
+    def perfect(self) -> bool:
+        return (self.base.perfect and all(m.perfect for m in self.per_kind.values())
+                and all(m.perfect for m in self.per_link.values()) and not self.crashes)
+
+
+_DUR = re.compile(r"^([0-9]*\.?[0-9]+(?:e-?[0-9]+)?)(us|ms|s)$")
+
+
+def parse_duration(text: str) -> float:
+    """'10ms' -> 0.01 s."""
+    m = _DUR.match(text.strip())
+    if not m:
+        raise FaultSpecError(f"bad duration {text!r} (use e.g. 10ms, 0.5s, 200us)")
+    return float(m.group(1)) * {"us": 1e-6, "ms": 1e-3, "s": 1.0}[m.group(2)]
+
+
+def _prob(text: str, what: str) -> float:
+    try:
+        p = float(text)
+    except ValueError:
+        raise FaultSpecError(f"{what}: not a number: {text!r}") from None
+    if not 0.0 <= p <= 1.0:
+        raise FaultSpecError(f"{what}: probability {p} outside [0, 1]")
+    return p
+
+
+def _apply(m: LinkModel, key: str, value: str) -> LinkModel:
+    if key == "drop":
+        return replace(m, drop=_prob(value, "drop"))
+    if key == "ge":
+        parts = value.split(":")
+        if not 2 <= len(parts) <= 4:
+            raise FaultSpecError("ge=P:R[:LB[:LG]] needs 2 to 4 numbers")
+        p, r = _prob(parts[0], "ge p"), _prob(parts[1], "ge r")
+        lb = _prob(parts[2], "ge loss in bad") if len(parts) > 2 else 1.0
+        lg = _prob(parts[3], "ge loss in good") if len(parts) > 3 else 0.0
+        return replace(m, ge=(p, r, lb, lg))
+    if key == "latency":
+        parts = value.split(":")
+        if parts[0] == "uniform" and len(parts) == 3:
+            a, b = parse_duration(parts[1]), parse_duration(parts[2])
+            if b < a:
+                raise FaultSpecError("latency=uniform:A:B needs A <= B")
+            return replace(m, latency=("uniform", a, b))
+        if parts[0] == "gamma" and len(parts) == 3:
+            try:
+                k = float(parts[1])
+            except ValueError:
+                raise FaultSpecError(f"gamma shape {parts[1]!r} is not a number") from None
+            if k <= 0:
+                raise FaultSpecError("gamma shape must be > 0")
+            return replace(m, latency=("gamma", k, parse_duration(parts[2])))
+        if len(parts) == 1:
+            return replace(m, latency=("const", parse_duration(parts[0])))
+        raise FaultSpecError(f"bad latency {value!r}")
+    if key == "jitter":
+        return replace(m, jitter=parse_duration(value))
+    raise FaultSpecError(f"unknown fault key {key!r}")
+
+
+def parse(text: str | None) -> FaultSpec:
+    """Parse a fault spec (see the module docstring); raises FaultSpecError."""
+    text = (text or "").strip()
+    spec = FaultSpec(text=text)
+    if not text:
+        return spec
+    base, per_kind, per_link = spec.base, {}, {}
+    deadline, compute, crashes = spec.deadline, spec.compute, {}
+    for entry in (e.strip() for e in text.split(",")):
+        if not entry:
+            continue
+        if "=" not in entry:
+            raise FaultSpecError(f"entry {entry!r} is not KEY=VALUE")
+        lhs, value = entry.split("=", 1)
+        scope, _, key = lhs.rpartition(":")
+        key, value = key.strip(), value.strip()
+        if key in ("deadline", "compute", "crash"):
+            if scope:
+                raise FaultSpecError(f"{key} is global only")
+            if key == "deadline":
+                deadline = parse_duration(value)
+            elif key == "compute":
+                compute = parse_duration(value)
+            else:
+                try:
+                    vid, tick = value.split("@")
+                    crashes[int(vid)] = int(tick)
+                except ValueError:
+                    raise FaultSpecError(f"crash=ID@TICK, got {value!r}") from None
+            continue
+        if not scope:
+            base = _apply(base, key, value)
+            per_kind = {k: _apply(m, key, value) for k, m in per_kind.items()}
+            per_link = {k: _apply(m, key, value) for k, m in per_link.items()}
+        elif scope in KINDS:
+            per_kind[scope] = _apply(per_kind.get(scope, base), key, value)
+        elif re.match(r"^\d+>\d+$", scope):
+            s, r = (int(v) for v in scope.split(">"))
+            per_link[(s, r)] = _apply(per_link.get((s, r), base), key, value)
+        else:
+            raise FaultSpecError(f"unknown scope {scope!r} (use a kind or SENDER>RECEIVER)")
+    return FaultSpec(text, base, per_kind, per_link, deadline, compute, crashes)
+
+
+def _mix(*words: int) -> int:
+    """splitmix64 over a tuple of integers."""
+    h = 0x9E3779B97F4A7C15
+    for w in words:
+        h = (h ^ (w & _MASK)) & _MASK
+        h = (h + 0x9E3779B97F4A7C15) & _MASK
+        z = h
+        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _MASK
+        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK
+        h = z ^ (z >> 31)
+    return h
+
+
+def uniform(*words: int) -> float:
+    """A uniform float in [0, 1) from a counter-based hash."""
+    return (_mix(*words) >> 11) * (1.0 / (1 << 53))
+
+
+def _gamma(k: float, theta: float, words: tuple) -> float:
+    """Gamma(k, theta) by Marsaglia-Tsang, driven by counter-based uniforms."""
+    boost = 1.0
+    if k < 1.0:
+        boost = uniform(*words, 99) ** (1.0 / k)
+        k += 1.0
+    d = k - 1.0 / 3.0
+    c = 1.0 / math.sqrt(9.0 * d)
+    for i in range(64):
+        u1 = max(uniform(*words, 2 * i), 1e-300)
+        u2 = uniform(*words, 2 * i + 1)
+        n = math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+        v = (1.0 + c * n) ** 3
+        if v <= 0:
+            continue
+        if math.log(max(uniform(*words, 200 + i), 1e-300)) < 0.5 * n * n + d - d * v + d * math.log(v):
+            return d * v * theta * boost
+    return d * theta * boost
+
+
+class Channel:
+    """Fault decisions for one experiment. Stateless but for a Gilbert-Elliott memo."""
+
+    def __init__(self, spec: FaultSpec, seed: int):
+        self.spec = spec
+        self.seed = seed
+        self._ge: dict[tuple, tuple[int, bool]] = {}     # (s, r, kind) -> (tick, bad)
+
+    def _bad(self, s: int, r: int, kind: str, tick: int, p: float, rr: float) -> bool:
+        key = (s, r, kind)
+        t, bad = self._ge.get(key, (-1, False))
+        if t > tick:                     # asked about the past: replay from the start
+            t, bad = -1, False
+        code = _KIND_CODE[kind]
+        while t < tick:
+            t += 1
+            u = uniform(self.seed, s, r, code, t, 7)
+            bad = (u >= rr) if bad else (u < p)
+        self._ge[key] = (tick, bad)
+        return bad
+
+    def decide(self, sender: int, receiver: int, kind: str, tick: int) -> float | None:
+        """The message's latency [s], or None if it is lost."""
+        spec = self.spec
+        crash = spec.crashes.get(sender)
+        if crash is not None and tick >= crash:
+            return None
+        m = spec.model(sender, receiver, kind)
+        if m.perfect:
+            return 0.0
+        code = _KIND_CODE[kind]
+        words = (self.seed, sender, receiver, code, tick)
+        loss = m.drop
+        if m.ge is not None:
+            p, rr, lb, lg = m.ge
+            loss = 1.0 - (1.0 - loss) * (1.0 - (lb if self._bad(sender, receiver, kind, tick, p, rr)
+                                                 else lg))
+        if loss > 0.0 and uniform(*words, 1) < loss:
+            return None
+        lat = m.latency
+        if lat[0] == "const":
+            value = lat[1]
+        elif lat[0] == "uniform":
+            value = lat[1] + (lat[2] - lat[1]) * uniform(*words, 3)
+        else:
+            value = _gamma(lat[1], lat[2], (*words, 4))
+        if m.jitter:
+            value += m.jitter * uniform(*words, 5)
+        return value
+
+
+KIND_OF = {"State": "state", "SafeInput": "safe_input", "GParam": "gparam"}
+
+
+class Inbox:
+    """One receiver's view of the channel: which physically received messages it may use.
+
+    State messages are kept until their virtual arrival passes a tick's deadline (a late State
+    is used at a later tick, aged). A SafeInput/GParam is usable only for its own tick and only
+    if it arrived by that tick's deadline. Counters: lost, late, used.
+    """
+
+    def __init__(self, channel: Channel, receiver: int, dt: float):
+        self.channel = channel
+        self.receiver = receiver
+        self.dt = dt
+        self._states: list[tuple[float, object]] = []
+        self.counts = {"lost": 0, "late": 0, "used": 0}
+
+    def deadline(self, tick: int) -> float:
+        return tick * self.dt + self.channel.spec.deadline
+
+    def _arrival(self, msg) -> float | None:
+        lat = self.channel.decide(msg.sender, self.receiver, KIND_OF[type(msg).__name__], msg.tick)
+        if lat is None:
+            self.counts["lost"] += 1
+            return None
+        return msg.send_time + lat
+
+    def receive_state(self, msg) -> None:
+        arrival = self._arrival(msg)
+        if arrival is not None:
+            self._states.append((arrival, msg))
+
+    def states_due(self, tick: int) -> list[tuple[float, object]]:
+        """State messages that have arrived by this tick's deadline, oldest first."""
+        d = self.deadline(tick) + 1e-12
+        due = [(a, m) for a, m in self._states if a <= d]
+        self._states = [(a, m) for a, m in self._states if a > d]
+        self.counts["used"] += len(due)
+        return sorted(due, key=lambda am: (am[1].tick, am[0]))
+
+    def admit(self, msg, tick: int) -> float | None:
+        """Arrival time of this tick's SafeInput/GParam, or None if lost or late."""
+        if msg.tick != tick:
+            self.counts["late"] += 1
+            return None
+        arrival = self._arrival(msg)
+        if arrival is None:
+            return None
+        if arrival > self.deadline(tick) + 1e-12:
+            self.counts["late"] += 1
+            return None
+        self.counts["used"] += 1
+        return arrival
