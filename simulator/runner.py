@@ -77,10 +77,22 @@ class Episode:
             if self.done:
                 return
 
+    def begin_tick(self) -> dict:
+        """Sensing for every CAV at the start of a tick: {cav id: [Observed]}."""
+        return self.world.sense_all(self.config.sensing_range)
+
+    def end_tick(self, commands: dict[int, tuple[float, float]]) -> None:
+        """Integrate the CAVs' commands, record metrics, detect the episode's end."""
+        w = self.world
+        w.step(commands)
+        self.metrics.after_tick(decision_boundary=w.tick % TICKS_PER_DECISION == 0)
+        if w.any_cav_crashed or w.tick >= TICKS_PER_EPISODE:
+            self.done = True
+
     def _tick(self, actions: dict[int, int] | None) -> None:
         w = self.world
         tick = w.tick
-        sensed = w.sense_all(self.config.sensing_range)
+        sensed = self.begin_tick()
         cores, inboxes = self.cores, self.inboxes
         states = [cores[i].sense(tick, w.observed(i), sensed[i]) for i in w.cav_ids]
         for r in w.cav_ids:
@@ -107,10 +119,7 @@ class Episode:
             cmd, si, gp = core.resolve()
             published[i] = (si, gp)
             commands[i] = cmd
-        w.step(commands)
-        self.metrics.after_tick(decision_boundary=w.tick % TICKS_PER_DECISION == 0)
-        if w.any_cav_crashed or w.tick >= TICKS_PER_EPISODE:
-            self.done = True
+        self.end_tick(commands)
 
     def finish(self) -> EpisodeMetrics:
         return self.metrics.finish()

@@ -55,6 +55,42 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--json", action="store_true", help="one JSON document on stdout")
     sim.add_argument("--video", metavar="FILE", help="render the first episode to FILE.mp4|.gif")
 
+    run = sub.add_parser("run", help="the distributed runtime: one process per CAV over Zenoh",
+                         description=(
+        "Run episodes with every CAV as its own asyncio agent process, exchanging State, "
+        "SafeInput and GParam over Zenoh on loopback, the world in this process (lockstep: "
+        "reproducible, bit-identical to `simulate`)."))
+    _add_world_args(run)
+    run.add_argument("--episodes", type=_positive, default=1)
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--mode", default="lockstep", help="lockstep (default)")
+    group = run.add_mutually_exclusive_group()
+    group.add_argument("--processes", type=_positive, help="agent processes (default: one per CAV)")
+    group.add_argument("--agents-per-process", type=_positive, metavar="K")
+    run.add_argument("--timeout", type=float, default=10.0, help="seconds before a missing "
+                     "message is a transport fault (default 10)")
+    run.add_argument("--json", action="store_true")
+
+    sp = sub.add_parser("spawn", help="start agents only (for runs that span hosts)",
+                        description="Start agent processes for some vehicles of a run.")
+    sp.add_argument("--run", required=True, help="run id (the world's)")
+    sp.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
+                    help="e.g. tcp/127.0.0.1:7447 (repeatable)")
+    sp.add_argument("--vehicles", required=True, help="vehicle ids, e.g. 0,1,2 or 0-5")
+    sp.add_argument("--timeout", type=float, default=10.0)
+
+    wd = sub.add_parser("world", help="start the world only (for runs that span hosts)",
+                        description="Serve the world of a run and wait for its agents.")
+    _add_world_args(wd)
+    wd.add_argument("--run", required=True)
+    wd.add_argument("--listen", action="append", required=True, metavar="ENDPOINT")
+    wd.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    wd.add_argument("--vehicles", required=True, help="vehicle ids the agents host, e.g. 0-10")
+    wd.add_argument("--episodes", type=_positive, default=1)
+    wd.add_argument("--seed", type=int, default=0)
+    wd.add_argument("--timeout", type=float, default=10.0)
+    wd.add_argument("--json", action="store_true")
+
     bench = sub.add_parser("bench", help="benchmarks (medians, p99s)",
                            description="Benchmarks. Speed is measured here, never in tests.")
     bsub = bench.add_subparsers(dest="bench", metavar="WHAT", parser_class=_Parser)
@@ -166,6 +202,94 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def _vehicles(text: str) -> list[int]:
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            if "-" in part:
+                a, b = part.split("-")
+                out += list(range(int(a), int(b) + 1))
+            elif part.strip():
+                out.append(int(part))
+    except ValueError:
+        raise CliError(f"bad --vehicles {text!r} (use e.g. 0,1,2 or 0-5)") from None
+    if not out or min(out) < 0:
+        raise CliError(f"bad --vehicles {text!r}")
+    return sorted(set(out))
+
+
+def _check_policy(spec: str) -> None:
+    from v2x_mass.policy import make_policy
+    make_policy(spec)          # raises PolicyError with a clear line
+
+
+def cmd_run(args) -> int:
+    import asyncio
+    import os
+
+    from tools import run as rt
+
+    if args.mode != "lockstep":
+        raise CliError(f"unknown --mode {args.mode!r}; available: lockstep")
+    config = _config(args)
+    if config.shield == "cs":
+        raise CliError("--shield cs is a centralised supervisor; use it with `simulate`")
+    _check_policy(args.policy)
+    seeds = [args.seed + k for k in range(args.episodes)]
+    vehicles = list(range(rt.max_cavs(config, seeds)))
+    groups = rt.groups_of(vehicles, args.processes, args.agents_per_process)
+    port = rt.free_port()
+    run_id = os.urandom(4).hex()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    show = sys.stderr.isatty()
+    with _progress(len(seeds), "run", show) as prog:
+        task = prog.add_task("run", total=len(seeds))
+        doc = asyncio.run(rt.world_main(
+            config, args.policy, seeds, run_id, [endpoint], [], vehicles, args.timeout,
+            start_agents=lambda: rt.spawn_agents(run_id, endpoint, groups, args.timeout),
+            progress=lambda: prog.advance(task)))
+    doc["runtime"]["processes"] = len(groups)
+    _emit(doc, args, f"run shield={args.shield} policy={args.policy} agents={len(vehicles)} "
+                     f"processes={len(groups)}")
+    return 0
+
+
+def _emit(doc: dict, args, title: str) -> None:
+    if args.json:
+        print(json.dumps(doc))
+        return
+    _print_table(doc, title)
+    rt = doc.get("runtime")
+    if rt:
+        print(f"tick resolution latency: p50 {rt['tick_latency_p50_ms']:.2f} ms, "
+              f"p99 {rt['tick_latency_p99_ms']:.2f} ms; fallbacks {rt['fallbacks']}; "
+              f"rejected {rt['rejected']}; transport faults {rt['transport_faults']}")
+
+
+def cmd_spawn(args) -> int:
+    import asyncio
+
+    from tools import run as rt
+
+    vehicles = _vehicles(args.vehicles)
+    asyncio.run(rt.agents_main(args.run, vehicles, [], args.connect, args.timeout))
+    return 0
+
+
+def cmd_world(args) -> int:
+    import asyncio
+
+    from tools import run as rt
+
+    config = _config(args)
+    _check_policy(args.policy)
+    seeds = [args.seed + k for k in range(args.episodes)]
+    doc = asyncio.run(rt.world_main(config, args.policy, seeds, args.run, args.listen,
+                                    args.connect, _vehicles(args.vehicles), args.timeout))
+    _emit(doc, args, f"world run={args.run}")
+    return 0
+
+
 def main(argv=None) -> int:
     from simulator.runner import ConfigError
     from simulator.scenario import ScenarioError
@@ -181,8 +305,14 @@ def main(argv=None) -> int:
             return cmd_simulate(args)
         if args.command == "bench":
             return cmd_bench(args)
+        if args.command == "run":
+            return cmd_run(args)
+        if args.command == "spawn":
+            return cmd_spawn(args)
+        if args.command == "world":
+            return cmd_world(args)
         raise CliError(f"unknown command {args.command}")
-    except (CliError, PolicyError, ConfigError, ScenarioError) as e:
+    except (CliError, PolicyError, ConfigError, ScenarioError, RuntimeError) as e:
         print(f"v2x-mass: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -304,7 +304,7 @@ class Inbox:
         due = [(a, m) for a, m in self._states if a <= d]
         self._states = [(a, m) for a, m in self._states if a > d]
         self.counts["used"] += len(due)
-        return sorted(due, key=lambda am: (am[1].tick, am[0]))
+        return sorted(due, key=lambda am: (am[1].tick, am[0], am[1].sender))
 
     def admit(self, msg, tick: int) -> float | None:
         """Arrival time of this tick's SafeInput/GParam, or None if lost or late."""

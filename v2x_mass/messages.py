@@ -104,3 +104,101 @@ def decode(data: bytes) -> V2VMessage:
     except msgspec.DecodeError as e:
         raise MessageError("garbage", str(e)) from None
     return validate(msg)
+
+
+# -- world links: sense, command, episode control ------------------------------------------------
+
+class ObservedMsg(msgspec.Struct, array_like=True, frozen=True):
+    """A vehicle as the world's sensors report it (fields of `vehicle.Observed`)."""
+
+    id: int
+    x: float
+    y: float
+    heading: float
+    speed: float
+    course: float
+    lane: int
+    length: float
+    width: float
+    is_cav: bool
+    age_ticks: int
+
+
+class _World(msgspec.Struct, tag_field="kind", frozen=True, kw_only=True):
+    v: int = SCHEMA_VERSION
+
+
+class EpisodeStart(_World, tag="episode_start"):
+    run: str
+    episode: int
+    seed: int
+    cavs: list[int]
+    shield: str
+    faults: str
+    sensing_range: float
+    policy: str
+
+
+class Sense(_World, tag="sense"):
+    tick: int
+    vehicle: int
+    own: ObservedMsg
+    seen: list[ObservedMsg]
+    obs: Union[list[float], None] = None      # policy observation on decision ticks
+    live: list[int] = []                      # CAVs whose messages to expect this tick
+
+
+class Command(_World, tag="command"):
+    sender: int
+    tick: int
+    accel: float
+    steering: float
+    fallback: Union[str, None] = None
+    slack: float = 0.0
+
+
+class Ready(_World, tag="ready"):
+    sender: int
+    episode: int
+
+
+class Report(_World, tag="report"):
+    sender: int
+    episode: int
+    vehicles: list[int]
+    rejected: dict[str, int]
+    channel: dict[str, int]
+    fallbacks: dict[str, int]
+    transport_faults: int
+
+
+class EpisodeEnd(_World, tag="episode_end"):
+    episode: int
+
+
+class Shutdown(_World, tag="shutdown"):
+    reason: str = "done"
+
+
+WorldMessage = Union[EpisodeStart, Sense, Command, Ready, Report, EpisodeEnd, Shutdown]
+_world_decoder = msgspec.msgpack.Decoder(WorldMessage)
+
+
+def decode_world(data: bytes):
+    """Bytes -> a world-link message; raises MessageError."""
+    try:
+        msg = _world_decoder.decode(data)
+    except msgspec.ValidationError as e:
+        raise MessageError("schema", str(e)) from None
+    except msgspec.DecodeError as e:
+        raise MessageError("garbage", str(e)) from None
+    if msg.v != SCHEMA_VERSION:
+        raise MessageError("version", f"schema {msg.v} != {SCHEMA_VERSION}")
+    if isinstance(msg, Command) and not (math.isfinite(msg.accel) and math.isfinite(msg.steering)):
+        raise MessageError("non-finite", "command")
+    return msg
+
+
+def key(run: str, *parts) -> str:
+    """Key expression `v2x/<run>/...` (DESIGN §7)."""
+    return "/".join(("v2x", run) + tuple(str(p) for p in parts))

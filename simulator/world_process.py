@@ -1,0 +1,147 @@
+"""The world as a process: the highway-env world behind a per-tick barrier over a bus.
+
+Per tick it publishes each live CAV's `Sense` (own state, sensed vehicles, the policy
+observation on decision ticks, the list of live CAVs), waits until every live CAV's `Command`
+of the tick has arrived, and integrates. The same `Episode` code as the in-process runner does
+the sensing, stepping and metrics, so both modes give the same digest.
+
+A dead vehicle (its agent's liveliness token is gone, or its command is missing after the
+timeout) follows the documented fail-safe rule: it brakes at the maximum (-12.5 m/s^2) and keeps
+its current lane. The episode goes on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections import Counter
+
+import numpy as np
+
+from v2x_mass import control
+from v2x_mass import messages as m
+from v2x_mass.dynamics import A_MIN_MPS2, TICKS_PER_DECISION
+from v2x_mass.agent import Mailbox
+
+from .runner import Episode, EpisodeConfig
+
+
+def observed_msg(o) -> m.ObservedMsg:
+    return m.ObservedMsg(o.id, o.x, o.y, o.heading, o.speed, o.course, o.lane, o.length,
+                         o.width, o.is_cav, o.age_ticks)
+
+
+def dead_vehicle_command(world, i: int) -> tuple[float, float]:
+    """Fail-safe of a vehicle whose agent is gone: full braking, keep the current lane."""
+    lane = int(world.lane[i])
+    return A_MIN_MPS2, control.steering_control(lane, float(world.x[i]), float(world.y[i]),
+                                                float(world.heading[i]), float(world.speed[i]))
+
+
+class WorldServer:
+    def __init__(self, bus, run: str, config: EpisodeConfig, policy: str, timeout_s: float = 10.0):
+        self.bus = bus
+        self.run = run
+        self.config = config
+        self.policy = policy
+        self.timeout_s = timeout_s
+        self.mail = Mailbox(run)
+        self.commands: dict[tuple[int, int], m.Command] = {}
+        self.ready: set[tuple[int, int]] = set()
+        self.reports: dict[int, list] = {}
+        self.alive: set[int] = set()
+        self.tick_latency_ms: list[float] = []
+        self.transport_faults = 0
+        self.dead_rule_ticks = 0
+        bus.subscribe(m.key(run, "world", "command", "*"), self._on_world)
+        bus.subscribe(m.key(run, "world", "ready", "*"), self._on_world)
+        bus.subscribe(m.key(run, "world", "report", "*"), self._on_world)
+        bus.watch_liveliness(m.key(run, "alive", "*"), self._on_alive)
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        vid = int(key.rsplit("/", 1)[1])
+        (self.alive.add if alive else self.alive.discard)(vid)
+        self.mail.on_liveliness(key, alive)
+
+    def _on_world(self, key: str, payload: bytes) -> None:
+        try:
+            msg = m.decode_world(payload)
+        except m.MessageError as e:
+            return self.mail.reject(e.reason, key)
+        sender = key.rsplit("/", 1)[1]
+        if getattr(msg, "sender", None) is None or str(msg.sender) != sender:
+            return self.mail.reject("sender-mismatch", key)
+        if isinstance(msg, m.Command):
+            self.commands[(msg.tick, msg.sender)] = msg
+        elif isinstance(msg, m.Ready):
+            self.ready.add((msg.episode, msg.sender))
+        elif isinstance(msg, m.Report):
+            self.reports.setdefault(msg.episode, []).append(msg)
+        self.mail._notify()
+
+    async def wait_for_agents(self, vehicles: list[int], timeout: float) -> bool:
+        return await self.mail.wait(lambda: all(v in self.alive for v in vehicles), timeout)
+
+    def _control(self, msg) -> None:
+        self.bus.publish(m.key(self.run, "world", "control"), m.encode(msg))
+
+    async def episode(self, index: int, seed: int):
+        ep = Episode(seed, self.config)
+        w = ep.world
+        spec = self.config.faults
+        self._control(m.EpisodeStart(run=self.run, episode=index, seed=seed, cavs=list(w.cav_ids),
+                                     shield=self.config.shield, faults=spec.text,
+                                     sensing_range=self.config.sensing_range, policy=self.policy))
+        await self.mail.wait(lambda: all((index, i) in self.ready or i in self.mail.dead
+                                         for i in w.cav_ids), self.timeout_s)
+        while not ep.done:
+            tick = w.tick
+            sensed = ep.begin_tick()
+            obs = ep.observations() if tick % TICKS_PER_DECISION == 0 else None
+            live = [i for i in w.cav_ids if i not in self.mail.dead]
+            t0 = time.perf_counter()
+            for k, i in enumerate(w.cav_ids):
+                if i in self.mail.dead:
+                    continue
+                o = None if obs is None else obs[k].astype(np.float64).tolist()
+                self.bus.publish(m.key(self.run, "world", "sense", i), m.encode(m.Sense(
+                    tick=tick, vehicle=i, own=observed_msg(w.observed(i)),
+                    seen=[observed_msg(s) for s in sensed[i]], obs=o, live=live)))
+            ok = await self.mail.wait(lambda: all((tick, i) in self.commands or i in self.mail.dead
+                                                  for i in live), self.timeout_s)
+            self.tick_latency_ms.append((time.perf_counter() - t0) * 1000.0)
+            if not ok:
+                self.transport_faults += 1
+            commands = {}
+            for i in w.cav_ids:
+                c = self.commands.pop((tick, i), None)
+                if c is None:
+                    self.dead_rule_ticks += 1
+                    commands[i] = dead_vehicle_command(w, i)
+                else:
+                    commands[i] = (c.accel, c.steering)
+            ep.end_tick(commands)
+        self._control(m.EpisodeEnd(episode=index))
+        def reported():
+            done = {v for r in self.reports.get(index, []) for v in r.vehicles}
+            return all(i in done or i in self.mail.dead for i in w.cav_ids)
+        await self.mail.wait(reported, self.timeout_s)
+        return ep.finish()
+
+    def runtime_summary(self, episodes: list[int]) -> dict:
+        rej, chan, fb = Counter(self.mail.rejected), Counter(), Counter()
+        faults = self.transport_faults
+        for e in episodes:
+            for r in self.reports.get(e, []):
+                rej.update(r.rejected)
+                chan.update(r.channel)
+                fb.update(r.fallbacks)
+                faults += r.transport_faults
+        lat = np.array(self.tick_latency_ms) if self.tick_latency_ms else np.zeros(1)
+        return {"tick_latency_p50_ms": float(np.median(lat)),
+                "tick_latency_p99_ms": float(np.percentile(lat, 99)),
+                "fallbacks": dict(fb), "rejected": dict(rej), "channel": dict(chan),
+                "transport_faults": faults, "dead_vehicle_ticks": self.dead_rule_ticks}
+
+    def shutdown(self, reason: str = "done") -> None:
+        self._control(m.Shutdown(reason=reason))

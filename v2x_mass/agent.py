@@ -1,0 +1,250 @@
+"""The asyncio shell around vehicle cores: one process hosts one or more CAV agents.
+
+Lockstep protocol, per tick and vehicle (DESIGN §3):
+1. wait for the world's `Sense` of this tick; `core.sense` -> publish `State`;
+2. wait until every expected CAV's State of this tick has physically arrived (or its agent is
+   dead); the receiver-side channel (`Inbox`) decides which ones are usable;
+3. on decision ticks the policy picks a meta-action from the world's observation;
+4. `core.prepare` -> parents; wait for each live parent's SafeInput and GParam of this tick;
+   the channel admits them or not (lost / late by virtual time);
+5. `core.resolve` -> publish SafeInput, GParam and the Command for the world.
+
+Transport is reliable and blocking; a message that never arrives within `timeout_s` is a counted
+transport fault (the sender is then treated as dead: worst case), never a silent hang. Every
+incoming message is decoded and validated; bad ones are rejected, counted by reason, logged once
+and never stop the agent. A liveliness token per vehicle lets the others notice a dead agent.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import copy
+import logging
+from collections import Counter
+
+import numpy as np
+
+from . import channel as chan
+from . import messages as m
+from .dynamics import DT_S
+from .policy import make_policy
+from .vehicle import Observed, VehicleCore
+
+log = logging.getLogger("v2x_mass.agent")
+V2V_KINDS = {"state": m.State, "safe_input": m.SafeInput, "gparam": m.GParam}
+
+
+def observed(o: m.ObservedMsg) -> Observed:
+    return Observed(o.id, o.x, o.y, o.heading, o.speed, o.course, o.lane, o.length, o.width,
+                    o.is_cav, o.age_ticks)
+
+
+class Mailbox:
+    """Validated messages of one run, with waiters; shared by the agents of one process."""
+
+    def __init__(self, run: str):
+        self.run = run
+        self.v2v: dict[tuple[str, int, int], object] = {}   # (kind, sender, tick) -> msg
+        self.world: dict[tuple, object] = {}
+        self.dead: set[int] = set()
+        self.rejected: Counter = Counter()
+        self._last_seq: dict[tuple[str, int], int] = {}
+        self._logged: set[str] = set()
+        self._waiters: list[tuple] = []
+
+    def reject(self, reason: str, detail: str = "") -> None:
+        self.rejected[reason] += 1
+        if reason not in self._logged:
+            self._logged.add(reason)
+            log.warning("rejected message (%s) %s", reason, detail)
+
+    def on_v2v(self, key: str, payload: bytes) -> None:
+        parts = key.split("/")
+        try:
+            sender, kind = int(parts[2]), parts[3]
+            cls = V2V_KINDS[kind]
+        except (IndexError, ValueError, KeyError):
+            return self.reject("bad-key", key)
+        try:
+            msg = m.decode(payload)
+        except m.MessageError as e:
+            return self.reject(e.reason, key)
+        if not isinstance(msg, cls):
+            return self.reject("kind-mismatch", key)
+        if msg.sender != sender:
+            return self.reject("sender-mismatch", key)
+        last = self._last_seq.get((kind, sender), -1)
+        if msg.seq <= last:
+            return self.reject("stale-seq", key)
+        self._last_seq[(kind, sender)] = msg.seq
+        self.v2v[(kind, sender, msg.tick)] = msg
+        self._notify()
+
+    def on_world(self, key: str, payload: bytes) -> None:
+        try:
+            msg = m.decode_world(payload)
+        except m.MessageError as e:
+            return self.reject(e.reason, key)
+        if isinstance(msg, m.Sense):
+            self.world[("sense", msg.vehicle, msg.tick)] = msg
+        elif isinstance(msg, (m.EpisodeStart, m.EpisodeEnd, m.Shutdown)):
+            if isinstance(msg, m.EpisodeStart):    # a new episode: ticks and seqs restart
+                self._last_seq.clear()
+                self.v2v.clear()
+                self.world = {k: v for k, v in self.world.items() if k[0] != "sense"}
+            self.world[("control",)] = msg
+            self.world.setdefault(("controls",), []).append(msg)
+        self._notify()
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        try:
+            vid = int(key.rsplit("/", 1)[1])
+        except ValueError:
+            return
+        if alive:
+            self.dead.discard(vid)
+        else:
+            self.dead.add(vid)
+        self._notify()
+
+    def _notify(self) -> None:
+        still = []
+        for pred, fut in self._waiters:
+            if fut.done():
+                continue
+            if pred():
+                fut.set_result(True)
+            else:
+                still.append((pred, fut))
+        self._waiters = still
+
+    async def wait(self, pred, timeout: float) -> bool:
+        if pred():
+            return True
+        fut = asyncio.get_running_loop().create_future()
+        self._waiters.append((pred, fut))
+        try:
+            await asyncio.wait_for(fut, timeout)
+            return True
+        except asyncio.TimeoutError:
+            return False
+
+    def forget_before(self, tick: int) -> None:
+        self.v2v = {k: v for k, v in self.v2v.items() if k[2] >= tick - 1}
+        self.world = {k: v for k, v in self.world.items() if k[0] != "sense" or k[2] >= tick}
+
+
+class AgentProcess:
+    """The agents of one OS process: one Zenoh session, one loop, the given vehicle ids."""
+
+    def __init__(self, bus, run: str, vehicles: list[int], timeout_s: float = 10.0):
+        self.bus = bus
+        self.run = run
+        self.vehicles = vehicles
+        self.timeout_s = timeout_s
+        self.mail = Mailbox(run)
+        self.transport_faults = 0
+        self._channel_counts: Counter = Counter()
+        self._fallbacks: Counter = Counter()
+        bus.subscribe(m.key(run, "*", "state"), self.mail.on_v2v)
+        bus.subscribe(m.key(run, "*", "safe_input"), self.mail.on_v2v)
+        bus.subscribe(m.key(run, "*", "gparam"), self.mail.on_v2v)
+        bus.subscribe(m.key(run, "world", "control"), self.mail.on_world)
+        for vid in vehicles:
+            bus.subscribe(m.key(run, "world", "sense", vid), self.mail.on_world)
+        bus.watch_liveliness(m.key(run, "alive", "*"), self.mail.on_liveliness)
+        for vid in vehicles:
+            bus.liveliness(m.key(run, "alive", vid))
+
+    async def serve(self) -> None:
+        """Run episodes until the world says Shutdown (or goes quiet for long)."""
+        seen = 0
+        while True:
+            ok = await self.mail.wait(lambda: len(self.mail.world.get(("controls",), [])) > seen,
+                                      timeout=max(self.timeout_s, 60.0))
+            if not ok:
+                log.error("no word from the world for %.0f s; exiting", max(self.timeout_s, 60.0))
+                return
+            msg = self.mail.world[("controls",)][seen]
+            seen += 1
+            if isinstance(msg, m.Shutdown):
+                return
+            if isinstance(msg, m.EpisodeStart):
+                self._channel_counts, self._fallbacks = Counter(), Counter()
+                ours = [v for v in self.vehicles if v in msg.cavs]
+                await asyncio.gather(*(self.drive(v, msg) for v in ours))
+                self.bus.publish(m.key(self.run, "world", "report", self.vehicles[0]),
+                                 m.encode(self._report(msg.episode)))
+
+    def _report(self, episode: int) -> m.Report:
+        """This episode's counters (rejections since the last report included)."""
+        r = m.Report(sender=self.vehicles[0], episode=episode, vehicles=list(self.vehicles),
+                     rejected=dict(self.mail.rejected), channel=dict(self._channel_counts),
+                     fallbacks=dict(self._fallbacks), transport_faults=self.transport_faults)
+        self.mail.rejected.clear()
+        self.transport_faults = 0
+        return r
+
+    async def drive(self, vid: int, start: m.EpisodeStart) -> None:
+        """One vehicle through one episode."""
+        spec = chan.parse(start.faults)
+        core = VehicleCore(vid, start.shield, compute_s=spec.compute)
+        inbox = chan.Inbox(chan.Channel(spec, start.seed), vid, DT_S)
+        policy = copy.copy(make_policy(start.policy))
+        policy.reset(start.seed, vid)
+        mail, run, to = self.mail, self.run, self.timeout_s
+        self.bus.publish(m.key(run, "world", "ready", vid),
+                         m.encode(m.Ready(sender=vid, episode=start.episode)))
+        tick = 0
+        while True:
+            got = await mail.wait(lambda: ("sense", vid, tick) in mail.world
+                                  or isinstance(mail.world.get(("control",)), (m.EpisodeEnd, m.Shutdown)),
+                                  timeout=to * 3)
+            sense = mail.world.get(("sense", vid, tick))
+            if sense is None:
+                if not got:
+                    self.transport_faults += 1
+                break
+            own = observed(sense.own)
+            state = core.sense(tick, own, [observed(o) for o in sense.seen])
+            self.bus.publish(m.key(run, vid, "state"), m.encode(state))
+            others = [j for j in sense.live if j != vid]
+            if not await mail.wait(lambda: all(("state", j, tick) in mail.v2v or j in mail.dead
+                                               for j in others), to):
+                self.transport_faults += 1
+                missing = [j for j in others if ("state", j, tick) not in mail.v2v and j not in mail.dead]
+                log.error("vehicle %d: State of tick %d missing from %s (rejected so far %s)", vid, tick,
+                          missing, dict(mail.rejected))
+            for j in others:
+                st = mail.v2v.get(("state", j, tick))
+                if st is not None:
+                    inbox.receive_state(st)
+            for arrival, st in inbox.states_due(tick):
+                core.on_message(st, arrival)
+            if sense.obs is not None:
+                core.decide(policy.act(np.asarray(sense.obs, dtype=np.float32)))
+            parents = core.prepare()
+            if parents and not await mail.wait(
+                    lambda: all((("safe_input", p, tick) in mail.v2v and ("gparam", p, tick) in mail.v2v)
+                                or p in mail.dead for p in parents), to):
+                self.transport_faults += 1
+                log.error("vehicle %d: parent inputs of tick %d missing", vid, tick)
+            for p in parents:
+                for kind in ("safe_input", "gparam"):
+                    msg = mail.v2v.get((kind, p, tick))
+                    if msg is not None:
+                        arrival = inbox.admit(msg, tick)
+                        if arrival is not None:
+                            core.on_message(msg, arrival)
+            (accel, steer), si, gp = core.resolve()
+            self.bus.publish(m.key(run, vid, "safe_input"), m.encode(si))
+            self.bus.publish(m.key(run, vid, "gparam"), m.encode(gp))
+            d = core.diagnostics
+            if d.fallback:
+                self._fallbacks[d.fallback] += 1
+            self.bus.publish(m.key(run, "world", "command", vid), m.encode(m.Command(
+                sender=vid, tick=tick, accel=accel, steering=steer, fallback=d.fallback,
+                slack=d.slack)))
+            mail.forget_before(tick)
+            tick += 1
+        self._channel_counts.update(inbox.counts)

@@ -1,0 +1,147 @@
+"""Transports behind one small interface: a Zenoh bus and an in-memory bus.
+
+`Bus.publish(key, payload)`, `Bus.subscribe(keyexpr, handler)`, `Bus.liveliness(token)`,
+`Bus.watch_liveliness(keyexpr, handler)`, `Bus.close()`. Handlers run on the asyncio loop
+thread: the Zenoh callback only hands (key, bytes) over with `call_soon_threadsafe` (calling Zenoh
+or blocking inside its callbacks can deadlock). Every session is closed, always: an unclosed
+session with a callback subscriber hangs interpreter exit.
+
+Zenoh configuration: multicast scouting off, explicit loopback endpoints (`tcp/127.0.0.1:PORT`).
+The world's session is a router listening on one endpoint; agents are clients connected to it
+(in a peer mesh built by gossip, a peer never forwards between two others, and a pair that
+failed to connect directly lost messages in our first runs). For several hosts, each host runs a
+router (a world or a relay) and the routers connect to each other.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import fnmatch
+import json
+from typing import Callable
+
+Handler = Callable[[str, bytes], None]
+
+
+def zenoh_config(listen=(), connect=(), mode: str = "peer"):
+    import zenoh
+
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "true")
+    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return c
+
+
+class ZenohBus:
+    """A Zenoh session bridged to one asyncio loop."""
+
+    def __init__(self, listen=(), connect=(), mode: str = "peer"):
+        import zenoh
+
+        self._zenoh = zenoh
+        self.loop = asyncio.get_running_loop()
+        self.session = zenoh.open(zenoh_config(listen, connect, mode))
+        self._pubs: dict[str, object] = {}
+        self._entities: list = []
+        self._closed = False
+
+    def publish(self, key: str, payload: bytes) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            z = self._zenoh
+            pub = self.session.declare_publisher(key, congestion_control=z.CongestionControl.BLOCK,
+                                                 reliability=z.Reliability.RELIABLE)
+            self._pubs[key] = pub
+        pub.put(payload)
+
+    def _bridge(self, handler: Handler):
+        loop = self.loop
+
+        def on_sample(sample):          # zenoh's thread: hand over, nothing else
+            if loop.is_closed():
+                return
+            try:
+                loop.call_soon_threadsafe(handler, str(sample.key_expr), sample.payload.to_bytes())
+            except RuntimeError:
+                pass
+        return on_sample
+
+    def subscribe(self, keyexpr: str, handler: Handler) -> None:
+        self._entities.append(self.session.declare_subscriber(keyexpr, self._bridge(handler)))
+
+    def liveliness(self, key: str) -> None:
+        self._entities.append(self.session.liveliness().declare_token(key))
+
+    def watch_liveliness(self, keyexpr: str, handler: Callable[[str, bool], None]) -> None:
+        loop = self.loop
+        z = self._zenoh
+
+        def on_sample(sample):
+            if loop.is_closed():
+                return
+            alive = sample.kind == z.SampleKind.PUT
+            try:
+                loop.call_soon_threadsafe(handler, str(sample.key_expr), alive)
+            except RuntimeError:
+                pass
+        self._entities.append(self.session.liveliness().declare_subscriber(
+            keyexpr, on_sample, history=True))
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except Exception:   # noqa: BLE001 - closing must go on
+                pass
+        for p in self._pubs.values():
+            try:
+                p.undeclare()
+            except Exception:   # noqa: BLE001
+                pass
+        self._entities.clear()
+        self._pubs.clear()
+        self.session.close()
+
+
+class InMemoryBus:
+    """Synchronous in-process delivery with Zenoh-style `*` / `**` key matching."""
+
+    def __init__(self):
+        self._subs: list[tuple[str, Handler]] = []
+        self._alive: set[str] = set()
+        self._watchers: list[tuple[str, Callable[[str, bool], None]]] = []
+
+    @staticmethod
+    def matches(keyexpr: str, key: str) -> bool:
+        pattern = keyexpr.replace("**", "\0").replace("*", "[!/]*").replace("\0", "*")
+        return fnmatch.fnmatchcase(key, pattern)
+
+    def publish(self, key: str, payload: bytes) -> None:
+        for expr, handler in list(self._subs):
+            if self.matches(expr, key):
+                handler(key, payload)
+
+    def subscribe(self, keyexpr: str, handler: Handler) -> None:
+        self._subs.append((keyexpr, handler))
+
+    def liveliness(self, key: str) -> None:
+        self._alive.add(key)
+        for expr, h in self._watchers:
+            if self.matches(expr, key):
+                h(key, True)
+
+    def watch_liveliness(self, keyexpr: str, handler: Callable[[str, bool], None]) -> None:
+        self._watchers.append((keyexpr, handler))
+        for k in self._alive:
+            if self.matches(keyexpr, k):
+                handler(k, True)
+
+    def close(self) -> None:
+        self._subs.clear()
+        self._watchers.clear()
