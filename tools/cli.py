@@ -91,6 +91,12 @@ def build_parser() -> argparse.ArgumentParser:
     wd.add_argument("--timeout", type=float, default=10.0)
     wd.add_argument("--json", action="store_true")
 
+    rt = sub.add_parser("router", help="a Zenoh router for one host of a multi-host run",
+                        description="Route a run's traffic on this host; connect routers of "
+                                    "several hosts to each other. Stops on SIGINT/SIGTERM.")
+    rt.add_argument("--listen", action="append", required=True, metavar="ENDPOINT")
+    rt.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+
     bench = sub.add_parser("bench", help="benchmarks (medians, p99s)",
                            description="Benchmarks. Speed is measured here, never in tests.")
     bsub = bench.add_subparsers(dest="bench", metavar="WHAT", parser_class=_Parser)
@@ -99,6 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--policy", default="idle", help="idle | random (default idle)")
     bs.add_argument("--episodes", type=_positive, default=10)
     bs.add_argument("--json", action="store_true")
+    br = bsub.add_parser("runtime", help="lockstep runtime, 11 agents: tick latency, episode time")
+    br.add_argument("--episodes", type=_positive, default=2)
+    br.add_argument("--json", action="store_true")
     bh = bsub.add_parser("shield", help="latency of one shield call (constraints + solve)")
     bh.add_argument("--calls", type=_positive, default=100_000)
     bh.add_argument("--json", action="store_true")
@@ -192,8 +201,10 @@ def cmd_bench(args) -> int:
         result = bench.bench_sim(_config(args), args.policy, args.episodes)
     elif args.bench == "shield":
         result = bench.bench_shield(args.calls)
+    elif args.bench == "runtime":
+        result = bench.bench_runtime(args.episodes)
     else:
-        raise CliError("v2x-mass bench: choose what to benchmark: sim | shield")
+        raise CliError("v2x-mass bench: choose what to benchmark: sim | shield | runtime")
     if args.json:
         print(json.dumps(result))
     else:
@@ -311,6 +322,11 @@ def main(argv=None) -> int:
             return cmd_spawn(args)
         if args.command == "world":
             return cmd_world(args)
+        if args.command == "router":
+            import asyncio
+            from tools import run as rt
+            asyncio.run(rt.router_main(args.listen, args.connect))
+            return 0
         raise CliError(f"unknown command {args.command}")
     except (CliError, PolicyError, ConfigError, ScenarioError, RuntimeError) as e:
         print(f"v2x-mass: error: {e}", file=sys.stderr)

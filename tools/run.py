@@ -100,3 +100,20 @@ async def agents_main(run_id: str, vehicles: list[int], listen: list[str], conne
         await AgentProcess(bus, run_id, vehicles, timeout_s).serve()
     finally:
         bus.close()
+
+
+async def router_main(listen: list[str], connect: list[str]) -> None:
+    """A plain Zenoh router (one per host) until SIGINT/SIGTERM."""
+    import signal
+
+    from v2x_mass.transport import ZenohBus
+
+    bus = ZenohBus(listen=listen, connect=connect, mode="router")
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    try:
+        await stop.wait()
+    finally:
+        bus.close()

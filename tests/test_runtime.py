@@ -1,0 +1,135 @@
+"""The distributed runtime: real processes over real Zenoh on loopback, no mocks."""
+
+import asyncio
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import msgspec
+import psutil
+import pytest
+
+from v2x_mass import messages as m
+
+CLI = [sys.executable, "-m", "tools.cli"]
+FAULTS = "drop=0.3,latency=uniform:5ms:40ms,jitter=5ms,safe_input:ge=0.1:0.4"
+
+
+def _json(args, timeout=600):
+    p = subprocess.run(CLI + args + ["--json"], capture_output=True, text=True, timeout=timeout)
+    assert p.returncode == 0, p.stderr[-2000:]
+    return json.loads(p.stdout)
+
+
+def _children_gone(before: set[int]) -> bool:
+    me = psutil.Process()
+    return not [c for c in me.children(recursive=True) if c.pid not in before]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("faults", ["", FAULTS])
+def test_run_equals_simulate_over_20_seeds(faults):
+    args = ["--episodes", "20", "--seed", "100", "--shield", "mass", "--faults", faults]
+    dist = _json(["run", "--processes", "3"] + args)
+    local = _json(["simulate"] + args)
+    assert [e["digest"] for e in dist["episodes"]] == [e["digest"] for e in local["episodes"]]
+    assert dist["summary"] == local["summary"]
+    rt = dist["runtime"]
+    assert rt["transport_faults"] == 0 and rt["dead_vehicle_ticks"] == 0
+    if faults:
+        assert rt["channel"]["lost"] > 0 and rt["channel"]["late"] > 0
+
+
+def test_one_process_per_cav_and_nothing_left_behind():
+    before = {c.pid for c in psutil.Process().children(recursive=True)}
+    dist = _json(["run", "--seed", "7"])
+    local = _json(["simulate", "--seed", "7", "--shield", "mass"])
+    assert dist["episodes"][0]["digest"] == local["episodes"][0]["digest"]
+    assert dist["runtime"]["processes"] == dist["episodes"][0]["n_cavs"]
+    assert _children_gone(before)
+
+
+def _world_and_agents(run, port, vehicles, extra=()):
+    world = subprocess.Popen(CLI + ["world", "--run", run, "--listen", f"tcp/127.0.0.1:{port}",
+                                    "--vehicles", f"0-{vehicles - 1}", "--seed", "3", "--json",
+                                    "--timeout", "3", *extra],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(0.5)
+    agents = [subprocess.Popen(CLI + ["spawn", "--run", run, "--connect", f"tcp/127.0.0.1:{port}",
+                                      "--vehicles", str(v), "--timeout", "3"],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+              for v in range(vehicles)]
+    return world, agents
+
+
+def _finish(world, agents, timeout=240):
+    out, err = world.communicate(timeout=timeout)
+    for a in agents:
+        try:
+            a.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            a.kill()
+            raise AssertionError("an agent did not exit")
+    assert world.returncode == 0, err[-2000:]
+    return json.loads(out)
+
+
+def test_killed_agent_is_noticed_and_the_episode_completes():
+    port = _free_port()
+    world, agents = _world_and_agents("killtest", port, 9)   # seed 3: 9 CAVs
+    time.sleep(4.0)                                           # mid-episode
+    agents[4].send_signal(signal.SIGKILL)
+    doc = _finish(world, agents)
+    ep = doc["episodes"][0]
+    assert ep["ticks"] == 300 and ep["collisions"] == 0
+    assert doc["runtime"]["dead_vehicle_ticks"] > 0
+
+
+def test_fuzzed_messages_are_rejected_and_change_nothing():
+    port = _free_port()
+    run = "fuzztest"
+    reference = _json(["simulate", "--seed", "3", "--shield", "mass"])["episodes"][0]["digest"]
+    world, agents = _world_and_agents(run, port, 9)
+
+    async def fuzz():
+        from v2x_mass.transport import ZenohBus
+        bus = ZenohBus(connect=[f"tcp/127.0.0.1:{port}"], mode="client")
+        try:
+            good = m.State(sender=2, tick=5, seq=10**9, send_time=0.3, x=1.0, y=0.0, heading=0.0,
+                           speed=20.0, course=0.0, lane=0, hl_action=1, target_lane=0)
+            raw = msgspec.msgpack.encode(msgspec.structs.asdict(good) | {"kind": "state"})
+            payloads = {
+                "garbage": os.urandom(40),
+                "truncated": m.encode(good)[:-7],
+                "wrong-version": msgspec.msgpack.encode(msgspec.structs.asdict(good)
+                                                        | {"kind": "state", "v": 99}),
+                "nan": msgspec.msgpack.encode(msgspec.structs.asdict(good)
+                                              | {"kind": "state", "x": math.nan}),
+                "spoofed": raw,                      # sender 2 published under vehicle 5's key
+            }
+            for _ in range(40):
+                for name, p in payloads.items():
+                    k = m.key(run, 5 if name == "spoofed" else 2, "state")
+                    bus.publish(k, p)
+                    bus.publish(m.key(run, 3, "safe_input"), p)
+                bus.publish(m.key(run, "world", "command", 1), os.urandom(30))
+                await asyncio.sleep(0.1)
+        finally:
+            bus.close()
+    time.sleep(1.0)
+    asyncio.run(fuzz())
+    doc = _finish(world, agents)
+    rej = doc["runtime"]["rejected"]
+    for reason in ("garbage", "version", "non-finite", "sender-mismatch"):
+        assert rej.get(reason, 0) > 0, rej
+    assert doc["episodes"][0]["digest"] == reference
