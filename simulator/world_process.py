@@ -5,6 +5,10 @@ observation on decision ticks, the list of live CAVs), waits until every live CA
 of the tick has arrived, and integrates. The same `Episode` code as the in-process runner does
 the sensing, stepping and metrics, so both modes give the same digest.
 
+In real-time mode ticks start every 1/15 s of wall time; Sense carries the tick's wall deadline
+(start + the fault spec's deadline, 50 ms by default); a command not in by then is late and the
+vehicle gets the fail-safe command for that tick.
+
 A dead vehicle (its agent's liveliness token is gone, or its command is missing after the
 timeout) follows the documented fail-safe rule: it brakes at the maximum (-12.5 m/s^2) and keeps
 its current lane. The episode goes on.
@@ -20,7 +24,7 @@ import numpy as np
 
 from v2x_mass import control
 from v2x_mass import messages as m
-from v2x_mass.dynamics import A_MIN_MPS2, TICKS_PER_DECISION
+from v2x_mass.dynamics import A_MIN_MPS2, DT_S, TICKS_PER_DECISION
 from v2x_mass.agent import Mailbox
 
 from .runner import Episode, EpisodeConfig
@@ -39,20 +43,24 @@ def dead_vehicle_command(world, i: int) -> tuple[float, float]:
 
 
 class WorldServer:
-    def __init__(self, bus, run: str, config: EpisodeConfig, policy: str, timeout_s: float = 10.0):
+    def __init__(self, bus, run: str, config: EpisodeConfig, policy: str, timeout_s: float = 10.0,
+                 realtime: bool = False):
         self.bus = bus
         self.run = run
         self.config = config
         self.policy = policy
         self.timeout_s = timeout_s
         self.mail = Mailbox(run)
-        self.commands: dict[tuple[int, int], m.Command] = {}
+        self.commands: dict[tuple[int, int], m.Command] = {}    # (tick, vehicle) -> command
         self.ready: set[tuple[int, int]] = set()
         self.reports: dict[int, list] = {}
         self.alive: set[int] = set()
         self.tick_latency_ms: list[float] = []
         self.transport_faults = 0
         self.dead_rule_ticks = 0
+        self.realtime = realtime          # wall-clock 15 Hz ticks with wall deadlines
+        self.late_commands = 0
+        self.overruns = 0
         bus.subscribe(m.key(run, "world", "command", "*"), self._on_world)
         bus.subscribe(m.key(run, "world", "ready", "*"), self._on_world)
         bus.subscribe(m.key(run, "world", "report", "*"), self._on_world)
@@ -94,23 +102,32 @@ class WorldServer:
                                      sensing_range=self.config.sensing_range, policy=self.policy))
         await self.mail.wait(lambda: all((index, i) in self.ready or i in self.mail.dead
                                          for i in w.cav_ids), self.timeout_s)
+        next_start = time.time()
         while not ep.done:
             tick = w.tick
+            t0 = time.time()
+            if self.realtime:
+                t0 = next_start
+            deadline = t0 + spec.deadline if self.realtime else 0.0
             sensed = ep.begin_tick()
             obs = ep.observations() if tick % TICKS_PER_DECISION == 0 else None
             live = [i for i in w.cav_ids if i not in self.mail.dead]
-            t0 = time.perf_counter()
             for k, i in enumerate(w.cav_ids):
                 if i in self.mail.dead:
                     continue
                 o = None if obs is None else obs[k].astype(np.float64).tolist()
                 self.bus.publish(m.key(self.run, "world", "sense", i), m.encode(m.Sense(
                     tick=tick, vehicle=i, own=observed_msg(w.observed(i)),
-                    seen=[observed_msg(s) for s in sensed[i]], obs=o, live=live)))
+                    seen=[observed_msg(s) for s in sensed[i]], obs=o, live=live,
+                    deadline_unix=deadline, tick_start_unix=t0 if self.realtime else 0.0)))
+            wait_s = max(0.0, deadline - time.time()) if self.realtime else self.timeout_s
             ok = await self.mail.wait(lambda: all((tick, i) in self.commands or i in self.mail.dead
-                                                  for i in live), self.timeout_s)
-            self.tick_latency_ms.append((time.perf_counter() - t0) * 1000.0)
-            if not ok:
+                                                  for i in live), wait_s)
+            if ok:
+                self.tick_latency_ms.append((time.time() - t0) * 1000.0)
+            elif self.realtime:
+                self.late_commands += sum(1 for i in live if (tick, i) not in self.commands)
+            else:
                 self.transport_faults += 1
             commands = {}
             for i in w.cav_ids:
@@ -121,6 +138,14 @@ class WorldServer:
                 else:
                     commands[i] = (c.accel, c.steering)
             ep.end_tick(commands)
+            if self.realtime:
+                next_start = t0 + DT_S
+                delay = next_start - time.time()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                else:
+                    self.overruns += 1
+                    next_start = time.time()
         self._control(m.EpisodeEnd(episode=index))
         def reported():
             done = {v for r in self.reports.get(index, []) for v in r.vehicles}
@@ -141,7 +166,8 @@ class WorldServer:
         return {"tick_latency_p50_ms": float(np.median(lat)),
                 "tick_latency_p99_ms": float(np.percentile(lat, 99)),
                 "fallbacks": dict(fb), "rejected": dict(rej), "channel": dict(chan),
-                "transport_faults": faults, "dead_vehicle_ticks": self.dead_rule_ticks}
+                "transport_faults": faults, "dead_vehicle_ticks": self.dead_rule_ticks,
+                "late_commands": self.late_commands, "overruns": self.overruns}
 
     def shutdown(self, reason: str = "done") -> None:
         self._control(m.Shutdown(reason=reason))

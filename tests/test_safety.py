@@ -22,3 +22,13 @@ def test_without_shield_the_same_metric_fails():
     ms = [run_episode(10_000 + s, EpisodeConfig(shield="none"), RandomPolicy()) for s in range(30)]
     assert sum(m.collisions for m in ms) > 0
     assert min(m.min_headway_tick_s for m in ms) < 0.5
+
+
+def test_promise_holds_under_channel_faults_with_sensing():
+    from v2x_mass import channel
+    spec = channel.parse("drop=0.5,latency=gamma:2:20ms,jitter=10ms,ge=0.05:0.5,"
+                         "safe_input:latency=100ms")
+    ms = [run_episode(20_000 + s, EpisodeConfig(shield="mass", faults=spec), RandomPolicy())
+          for s in range(100)]
+    assert sum(m.collisions for m in ms) == 0
+    assert min(m.min_headway_tick_s for m in ms) >= 0.5

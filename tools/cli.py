@@ -63,7 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_world_args(run)
     run.add_argument("--episodes", type=_positive, default=1)
     run.add_argument("--seed", type=int, default=0)
-    run.add_argument("--mode", default="lockstep", help="lockstep (default)")
+    run.add_argument("--mode", default="lockstep",
+                     help="lockstep (virtual time, reproducible; default) | realtime (wall-clock "
+                          "15 Hz, wall deadlines, the channel really delays)")
     group = run.add_mutually_exclusive_group()
     group.add_argument("--processes", type=_positive, help="agent processes (default: one per CAV)")
     group.add_argument("--agents-per-process", type=_positive, metavar="K")
@@ -240,8 +242,8 @@ def cmd_run(args) -> int:
 
     from tools import run as rt
 
-    if args.mode != "lockstep":
-        raise CliError(f"unknown --mode {args.mode!r}; available: lockstep")
+    if args.mode not in ("lockstep", "realtime"):
+        raise CliError(f"unknown --mode {args.mode!r}; choose lockstep or realtime")
     config = _config(args)
     if config.shield == "cs":
         raise CliError("--shield cs is a centralised supervisor; use it with `simulate`")
@@ -258,7 +260,7 @@ def cmd_run(args) -> int:
         doc = asyncio.run(rt.world_main(
             config, args.policy, seeds, run_id, [endpoint], [], vehicles, args.timeout,
             start_agents=lambda: rt.spawn_agents(run_id, endpoint, groups, args.timeout),
-            progress=lambda: prog.advance(task)))
+            progress=lambda: prog.advance(task), realtime=args.mode == "realtime"))
     doc["runtime"]["processes"] = len(groups)
     _emit(doc, args, f"run shield={args.shield} policy={args.policy} agents={len(vehicles)} "
                      f"processes={len(groups)}")

@@ -39,14 +39,14 @@ def max_cavs(config, seeds: list[int]) -> int:
 
 async def world_main(config, policy: str, seeds: list[int], run_id: str, listen: list[str],
                      connect: list[str], vehicles: list[int], timeout_s: float,
-                     start_agents=None, progress=None) -> dict:
+                     start_agents=None, progress=None, realtime: bool = False) -> dict:
     from simulator.world_process import WorldServer
     from v2x_mass.transport import ZenohBus
 
     bus = ZenohBus(listen=listen, connect=connect, mode="router")
     procs = []
     try:
-        server = WorldServer(bus, run_id, config, policy, timeout_s)
+        server = WorldServer(bus, run_id, config, policy, timeout_s, realtime)
         if start_agents is not None:
             procs = start_agents()
         if not await server.wait_for_agents(vehicles, 60.0):
@@ -61,7 +61,7 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
         wall = time.perf_counter() - t0
         server.shutdown()
         doc = {"episodes": [e.to_dict() for e in episodes], "summary": summarise(episodes),
-               "runtime": {"mode": "lockstep", "run": run_id, "agents": len(vehicles),
+               "runtime": {"mode": "realtime" if realtime else "lockstep", "run": run_id, "agents": len(vehicles),
                            "processes": len(procs) if procs else None,
                            "wall_s": wall, "faults": config.faults.text,
                            **server.runtime_summary(list(range(len(seeds))))}}

@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import copy
 import logging
+import time
 from collections import Counter
 
 import numpy as np
@@ -45,6 +46,7 @@ class Mailbox:
     def __init__(self, run: str):
         self.run = run
         self.v2v: dict[tuple[str, int, int], object] = {}   # (kind, sender, tick) -> msg
+        self.received_at: dict[tuple[str, int, int], float] = {}   # wall time of receipt
         self.world: dict[tuple, object] = {}
         self.dead: set[int] = set()
         self.rejected: Counter = Counter()
@@ -78,6 +80,7 @@ class Mailbox:
             return self.reject("stale-seq", key)
         self._last_seq[(kind, sender)] = msg.seq
         self.v2v[(kind, sender, msg.tick)] = msg
+        self.received_at[(kind, sender, msg.tick)] = time.time()
         self._notify()
 
     def on_world(self, key: str, payload: bytes) -> None:
@@ -131,6 +134,7 @@ class Mailbox:
 
     def forget_before(self, tick: int) -> None:
         self.v2v = {k: v for k, v in self.v2v.items() if k[2] >= tick - 1}
+        self.received_at = {k: v for k, v in self.received_at.items() if k[2] >= tick - 1}
         self.world = {k: v for k, v in self.world.items() if k[0] != "sense" or k[2] >= tick}
 
 
@@ -176,6 +180,31 @@ class AgentProcess:
                 self.bus.publish(m.key(self.run, "world", "report", self.vehicles[0]),
                                  m.encode(self._report(msg.episode)))
 
+    async def _realtime_usable(self, inbox, kind: str, senders, tick: int, sense) -> list:
+        """Real-time mode: the channel really delays or withholds. A message is usable if its
+        receipt time plus the channel's latency is before the wall deadline; it is handed over
+        only once that time has come. Returns [(msg, virtual arrival)]."""
+        out = []
+        ch = inbox.channel
+        for j in sorted(senders):
+            msg = self.mail.v2v.get((kind, j, tick))
+            if msg is None:
+                continue
+            lat = ch.decide(j, inbox.receiver, kind, tick)
+            if lat is None:
+                inbox.counts["lost"] += 1
+                continue
+            at = self.mail.received_at[(kind, j, tick)] + lat
+            if at > sense.deadline_unix:
+                inbox.counts["late"] += 1
+                continue
+            delay = at - time.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            inbox.counts["used"] += 1
+            out.append((msg, tick * DT_S + max(0.0, at - sense.tick_start_unix)))
+        return out
+
     def _report(self, episode: int) -> m.Report:
         """This episode's counters (rejections since the last report included)."""
         r = m.Report(sender=self.vehicles[0], episode=episode, vehicles=list(self.vehicles),
@@ -209,28 +238,39 @@ class AgentProcess:
             state = core.sense(tick, own, [observed(o) for o in sense.seen])
             self.bus.publish(m.key(run, vid, "state"), m.encode(state))
             others = [j for j in sense.live if j != vid]
+            realtime = sense.deadline_unix > 0.0
+            wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
             if not await mail.wait(lambda: all(("state", j, tick) in mail.v2v or j in mail.dead
-                                               for j in others), to):
+                                               for j in others), wait_s) and not realtime:
                 self.transport_faults += 1
-                missing = [j for j in others if ("state", j, tick) not in mail.v2v and j not in mail.dead]
-                log.error("vehicle %d: State of tick %d missing from %s (rejected so far %s)", vid, tick,
-                          missing, dict(mail.rejected))
-            for j in others:
-                st = mail.v2v.get(("state", j, tick))
-                if st is not None:
-                    inbox.receive_state(st)
-            for arrival, st in inbox.states_due(tick):
-                core.on_message(st, arrival)
+                missing = [j for j in others if ("state", j, tick) not in mail.v2v
+                           and j not in mail.dead]
+                log.error("vehicle %d: State of tick %d missing from %s", vid, tick, missing)
+            if realtime:
+                for st, arrival in await self._realtime_usable(inbox, "state", others, tick, sense):
+                    core.on_message(st, arrival)
+            else:
+                for j in others:
+                    st = mail.v2v.get(("state", j, tick))
+                    if st is not None:
+                        inbox.receive_state(st)
+                for arrival, st in inbox.states_due(tick):
+                    core.on_message(st, arrival)
             if sense.obs is not None:
                 core.decide(policy.act(np.asarray(sense.obs, dtype=np.float32)))
             parents = core.prepare()
+            wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
             if parents and not await mail.wait(
                     lambda: all((("safe_input", p, tick) in mail.v2v and ("gparam", p, tick) in mail.v2v)
-                                or p in mail.dead for p in parents), to):
+                                or p in mail.dead for p in parents), wait_s) and not realtime:
                 self.transport_faults += 1
                 log.error("vehicle %d: parent inputs of tick %d missing", vid, tick)
-            for p in parents:
-                for kind in ("safe_input", "gparam"):
+            for kind in ("safe_input", "gparam"):
+                if realtime:
+                    for msg, arrival in await self._realtime_usable(inbox, kind, parents, tick, sense):
+                        core.on_message(msg, arrival)
+                    continue
+                for p in parents:
                     msg = mail.v2v.get((kind, p, tick))
                     if msg is not None:
                         arrival = inbox.admit(msg, tick)
@@ -245,6 +285,7 @@ class AgentProcess:
             self.bus.publish(m.key(run, "world", "command", vid), m.encode(m.Command(
                 sender=vid, tick=tick, accel=accel, steering=steer, fallback=d.fallback,
                 slack=d.slack)))
-            mail.forget_before(tick)
+            if tick % 30 == 0:
+                mail.forget_before(tick)
             tick += 1
         self._channel_counts.update(inbox.counts)

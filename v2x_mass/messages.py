@@ -146,6 +146,8 @@ class Sense(_World, tag="sense"):
     seen: list[ObservedMsg]
     obs: Union[list[float], None] = None      # policy observation on decision ticks
     live: list[int] = []                      # CAVs whose messages to expect this tick
+    deadline_unix: float = 0.0                # real-time mode: the tick's wall deadline; 0 = lockstep
+    tick_start_unix: float = 0.0
 
 
 class Command(_World, tag="command"):

@@ -38,13 +38,14 @@ def zenoh_config(listen=(), connect=(), mode: str = "peer"):
 class ZenohBus:
     """A Zenoh session bridged to one asyncio loop."""
 
-    def __init__(self, listen=(), connect=(), mode: str = "peer"):
+    def __init__(self, listen=(), connect=(), mode: str = "peer", express: bool = True):
         import zenoh
 
         self._zenoh = zenoh
         self.loop = asyncio.get_running_loop()
         self.session = zenoh.open(zenoh_config(listen, connect, mode))
         self._pubs: dict[str, object] = {}
+        self.express = express          # no batching: a tick's messages are latency-bound
         self._entities: list = []
         self._closed = False
 
@@ -53,7 +54,8 @@ class ZenohBus:
         if pub is None:
             z = self._zenoh
             pub = self.session.declare_publisher(key, congestion_control=z.CongestionControl.BLOCK,
-                                                 reliability=z.Reliability.RELIABLE)
+                                                 reliability=z.Reliability.RELIABLE,
+                                                 express=self.express)
             self._pubs[key] = pub
         pub.put(payload)
 
