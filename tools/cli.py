@@ -99,6 +99,35 @@ def build_parser() -> argparse.ArgumentParser:
     rt.add_argument("--listen", action="append", required=True, metavar="ENDPOINT")
     rt.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
 
+    tr = sub.add_parser("train", help="train a MAPPO lane-change policy (resumable)",
+                        description="Train one controller's MAPPO policy; kill it and start it "
+                                    "again with the same arguments and it continues.")
+    tr.add_argument("--controller", required=True,
+                    help="marl-mass | marl-mass-wdr | marl-hss-wcr | marl-hss | marl-cs | unsafe")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--episodes", type=_positive, default=1200)
+    tr.add_argument("--out", default=None, help="run folder (default runs/<controller>-s<seed>)")
+    tr.add_argument("--json", action="store_true")
+
+    ev = sub.add_parser("evaluate", help="evaluate a trained policy (same JSON as simulate)",
+                        description="Evaluate an actor: greedy actions by default (--sample "
+                                    "samples, as the reference does).")
+    ev.add_argument("--controller", help="the controller whose shield to run")
+    ev.add_argument("--checkpoint", help="an actor .npz or a run folder")
+    ev.add_argument("--episodes", type=_positive, default=100)
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--sample", action="store_true", help="sample actions instead of argmax")
+    ev.add_argument("--json", action="store_true")
+
+    tb = sub.add_parser("table", help="the paper's Table from trained runs",
+                        description="Evaluate every run folder RUNS/<controller>-s<seed> "
+                                    "(100 episodes each, greedy) and print mean (standard error "
+                                    "over seeds) beside the paper's numbers.")
+    tb.add_argument("--runs", default=None, help="folder of runs (default: the bundled policies)")
+    tb.add_argument("--episodes", type=_positive, default=100)
+    tb.add_argument("--workers", type=_positive, default=2)
+    tb.add_argument("--json", action="store_true")
+
     bench = sub.add_parser("bench", help="benchmarks (medians, p99s)",
                            description="Benchmarks. Speed is measured here, never in tests.")
     bsub = bench.add_subparsers(dest="bench", metavar="WHAT", parser_class=_Parser)
@@ -303,6 +332,85 @@ def cmd_world(args) -> int:
     return 0
 
 
+def cmd_train(args) -> int:
+    from pathlib import Path
+
+    from simulator import controllers
+    from simulator.mappo import TrainConfig, train
+
+    try:
+        controllers.get(args.controller)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    out = Path(args.out or f"runs/{args.controller}-s{args.seed}")
+    config = TrainConfig(controller=args.controller, seed=args.seed, episodes=args.episodes)
+    show = sys.stderr.isatty()
+    with _progress(args.episodes, f"train {args.controller}", show) as prog:
+        task = prog.add_task("train", total=args.episodes)
+
+        def hook(done, row):
+            prog.update(task, completed=done, description=(
+                f"r {row['reward']:.1f} v {row['speed']:.1f} m/s merge {row['merge']:.0f}% "
+                f"coll {row['collisions']}"))
+        t0 = time.perf_counter()
+        best = train(config, out, hook)
+    result = {"out": str(out), "best_actor": str(best), "wall_s": time.perf_counter() - t0}
+    print(json.dumps(result) if args.json else f"trained {args.controller} -> {best}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from pathlib import Path
+
+    from simulator import controllers
+    from simulator.mappo import evaluate_actor
+    from simulator.metrics import summarise
+
+    if not args.checkpoint and not args.controller:
+        raise CliError("give --controller NAME (bundled policy) or --checkpoint PATH")
+    shield = "mass"
+    if args.controller:
+        try:
+            shield = controllers.get(args.controller).shield
+        except ValueError as e:
+            raise CliError(str(e)) from None
+    path = Path(args.checkpoint) if args.checkpoint else None
+    if path is None:
+        from v2x_mass.policy import bundled_path
+        path = bundled_path(args.controller, 0)
+    if path.is_dir():
+        path = path / "actor-best.npz"
+    ms = evaluate_actor(path, shield, args.episodes, args.seed, greedy=not args.sample)
+    doc = {"episodes": [m.to_dict() for m in ms], "summary": summarise(ms),
+           "actions": "sampled" if args.sample else "greedy", "actor": str(path), "shield": shield}
+    if args.json:
+        print(json.dumps(doc))
+    else:
+        _print_table(doc, f"evaluate {path} shield={shield} actions={doc['actions']}")
+    return 0
+
+
+def cmd_table(args) -> int:
+    from pathlib import Path
+
+    from tools import table
+    from v2x_mass.policy import BUNDLED_DIR
+
+    if args.runs:
+        actors = table.find_actors(Path(args.runs))
+    else:
+        actors = []
+        for p in sorted(BUNDLED_DIR.glob("*.npz")):
+            name, _, seed = p.stem.rpartition("-s")
+            if seed.isdigit():
+                actors.append((name, int(seed), p))
+    if not actors:
+        raise CliError(f"no trained policies found in {args.runs or BUNDLED_DIR}")
+    doc = table.build_table(actors, args.episodes, args.workers)
+    print(json.dumps(doc) if args.json else table.markdown(doc))
+    return 0
+
+
 def main(argv=None) -> int:
     from simulator.runner import ConfigError
     from simulator.scenario import ScenarioError
@@ -324,13 +432,19 @@ def main(argv=None) -> int:
             return cmd_spawn(args)
         if args.command == "world":
             return cmd_world(args)
+        if args.command == "train":
+            return cmd_train(args)
+        if args.command == "evaluate":
+            return cmd_evaluate(args)
+        if args.command == "table":
+            return cmd_table(args)
         if args.command == "router":
             import asyncio
             from tools import run as rt
             asyncio.run(rt.router_main(args.listen, args.connect))
             return 0
         raise CliError(f"unknown command {args.command}")
-    except (CliError, PolicyError, ConfigError, ScenarioError, RuntimeError) as e:
+    except (CliError, PolicyError, ConfigError, ScenarioError, RuntimeError, ValueError) as e:
         print(f"v2x-mass: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

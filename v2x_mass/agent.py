@@ -43,8 +43,9 @@ def observed(o: m.ObservedMsg) -> Observed:
 class Mailbox:
     """Validated messages of one run, with waiters; shared by the agents of one process."""
 
-    def __init__(self, run: str):
+    def __init__(self, run: str, local: frozenset[int] = frozenset()):
         self.run = run
+        self.local = local       # vehicles hosted by this process: their messages come in-memory
         self.v2v: dict[tuple[str, int, int], object] = {}   # (kind, sender, tick) -> msg
         self.received_at: dict[tuple[str, int, int], float] = {}   # wall time of receipt
         self.world: dict[tuple, object] = {}
@@ -59,6 +60,13 @@ class Mailbox:
         if reason not in self._logged:
             self._logged.add(reason)
             log.warning("rejected message (%s) %s", reason, detail)
+
+    def on_bus(self, key: str, payload: bytes) -> None:
+        """A V2V sample from the bus; our own vehicles' echoes are already in (in-memory)."""
+        parts = key.split("/")
+        if len(parts) == 4 and parts[2].isdigit() and int(parts[2]) in self.local:
+            return
+        self.on_v2v(key, payload)
 
     def on_v2v(self, key: str, payload: bytes) -> None:
         parts = key.split("/")
@@ -146,13 +154,12 @@ class AgentProcess:
         self.run = run
         self.vehicles = vehicles
         self.timeout_s = timeout_s
-        self.mail = Mailbox(run)
+        self.mail = Mailbox(run, frozenset(vehicles))
         self.transport_faults = 0
         self._channel_counts: Counter = Counter()
         self._fallbacks: Counter = Counter()
-        bus.subscribe(m.key(run, "*", "state"), self.mail.on_v2v)
-        bus.subscribe(m.key(run, "*", "safe_input"), self.mail.on_v2v)
-        bus.subscribe(m.key(run, "*", "gparam"), self.mail.on_v2v)
+        for kind in V2V_KINDS:
+            bus.subscribe(m.key(run, "*", kind), self.mail.on_bus)
         bus.subscribe(m.key(run, "world", "control"), self.mail.on_world)
         for vid in vehicles:
             bus.subscribe(m.key(run, "world", "sense", vid), self.mail.on_world)
@@ -179,6 +186,12 @@ class AgentProcess:
                 await asyncio.gather(*(self.drive(v, msg) for v in ours))
                 self.bus.publish(m.key(self.run, "world", "report", self.vehicles[0]),
                                  m.encode(self._report(msg.episode)))
+
+    def _publish_v2v(self, key: str, payload: bytes) -> None:
+        """To the bus for other processes, and straight into our own mailbox (the vehicles of
+        one process share a session; their exchange needs no network hop)."""
+        self.bus.publish(key, payload)
+        self.mail.on_v2v(key, payload)
 
     async def _realtime_usable(self, inbox, kind: str, senders, tick: int, sense) -> list:
         """Real-time mode: the channel really delays or withholds. A message is usable if its
@@ -236,7 +249,7 @@ class AgentProcess:
                 break
             own = observed(sense.own)
             state = core.sense(tick, own, [observed(o) for o in sense.seen])
-            self.bus.publish(m.key(run, vid, "state"), m.encode(state))
+            self._publish_v2v(m.key(run, vid, "state"), m.encode(state))
             others = [j for j in sense.live if j != vid]
             realtime = sense.deadline_unix > 0.0
             wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
@@ -277,8 +290,8 @@ class AgentProcess:
                         if arrival is not None:
                             core.on_message(msg, arrival)
             (accel, steer), si, gp = core.resolve()
-            self.bus.publish(m.key(run, vid, "safe_input"), m.encode(si))
-            self.bus.publish(m.key(run, vid, "gparam"), m.encode(gp))
+            self._publish_v2v(m.key(run, vid, "safe_input"), m.encode(si))
+            self._publish_v2v(m.key(run, vid, "gparam"), m.encode(gp))
             d = core.diagnostics
             if d.fallback:
                 self._fallbacks[d.fallback] += 1

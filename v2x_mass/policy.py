@@ -116,12 +116,25 @@ def load_actor(path: str | Path, greedy: bool = True) -> ActorPolicy:
 
 
 BUILTIN = {"idle": IdlePolicy, "random": RandomPolicy}
+BUNDLED_DIR = Path(__file__).parent / "policies"
+CONTROLLER_NAMES = ("marl-mass", "marl-mass-wdr", "marl-hss-wcr", "marl-hss", "marl-cs", "unsafe")
+
+
+def bundled_path(controller: str, seed: int = 0) -> Path:
+    """The bundled trained actor of a controller (seed 0 by default)."""
+    return BUNDLED_DIR / f"{controller}-s{seed}.npz"
 
 
 def make_policy(spec: str):
     """A policy by name (idle, random) or by actor file path."""
     if spec in BUILTIN:
         return BUILTIN[spec]()
+    if spec in CONTROLLER_NAMES:
+        path = bundled_path(spec)
+        if not path.is_file():
+            raise PolicyError(f"no bundled policy for {spec!r} yet ({path.name} is not shipped)")
+        return load_actor(path)
     if spec.endswith(".npz") or Path(spec).exists():
         return load_actor(spec)
-    raise PolicyError(f"unknown policy {spec!r}; use idle, random or a path to an actor .npz")
+    raise PolicyError(f"unknown policy {spec!r}; use idle, random, a controller name "
+                      f"({', '.join(CONTROLLER_NAMES)}) or a path to an actor .npz")

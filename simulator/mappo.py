@@ -1,0 +1,359 @@
+"""MAPPO (Yu et al. 2022) for the on-ramp merge, in one readable file.
+
+One actor shared by all CAVs (obs 30 -> 64 -> 64 -> 5 logits); a centralised critic that copes
+with 7-11 agents: V(own obs, mean and max of every CAV's obs) -> value. Rollouts of
+`episodes_per_update` episodes, GAE(gamma, lambda), clipped surrogate, `epochs` passes of
+`minibatches` minibatches, entropy bonus, value normalisation (running mean/std of returns),
+gradient clipping, Adam. The reference's "MAPPO" (one update per episode, no entropy, a local
+Q critic, RMSprop) is the thing to beat, not to copy.
+
+Determinism: episode k of run seed S uses env seed S * 1_000_003 + k; actions are sampled with a
+numpy Generator keyed by (S, update); torch runs single-threaded with the run seed. A run is
+checkpointed after every update (actor, critic, optimisers, value normaliser, update counter),
+so a killed run resumes exactly where it stopped.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import controllers
+
+OBS = 30
+N_ACTIONS = 5
+CKPT_FORMAT = "v2x-mass-mappo-1"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    controller: str = "marl-mass"
+    seed: int = 0
+    episodes: int = 1200
+    episodes_per_update: int = 4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    epochs: int = 5
+    minibatches: int = 4
+    lr: float = 5e-4
+    entropy: float = 0.01
+    value_coef: float = 1.0
+    max_grad_norm: float = 10.0
+    hidden: int = 64
+    reward_scale: float = 20.0          # rewards / 20 (reference)
+    eval_every: int = 200               # episodes (paper)
+    eval_episodes: int = 20
+
+    @property
+    def shield(self) -> str:
+        return controllers.get(self.controller).shield
+
+    @property
+    def reward(self) -> str:
+        return controllers.get(self.controller).reward
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be loaded: missing, corrupt, truncated or incompatible."""
+
+
+def _torch():
+    import torch
+    torch.set_num_threads(1)
+    return torch
+
+
+def build_nets(hidden: int):
+    torch = _torch()
+    nn = torch.nn
+    actor = nn.Sequential(nn.Linear(OBS, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                          nn.Linear(hidden, N_ACTIONS))
+    critic = nn.Sequential(nn.Linear(3 * OBS, 2 * hidden), nn.ReLU(),
+                           nn.Linear(2 * hidden, 2 * hidden), nn.ReLU(), nn.Linear(2 * hidden, 1))
+    return actor, critic
+
+
+def critic_input(obs: np.ndarray) -> np.ndarray:
+    """(n, 90): own obs, mean and max over the episode's CAVs (permutation invariant)."""
+    mean = np.repeat(obs.mean(axis=0, keepdims=True), len(obs), axis=0)
+    mx = np.repeat(obs.max(axis=0, keepdims=True), len(obs), axis=0)
+    return np.concatenate([obs, mean, mx], axis=1).astype(np.float32)
+
+
+def export_actor(actor, path: Path) -> None:
+    """Write the actor as numpy weights (`v2x_mass.policy` format)."""
+    from v2x_mass.policy import save_actor
+    layers = [m for m in actor if hasattr(m, "weight")]
+    save_actor(path, [(m.weight.detach().double().numpy().T.copy(),
+                       m.bias.detach().double().numpy().copy()) for m in layers])
+
+
+@dataclass
+class RunState:
+    update: int = 0
+    episodes: int = 0
+    ret_mean: float = 0.0
+    ret_var: float = 1.0
+    ret_count: float = 1e-4
+    best_eval_reward: float = -math.inf
+    history: list = field(default_factory=list)
+
+
+class Trainer:
+    def __init__(self, config: TrainConfig, out: Path):
+        torch = _torch()
+        self.torch = torch
+        self.config = config
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        torch.manual_seed(config.seed)
+        self.actor, self.critic = build_nets(config.hidden)
+        self.opt = torch.optim.Adam(list(self.actor.parameters()) + list(self.critic.parameters()),
+                                    lr=config.lr, eps=1e-5)
+        self.state = RunState()
+        self.ckpt = self.out / "checkpoint.pt"
+        if self.ckpt.exists():
+            self.load(self.ckpt)
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def save(self) -> None:
+        tmp = self.ckpt.with_suffix(".tmp")
+        self.torch.save({"format": CKPT_FORMAT, "config": asdict(self.config),
+                         "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                         "opt": self.opt.state_dict(), "state": asdict(self.state)}, tmp)
+        tmp.replace(self.ckpt)          # atomic: a kill never leaves half a checkpoint
+
+    def load(self, path: Path) -> None:
+        d = load_checkpoint(path)
+        if d["config"] != asdict(self.config):
+            diff = sorted(k for k in d["config"] if d["config"][k] != asdict(self.config).get(k))
+            raise CheckpointError(f"{path}: written with another config (differs in {diff})")
+        self.actor.load_state_dict(d["actor"])
+        self.critic.load_state_dict(d["critic"])
+        self.opt.load_state_dict(d["opt"])
+        self.state = RunState(**d["state"])
+
+    # -- rollouts ---------------------------------------------------------------------------
+    def _rollout(self, rng: np.random.Generator, env_seed: int):
+        from .env import make_env
+
+        torch = self.torch
+        c = self.config
+        env = make_env(traffic="dense", shield=c.shield, reward=c.reward, seed=env_seed)
+        obs, _ = env.reset()
+        buf = {"obs": [], "cobs": [], "act": [], "logp": [], "rew": [], "val": [], "done": []}
+        info = None
+        team_reward = 0.0
+        while env.agents:
+            agents = list(env.agents)
+            o = np.stack([obs[a] for a in agents])
+            co = critic_input(o)
+            with torch.no_grad():
+                logits = self.actor(torch.from_numpy(o)).double().numpy()
+                val = self.critic(torch.from_numpy(co)).squeeze(-1).double().numpy()
+            p = np.exp(logits - logits.max(axis=1, keepdims=True))
+            p /= p.sum(axis=1, keepdims=True)
+            acts = np.array([rng.choice(N_ACTIONS, p=pi) for pi in p])
+            obs, rew, term, trunc, infos = env.step({a: int(x) for a, x in zip(agents, acts)})
+            done = not env.agents
+            buf["obs"].append(o)
+            buf["cobs"].append(co)
+            buf["act"].append(acts)
+            buf["logp"].append(np.log(p[np.arange(len(acts)), acts]))
+            r = np.array([rew[a] for a in agents])
+            team_reward += float(r.mean())
+            buf["rew"].append(r / c.reward_scale)
+            buf["val"].append(val)
+            buf["done"].append(done)
+            if done:
+                info = dict(next(iter(infos.values()))["episode"], reward=team_reward)
+        return buf, info
+
+    def _advantages(self, buf):
+        c = self.config
+        T = len(buf["rew"])
+        adv = [None] * T
+        last = np.zeros_like(buf["val"][-1])
+        std = math.sqrt(self.state.ret_var)
+        for t in reversed(range(T)):
+            v = buf["val"][t] * std + self.state.ret_mean
+            nv = 0.0 if t == T - 1 else buf["val"][t + 1] * std + self.state.ret_mean
+            delta = buf["rew"][t] + c.gamma * nv - v
+            last = delta + c.gamma * c.gae_lambda * (0.0 if t == T - 1 else last)
+            adv[t] = last
+        ret = [adv[t] + buf["val"][t] * std + self.state.ret_mean for t in range(T)]
+        return adv, ret
+
+    def _update_norm(self, returns: np.ndarray) -> None:
+        s = self.state
+        b_mean, b_var, n = float(returns.mean()), float(returns.var()), len(returns)
+        delta = b_mean - s.ret_mean
+        tot = s.ret_count + n
+        s.ret_mean += delta * n / tot
+        s.ret_var = (s.ret_var * s.ret_count + b_var * n + delta ** 2 * s.ret_count * n / tot) / tot
+        s.ret_count = tot
+
+    def update(self) -> dict:
+        torch = self.torch
+        c = self.config
+        rng = np.random.default_rng([c.seed, self.state.update, 0xA11])
+        batch, infos = {k: [] for k in ("obs", "cobs", "act", "logp", "adv", "ret")}, []
+        for k in range(c.episodes_per_update):
+            env_seed = c.seed * 1_000_003 + self.state.episodes + k
+            buf, info = self._rollout(rng, env_seed)
+            adv, ret = self._advantages(buf)
+            for key in ("obs", "cobs", "act", "logp"):
+                batch[key] += buf[key]
+            batch["adv"] += adv
+            batch["ret"] += ret
+            infos.append(info)
+        data = {k: np.concatenate(v) for k, v in batch.items()}
+        self._update_norm(data["ret"])
+        std = math.sqrt(self.state.ret_var)
+        target = (data["ret"] - self.state.ret_mean) / max(std, 1e-8)
+        adv = (data["adv"] - data["adv"].mean()) / (data["adv"].std() + 1e-8)
+        tens = {"obs": torch.from_numpy(data["obs"]), "cobs": torch.from_numpy(data["cobs"]),
+                "act": torch.from_numpy(data["act"]).long(),
+                "logp": torch.from_numpy(data["logp"]).float(),
+                "adv": torch.from_numpy(adv).float(), "ret": torch.from_numpy(target).float()}
+        n = len(adv)
+        losses = []
+        for _ in range(c.epochs):
+            perm = rng.permutation(n)
+            for mb in np.array_split(perm, c.minibatches):
+                idx = torch.from_numpy(mb)
+                logits = self.actor(tens["obs"][idx])
+                dist = torch.distributions.Categorical(logits=logits)
+                logp = dist.log_prob(tens["act"][idx])
+                ratio = torch.exp(logp - tens["logp"][idx])
+                a = tens["adv"][idx]
+                pg = -torch.min(ratio * a, torch.clamp(ratio, 1 - c.clip, 1 + c.clip) * a).mean()
+                v = self.critic(tens["cobs"][idx]).squeeze(-1)
+                vl = ((v - tens["ret"][idx]) ** 2).mean()
+                ent = dist.entropy().mean()
+                loss = pg + c.value_coef * vl - c.entropy * ent
+                self.opt.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(list(self.actor.parameters())
+                                               + list(self.critic.parameters()), c.max_grad_norm)
+                self.opt.step()
+                losses.append((pg.item(), vl.item(), ent.item()))
+        self.state.update += 1
+        self.state.episodes += c.episodes_per_update
+        pg, vl, ent = np.mean(losses, axis=0)
+        row = {"update": self.state.update, "episodes": self.state.episodes,
+               "reward": float(np.mean([i["reward"] for i in infos])),
+               "speed": float(np.mean([i["mean_speed_mps"] for i in infos])),
+               "merge": float(np.mean([i["merge_percent"] for i in infos])),
+               "collisions": int(sum(i["collisions"] for i in infos)),
+               "min_headway": float(min(i["min_headway_s"] for i in infos)),
+               "policy_loss": float(pg), "value_loss": float(vl), "entropy": float(ent)}
+        return row
+
+
+def load_checkpoint(path: Path) -> dict:
+    """Read a training checkpoint; raises CheckpointError naming the file and the problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} not found")
+    torch = _torch()
+    try:
+        d = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:   # noqa: BLE001 - torch raises many types for a bad file
+        raise CheckpointError(f"{path}: corrupt or truncated checkpoint ({e.__class__.__name__})") from None
+    if not isinstance(d, dict) or d.get("format") != CKPT_FORMAT:
+        raise CheckpointError(f"{path}: not a {CKPT_FORMAT} checkpoint")
+    for k in ("config", "actor", "critic", "opt", "state"):
+        if k not in d:
+            raise CheckpointError(f"{path}: incompatible checkpoint, missing {k!r}")
+    return d
+
+
+def evaluate_actor(actor_path: Path, shield: str, episodes: int, seed: int, greedy: bool = True):
+    """Per-episode metrics of an exported actor on `episodes` dense episodes from `seed`."""
+    from v2x_mass.policy import load_actor
+    from .runner import EpisodeConfig, run_episode
+
+    pol = load_actor(actor_path, greedy=greedy)
+    return [run_episode(seed + k, EpisodeConfig(shield=shield), pol) for k in range(episodes)]
+
+
+def train(config: TrainConfig, out: Path, progress=None) -> Path:
+    """Train (or resume) a run; returns the path of the exported best actor."""
+    tr = Trainer(config, out)
+    out = tr.out
+    (out / "config.json").write_text(json.dumps(asdict(config), indent=2))
+    metrics = out / "metrics.csv"
+    evals = out / "eval.csv"
+    t0 = time.perf_counter()
+    while tr.state.episodes < config.episodes:
+        row = tr.update()
+        row["wall_s"] = time.perf_counter() - t0
+        tr.state.history.append(row)
+        _append(metrics, row)
+        if tr.state.episodes % config.eval_every < config.episodes_per_update \
+                or tr.state.episodes >= config.episodes:
+            export_actor(tr.actor, out / "actor-last.npz")
+            ms = evaluate_actor(out / "actor-last.npz", config.shield, config.eval_episodes,
+                                seed=10_000_000 + config.seed * 1000, greedy=True)
+            ev = {"episodes": tr.state.episodes,
+                  "speed": float(np.mean([m.mean_speed_mps for m in ms])),
+                  "merge": float(np.mean([m.merge_percent for m in ms])),
+                  "collisions": sum(m.collisions for m in ms),
+                  "min_headway": min(m.min_headway_s for m in ms)}
+            score = ev["speed"] / 30.0 + ev["merge"] / 100.0 - 10.0 * ev["collisions"]
+            _append(evals, ev)
+            if score > tr.state.best_eval_reward:
+                tr.state.best_eval_reward = score
+                export_actor(tr.actor, out / "actor-best.npz")
+        tr.save()
+        if progress is not None:
+            progress(tr.state.episodes, row)
+    plot_run(out)
+    return out / "actor-best.npz"
+
+
+def _append(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+def plot_run(out: Path) -> None:
+    """learning.png (speed, merge %, entropy) and headway.png from the run's CSVs."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader((out / "metrics.csv").open()))
+    if not rows:
+        return
+    ep = [float(r["episodes"]) for r in rows]
+    fig, ax = plt.subplots(1, 3, figsize=(12, 3.2))
+    for a, key, label in zip(ax, ("speed", "merge", "entropy"),
+                             ("mean speed [m/s]", "merging [%]", "policy entropy")):
+        a.plot(ep, [float(r[key]) for r in rows])
+        a.set_xlabel("training episodes")
+        a.set_ylabel(label)
+    fig.tight_layout()
+    fig.savefig(out / "learning.png", dpi=100)
+    plt.close(fig)
+    fig, a = plt.subplots(figsize=(4.5, 3.2))
+    a.plot(ep, [float(r["min_headway"]) for r in rows])
+    a.axhline(0.5, color="r", ls="--", label="tau = 0.5 s")
+    a.set_xlabel("training episodes")
+    a.set_ylabel("min time headway [s]")
+    a.legend()
+    fig.tight_layout()
+    fig.savefig(out / "headway.png", dpi=100)
+    plt.close(fig)

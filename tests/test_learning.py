@@ -1,0 +1,73 @@
+"""MAPPO training end to end, checkpoints, resume, bad checkpoints."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from simulator.mappo import CheckpointError, TrainConfig, Trainer, load_checkpoint, train
+from v2x_mass.policy import load_actor
+
+CLI = [sys.executable, "-m", "tools.cli"]
+SMALL = dict(episodes=8, episodes_per_update=2, eval_every=8, eval_episodes=2, epochs=2)
+
+
+def _weights(path):
+    return [w for layer in load_actor(path).layers for w in layer]
+
+
+def test_few_episode_training_end_to_end(tmp_path):
+    best = train(TrainConfig(controller="marl-hss", **SMALL), tmp_path)
+    assert best.is_file()
+    for f in ("metrics.csv", "eval.csv", "learning.png", "headway.png", "checkpoint.pt"):
+        assert (tmp_path / f).is_file()
+    rows = (tmp_path / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 4          # header + 4 updates of 2 episodes
+    p = subprocess.run(CLI + ["evaluate", "--checkpoint", str(tmp_path), "--controller", "marl-hss",
+                              "--episodes", "2", "--json"], capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
+    assert doc["actions"] == "greedy" and doc["summary"]["collisions"] == 0
+
+
+def test_resumed_run_equals_uninterrupted(tmp_path):
+    cfg = TrainConfig(controller="marl-mass", seed=3, **SMALL)
+    train(cfg, tmp_path / "straight")
+    part = TrainConfig(controller="marl-mass", seed=3, **{**SMALL, "episodes": 4})
+    train(part, tmp_path / "resumed")
+    # the same run folder, continued with the full length: the config must match...
+    with pytest.raises(CheckpointError, match="another config"):
+        Trainer(cfg, tmp_path / "resumed")
+    # ...so resume by rewriting only the length, as `train` does for an extended run
+    d = load_checkpoint(tmp_path / "resumed" / "checkpoint.pt")
+    assert d["state"]["episodes"] == 4
+    import torch
+    d["config"]["episodes"] = cfg.episodes
+    torch.save(d, tmp_path / "resumed" / "checkpoint.pt")
+    train(cfg, tmp_path / "resumed")
+    a, b = _weights(tmp_path / "straight" / "actor-last.npz"), _weights(tmp_path / "resumed" / "actor-last.npz")
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def test_bad_checkpoints_name_the_file(tmp_path):
+    bad = tmp_path / "checkpoint.pt"
+    bad.write_bytes(b"\\x00garbage")
+    with pytest.raises(CheckpointError, match="corrupt or truncated"):
+        load_checkpoint(bad)
+    good_dir = tmp_path / "run"
+    train(TrainConfig(controller="unsafe", **SMALL), good_dir)
+    data = (good_dir / "checkpoint.pt").read_bytes()
+    (tmp_path / "trunc.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="trunc.pt"):
+        load_checkpoint(tmp_path / "trunc.pt")
+    with pytest.raises(CheckpointError, match="not found"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_unknown_controller_is_one_line():
+    p = subprocess.run(CLI + ["train", "--controller", "marl-magic"], capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 2 and "unknown controller" in p.stderr and "Traceback" not in p.stderr

@@ -1,0 +1,69 @@
+"""`v2x-mass table`: the paper's Table from trained runs, mean (standard error over seeds)."""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from simulator import controllers
+
+
+def _evaluate(job):
+    from simulator.mappo import evaluate_actor
+    name, seed, path, episodes = job
+    ms = evaluate_actor(Path(path), controllers.get(name).shield, episodes, seed=0)
+    return name, seed, {
+        "min_headway_s": min(m.min_headway_s for m in ms),
+        "mean_speed_mps": float(np.mean([m.mean_speed_mps for m in ms])),
+        "merge_percent": float(np.mean([m.merge_percent for m in ms])),
+        "collisions": int(sum(m.collisions for m in ms)),
+    }
+
+
+def find_actors(runs: Path) -> list[tuple[str, int, Path]]:
+    """(controller, seed, actor) for every finished run folder runs/<controller>-s<seed>."""
+    out = []
+    for name in controllers.CONTROLLERS:
+        for d in sorted(runs.glob(f"{name}-s*")):
+            actor = d / "actor-best.npz"
+            tail = d.name[len(name) + 2:]
+            if actor.is_file() and tail.isdigit():
+                out.append((name, int(tail), actor))
+    return out
+
+
+def build_table(actors, episodes: int = 100, workers: int = 2) -> dict:
+    jobs = [(n, s, str(p), episodes) for n, s, p in actors]
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        results = list(pool.map(_evaluate, jobs))
+    rows = {}
+    for name in controllers.CONTROLLERS:
+        per_seed = {s: r for n, s, r in results if n == name}
+        if not per_seed:
+            continue
+        row = {"controller": name, "paper_row": controllers.get(name).paper_row,
+               "seeds": sorted(per_seed), "per_seed": per_seed,
+               "paper": controllers.get(name).paper}
+        for k in ("min_headway_s", "mean_speed_mps", "merge_percent"):
+            v = np.array([r[k] for r in per_seed.values()])
+            row[k] = float(v.mean())
+            row[k + "_se"] = float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else 0.0
+        row["collisions"] = int(sum(r["collisions"] for r in per_seed.values()))
+        rows[name] = row
+    return {"episodes_per_seed": episodes, "rows": list(rows.values())}
+
+
+def markdown(doc: dict) -> str:
+    lines = ["| controller | seeds | min headway s | speed m/s | merging % | collisions | "
+             "paper: headway / speed / merging |", "|---|---|---|---|---|---|---|"]
+    for r in doc["rows"]:
+        p = r["paper"]
+        lines.append(
+            f"| {r['paper_row']} | {len(r['seeds'])} | {r['min_headway_s']:.2f} "
+            f"({r['min_headway_s_se']:.2f}) | {r['mean_speed_mps']:.2f} ({r['mean_speed_mps_se']:.2f})"
+            f" | {r['merge_percent']:.2f} ({r['merge_percent_se']:.2f}) | {r['collisions']} | "
+            f"{p['min_headway_s']:.2f} / {p['mean_speed_mps']:.2f} / {p['merge_percent']:.2f} |")
+    return "\n".join(lines)
