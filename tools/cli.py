@@ -27,12 +27,13 @@ def _positive(text: str) -> int:
     return v
 
 
-def _add_world_args(p: argparse.ArgumentParser) -> None:
+def _add_world_args(p: argparse.ArgumentParser, policy: str = "random") -> None:
     p.add_argument("--traffic", default="dense",
                    help="light | moderate | dense (7-11 CAVs, the paper's setting); default dense")
     p.add_argument("--shield", default="mass", help="none | hss | mass | cs; default mass")
-    p.add_argument("--policy", default="random",
-                   help="idle | random | PATH.npz (a trained actor); default random")
+    p.add_argument("--policy", default=policy,
+                   help="idle | random | rule | best (the best bundled) | a controller name "
+                        f"(marl-mass, ...) | PATH.npz (a trained actor); default {policy}")
     p.add_argument("--mixed", action="store_true", help="keep HDVs (IDM) instead of all-CAV traffic")
     p.add_argument("--faults", default="", metavar="SPEC",
                    help="V2V fault spec, e.g. 'drop=0.2,latency=10ms,jitter=5ms' or 'ge=0.05:0.5' "
@@ -60,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
         "Run episodes with every CAV as its own asyncio agent process, exchanging State, "
         "SafeInput and GParam over Zenoh on loopback, the world in this process (lockstep: "
         "reproducible, bit-identical to `simulate`)."))
-    _add_world_args(run)
+    _add_world_args(run, policy="best")
     run.add_argument("--episodes", type=_positive, default=1)
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--mode", default="lockstep",
@@ -277,6 +278,9 @@ def cmd_run(args) -> int:
     if config.shield == "cs":
         raise CliError("--shield cs is a centralised supervisor; use it with `simulate`")
     _check_policy(args.policy)
+    if args.policy == "best":
+        from v2x_mass.policy import best_bundled
+        args.policy = best_bundled()
     seeds = [args.seed + k for k in range(args.episodes)]
     vehicles = list(range(rt.max_cavs(config, seeds)))
     groups = rt.groups_of(vehicles, args.processes, args.agents_per_process)

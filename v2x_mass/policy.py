@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .control import IDLE, N_ACTIONS
+from .control import FASTER, IDLE, LANE_LEFT, N_ACTIONS
 
 OBS_SIZE = 30
 FORMAT = "v2x-mass-actor-1"
@@ -47,6 +47,22 @@ class RandomPolicy:
 
     def act(self, obs: np.ndarray) -> int:
         return int(self.rng.integers(N_ACTIONS))
+
+
+class RulePolicy:
+    """A simple rule: on the merge lane, ask for LANE_LEFT; elsewhere FASTER. The shield
+    decides whether a lane change or an acceleration is safe."""
+
+    name = "rule"
+
+    def reset(self, episode_seed: int, vehicle_id: int) -> None:
+        pass
+
+    def act(self, obs: np.ndarray) -> int:
+        x_m, y_m = float(obs[1]) * 150.0, float(obs[2]) * 12.0
+        if 320.0 <= x_m < 420.0 and y_m > 2.0:
+            return LANE_LEFT
+        return FASTER
 
 
 class ActorPolicy:
@@ -115,7 +131,7 @@ def load_actor(path: str | Path, greedy: bool = True) -> ActorPolicy:
     return ActorPolicy(layers, name=p.stem, greedy=greedy)
 
 
-BUILTIN = {"idle": IdlePolicy, "random": RandomPolicy}
+BUILTIN = {"idle": IdlePolicy, "random": RandomPolicy, "rule": RulePolicy}
 BUNDLED_DIR = Path(__file__).parent / "policies"
 CONTROLLER_NAMES = ("marl-mass", "marl-mass-wdr", "marl-hss-wcr", "marl-hss", "marl-cs", "unsafe")
 
@@ -125,8 +141,15 @@ def bundled_path(controller: str, seed: int = 0) -> Path:
     return BUNDLED_DIR / f"{controller}-s{seed}.npz"
 
 
+def best_bundled() -> str:
+    """The default policy: the bundled MARL-MASS actor, or the rule until one is shipped."""
+    return "marl-mass" if bundled_path("marl-mass").is_file() else "rule"
+
+
 def make_policy(spec: str):
-    """A policy by name (idle, random) or by actor file path."""
+    """A policy by name (idle, random, rule, best, a controller) or by actor file path."""
+    if spec == "best":
+        spec = best_bundled()
     if spec in BUILTIN:
         return BUILTIN[spec]()
     if spec in CONTROLLER_NAMES:
@@ -136,5 +159,5 @@ def make_policy(spec: str):
         return load_actor(path)
     if spec.endswith(".npz") or Path(spec).exists():
         return load_actor(spec)
-    raise PolicyError(f"unknown policy {spec!r}; use idle, random, a controller name "
+    raise PolicyError(f"unknown policy {spec!r}; use idle, random, rule, best, a controller name "
                       f"({', '.join(CONTROLLER_NAMES)}) or a path to an actor .npz")
