@@ -96,38 +96,46 @@ def mean_joint_gap(n_episodes: int = 2, seed: int = 700) -> dict:
             "max_decentralised_violation": float(np.max(viol)) if viol else 0.0}
 
 
-def bench_runtime(episodes: int = 2) -> dict:
-    """Lockstep runtime, 11 agents: tick resolution latency (world publishes Sense -> every
-    CAV's command, i.e. safe input, is in), and episode wall time against in-process."""
+def bench_runtime(episodes: int = 1) -> dict:
+    """11 agents. Real-time mode: tick resolution latency, from the tick's start until every
+    CAV's command (its safe input) is in, with all agents in one process and with one process
+    per agent. Lockstep: episode wall time against the in-process runner, same seeds."""
     import asyncio
     import os
 
     from simulator.runner import EpisodeConfig, run_episode
     from simulator.scenario import generate
     from tools import run as rt
-    from v2x_mass.policy import RandomPolicy
+    from v2x_mass.policy import RulePolicy
 
     seeds = [s for s in range(2000) if len(generate("dense", s)) == 11][:episodes]
     config = EpisodeConfig(shield="mass")
     vehicles = list(range(11))
-    out = {"agents": 11, "episodes": episodes, "mode": "lockstep"}
+    out = {"agents": 11, "episodes": episodes, "policy": "rule"}
     t0 = time.perf_counter()
     for s in seeds:
-        run_episode(s, config, RandomPolicy())
+        run_episode(s, config, RulePolicy())
     inproc = (time.perf_counter() - t0) / len(seeds)
     out["inprocess_episode_s"] = inproc
-    for label, groups in (("one_process", [vehicles]), ("process_per_agent", [[v] for v in vehicles])):
+
+    def once(groups, realtime):
         port = rt.free_port()
         run_id = os.urandom(4).hex()
         ep = f"tcp/127.0.0.1:{port}"
         doc = asyncio.run(rt.world_main(
-            config, "random", seeds, run_id, [ep], [], vehicles, 10.0,
-            start_agents=lambda g=groups, r=run_id, e=ep: rt.spawn_agents(r, e, g, 10.0)))
-        r = doc["runtime"]
-        out[label] = {"tick_latency_p50_ms": r["tick_latency_p50_ms"],
-                      "tick_latency_p99_ms": r["tick_latency_p99_ms"],
-                      "episode_s": r["wall_s"] / len(seeds),
-                      "ratio_to_inprocess": r["wall_s"] / len(seeds) / inproc}
-    out["tick_latency_p50_ms"] = out["one_process"]["tick_latency_p50_ms"]
-    out["tick_latency_p99_ms"] = out["one_process"]["tick_latency_p99_ms"]
+            config, "rule", seeds, run_id, [ep], [], vehicles, 10.0,
+            start_agents=lambda: rt.spawn_agents(run_id, ep, groups, 10.0), realtime=realtime))
+        return doc["runtime"]
+
+    for label, groups in (("one_process", [vehicles]), ("process_per_agent", [[v] for v in vehicles])):
+        r = once(groups, True)
+        out[f"realtime_{label}"] = {k: r[k] for k in ("tick_latency_p50_ms", "tick_latency_p99_ms",
+                                                      "late_commands", "overruns")}
+        r = once(groups, False)
+        out[f"lockstep_{label}"] = {"episode_s": r["wall_s"] / len(seeds),
+                                    "ratio_to_inprocess": r["wall_s"] / len(seeds) / inproc,
+                                    "tick_latency_p50_ms": r["tick_latency_p50_ms"],
+                                    "tick_latency_p99_ms": r["tick_latency_p99_ms"]}
+    out["tick_latency_p50_ms"] = out["realtime_one_process"]["tick_latency_p50_ms"]
+    out["tick_latency_p99_ms"] = out["realtime_one_process"]["tick_latency_p99_ms"]
     return out
