@@ -25,6 +25,7 @@ from .messages import GParam, SafeInput, State
 SHIELDS = ("none", "hss", "mass")
 PERCEPTION_M = 180.0          # the paper's perception / communication distance
 LATERAL_MARGIN_M = 0.5        # a vehicle this close laterally (beyond footprints) is a front
+AGED_LATERAL_SHARE = math.sin(math.pi / 4)   # the lane controller's heading-command limit
 OBSTACLE_ID = -1
 VIRTUAL_ID = -3
 
@@ -274,10 +275,13 @@ class VehicleCore:
             n = self._node(o, self.intent.get(o.id))
             if not topology.ahead(n, me):
                 continue
+            # a neighbour known only from an old message may have moved sideways since: widen
+            # its lateral window by the most a CAV can drift (lateral speed <= v sin(pi/4))
+            reach = AGED_LATERAL_SHARE * o.speed * o.age_ticks * DT_S
             if o.id == links.leader:
                 out[o.id] = (o, "leader", False, shield.STANDSTILL_GAP_M)
             elif abs(o.y - own.y) < hy_e + half_extent_y(o.heading, o.length, o.width) \
-                    + LATERAL_MARGIN_M:
+                    + LATERAL_MARGIN_M + reach:
                 out[o.id] = (o, "overlap", False, shield.STANDSTILL_GAP_M)
             elif changing and o.id == links.adjacent_leader:
                 out[o.id] = (o, "target-front", False, shield.STANDSTILL_GAP_M)
