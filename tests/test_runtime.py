@@ -133,3 +133,10 @@ def test_fuzzed_messages_are_rejected_and_change_nothing():
     for reason in ("garbage", "version", "non-finite", "sender-mismatch"):
         assert rej.get(reason, 0) > 0, rej
     assert doc["episodes"][0]["digest"] == reference
+
+
+def test_trained_policy_gives_the_same_digest_in_agent_processes():
+    args = ["--episodes", "3", "--seed", "40", "--shield", "mass", "--policy", "marl-mass"]
+    dist = _json(["run", "--processes", "2"] + args)
+    local = _json(["simulate"] + args)
+    assert [e["digest"] for e in dist["episodes"]] == [e["digest"] for e in local["episodes"]]
