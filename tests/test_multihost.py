@@ -77,7 +77,8 @@ def test_run_across_two_namespaces(two_hosts):
             if p.poll() is None:
                 p.kill()
     doc = json.loads(out)
-    local = subprocess.run(CLI + ["simulate", "--seed", "3", "--shield", "mass", "--json"],
+    local = subprocess.run(CLI + ["simulate", "--seed", "3", "--shield", "mass", "--policy", "best",
+                                  "--json"],
                            capture_output=True, text=True, timeout=120)
     assert doc["episodes"][0]["digest"] == json.loads(local.stdout)["episodes"][0]["digest"]
     assert doc["runtime"]["transport_faults"] == 0

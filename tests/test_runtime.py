@@ -39,7 +39,8 @@ def _free_port() -> int:
 
 @pytest.mark.parametrize("faults", ["", FAULTS])
 def test_run_equals_simulate_over_20_seeds(faults):
-    args = ["--episodes", "20", "--seed", "100", "--shield", "mass", "--faults", faults]
+    args = ["--episodes", "20", "--seed", "100", "--shield", "mass", "--policy", "random",
+            "--faults", faults]
     dist = _json(["run", "--processes", "3"] + args)
     local = _json(["simulate"] + args)
     assert [e["digest"] for e in dist["episodes"]] == [e["digest"] for e in local["episodes"]]
@@ -52,8 +53,8 @@ def test_run_equals_simulate_over_20_seeds(faults):
 
 def test_one_process_per_cav_and_nothing_left_behind():
     before = {c.pid for c in psutil.Process().children(recursive=True)}
-    dist = _json(["run", "--seed", "7"])
-    local = _json(["simulate", "--seed", "7", "--shield", "mass"])
+    dist = _json(["run", "--seed", "7"])                     # defaults: the best bundled policy
+    local = _json(["simulate", "--seed", "7", "--shield", "mass", "--policy", "best"])
     assert dist["episodes"][0]["digest"] == local["episodes"][0]["digest"]
     assert dist["runtime"]["processes"] == dist["episodes"][0]["n_cavs"]
     assert _children_gone(before)
@@ -98,7 +99,8 @@ def test_killed_agent_is_noticed_and_the_episode_completes():
 def test_fuzzed_messages_are_rejected_and_change_nothing():
     port = _free_port()
     run = "fuzztest"
-    reference = _json(["simulate", "--seed", "3", "--shield", "mass"])["episodes"][0]["digest"]
+    reference = _json(["simulate", "--seed", "3", "--shield", "mass", "--policy", "best"])[
+        "episodes"][0]["digest"]
     world, agents = _world_and_agents(run, port, 9)
 
     async def fuzz():

@@ -84,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     wd = sub.add_parser("world", help="start the world only (for runs that span hosts)",
                         description="Serve the world of a run and wait for its agents.")
-    _add_world_args(wd)
+    _add_world_args(wd, policy="best")
     wd.add_argument("--run", required=True)
     wd.add_argument("--listen", action="append", required=True, metavar="ENDPOINT")
     wd.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
