@@ -1,7 +1,7 @@
 """The world as a process: the highway-env world behind a per-tick barrier over a bus.
 
-Per tick it publishes each live CAV's `Sense` (own state, sensed vehicles, the policy
-observation on decision ticks, the list of live CAVs), waits until every live CAV's `Command`
+Per tick it publishes every live CAV's `Sense` (own state, sensed vehicles, the policy
+observation on decision ticks, the list of live CAVs) in one `SenseBatch`, waits until every live CAV's `Command`
 of the tick has arrived, and integrates. The same `Episode` code as the in-process runner does
 the sensing, stepping and metrics, so both modes give the same digest.
 
@@ -112,14 +112,17 @@ class WorldServer:
             sensed = ep.begin_tick()
             obs = ep.observations() if tick % TICKS_PER_DECISION == 0 else None
             live = [i for i in w.cav_ids if i not in self.mail.dead]
+            senses = []
             for k, i in enumerate(w.cav_ids):
                 if i in self.mail.dead:
                     continue
                 o = None if obs is None else obs[k].astype(np.float64).tolist()
-                self.bus.publish(m.key(self.run, "world", "sense", i), m.encode(m.Sense(
+                senses.append(m.Sense(
                     tick=tick, vehicle=i, own=observed_msg(w.observed(i)),
                     seen=[observed_msg(s) for s in sensed[i]], obs=o, live=live,
-                    deadline_unix=deadline, tick_start_unix=t0 if self.realtime else 0.0)))
+                    deadline_unix=deadline, tick_start_unix=t0 if self.realtime else 0.0))
+            self.bus.publish(m.key(self.run, "world", "sense"),
+                             m.encode(m.SenseBatch(tick=tick, senses=senses)))
             wait_s = max(0.0, deadline - time.time()) if self.realtime else self.timeout_s
             ok = await self.mail.wait(lambda: all((tick, i) in self.commands or i in self.mail.dead
                                                   for i in live), wait_s)
@@ -142,7 +145,11 @@ class WorldServer:
                 next_start = t0 + DT_S
                 delay = next_start - time.time()
                 if delay > 0:
-                    await asyncio.sleep(delay)
+                    # the loop's timers wake up to ~1 ms late: sleep short, then spin to the
+                    # tick boundary so that the tick really starts on time
+                    await asyncio.sleep(max(0.0, delay - 0.002))
+                    while time.time() < next_start:
+                        pass
                 else:
                     self.overruns += 1
                     next_start = time.time()

@@ -1,7 +1,7 @@
 """The asyncio shell around vehicle cores: one process hosts one or more CAV agents.
 
 Lockstep protocol, per tick and vehicle (DESIGN §3):
-1. wait for the world's `Sense` of this tick; `core.sense` -> publish `State`;
+1. wait for the world's `Sense` of this tick (all CAVs' Senses come in one `SenseBatch`); `core.sense` -> publish `State`;
 2. wait until every expected CAV's State of this tick has physically arrived (or its agent is
    dead); the receiver-side channel (`Inbox`) decides which ones are usable;
 3. on decision ticks the policy picks a meta-action from the world's observation;
@@ -96,7 +96,11 @@ class Mailbox:
             msg = m.decode_world(payload)
         except m.MessageError as e:
             return self.reject(e.reason, key)
-        if isinstance(msg, m.Sense):
+        if isinstance(msg, m.SenseBatch):
+            for sense in msg.senses:
+                if sense.vehicle in self.local:
+                    self.world[("sense", sense.vehicle, sense.tick)] = sense
+        elif isinstance(msg, m.Sense):
             self.world[("sense", msg.vehicle, msg.tick)] = msg
         elif isinstance(msg, (m.EpisodeStart, m.EpisodeEnd, m.Shutdown)):
             if isinstance(msg, m.EpisodeStart):    # a new episode: ticks and seqs restart
@@ -161,8 +165,7 @@ class AgentProcess:
         for kind in V2V_KINDS:
             bus.subscribe(m.key(run, "*", kind), self.mail.on_bus)
         bus.subscribe(m.key(run, "world", "control"), self.mail.on_world)
-        for vid in vehicles:
-            bus.subscribe(m.key(run, "world", "sense", vid), self.mail.on_world)
+        bus.subscribe(m.key(run, "world", "sense"), self.mail.on_world)
         bus.watch_liveliness(m.key(run, "alive", "*"), self.mail.on_liveliness)
         for vid in vehicles:
             bus.liveliness(m.key(run, "alive", vid))

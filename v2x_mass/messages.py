@@ -150,6 +150,13 @@ class Sense(_World, tag="sense"):
     tick_start_unix: float = 0.0
 
 
+class SenseBatch(_World, tag="sense_batch"):
+    """Every live CAV's Sense of one tick in one sample (one publication per tick)."""
+
+    tick: int
+    senses: list[Sense]
+
+
 class Command(_World, tag="command"):
     sender: int
     tick: int
@@ -182,7 +189,7 @@ class Shutdown(_World, tag="shutdown"):
     reason: str = "done"
 
 
-WorldMessage = Union[EpisodeStart, Sense, Command, Ready, Report, EpisodeEnd, Shutdown]
+WorldMessage = Union[EpisodeStart, Sense, SenseBatch, Command, Ready, Report, EpisodeEnd, Shutdown]
 _world_decoder = msgspec.msgpack.Decoder(WorldMessage)
 
 

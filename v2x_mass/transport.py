@@ -53,9 +53,12 @@ class ZenohBus:
         pub = self._pubs.get(key)
         if pub is None:
             z = self._zenoh
+            # REMOTE: a process's own subscribers get its messages in memory (the agent shell
+            # hands them over directly); a local Zenoh echo would only cost a callback each
             pub = self.session.declare_publisher(key, congestion_control=z.CongestionControl.BLOCK,
                                                  reliability=z.Reliability.RELIABLE,
-                                                 express=self.express)
+                                                 express=self.express,
+                                                 allowed_destination=z.Locality.REMOTE)
             self._pubs[key] = pub
         pub.put(payload)
 
