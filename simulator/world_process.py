@@ -17,6 +17,7 @@ its current lane. The episode goes on.
 from __future__ import annotations
 
 import asyncio
+import gc
 import time
 from collections import Counter
 
@@ -103,6 +104,22 @@ class WorldServer:
         await self.mail.wait(lambda: all((index, i) in self.ready or i in self.mail.dead
                                          for i in w.cav_ids), self.timeout_s)
         next_start = time.time()
+        gc.collect()
+        gc.disable()          # no collector pauses inside a tick; collect between episodes
+        try:
+            await self._ticks(ep, spec, next_start)
+        finally:
+            gc.enable()
+        self._control(m.EpisodeEnd(episode=index))
+
+        def reported():
+            done = {v for r in self.reports.get(index, []) for v in r.vehicles}
+            return all(i in done or i in self.mail.dead for i in w.cav_ids)
+        await self.mail.wait(reported, self.timeout_s)
+        return ep.finish()
+
+    async def _ticks(self, ep, spec, next_start: float) -> None:
+        w = ep.world
         while not ep.done:
             tick = w.tick
             t0 = time.time()
@@ -153,12 +170,6 @@ class WorldServer:
                 else:
                     self.overruns += 1
                     next_start = time.time()
-        self._control(m.EpisodeEnd(episode=index))
-        def reported():
-            done = {v for r in self.reports.get(index, []) for v in r.vehicles}
-            return all(i in done or i in self.mail.dead for i in w.cav_ids)
-        await self.mail.wait(reported, self.timeout_s)
-        return ep.finish()
 
     def runtime_summary(self, episodes: list[int]) -> dict:
         rej, chan, fb = Counter(self.mail.rejected), Counter(), Counter()

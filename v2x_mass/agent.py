@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import copy
+import gc
 import logging
 import time
 from collections import Counter
@@ -186,7 +187,12 @@ class AgentProcess:
             if isinstance(msg, m.EpisodeStart):
                 self._channel_counts, self._fallbacks = Counter(), Counter()
                 ours = [v for v in self.vehicles if v in msg.cavs]
-                await asyncio.gather(*(self.drive(v, msg) for v in ours))
+                gc.collect()
+                gc.disable()      # no collector pauses inside a tick; collect between episodes
+                try:
+                    await asyncio.gather(*(self.drive(v, msg) for v in ours))
+                finally:
+                    gc.enable()
                 self.bus.publish(m.key(self.run, "world", "report", self.vehicles[0]),
                                  m.encode(self._report(msg.episode)))
 
