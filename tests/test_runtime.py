@@ -111,7 +111,7 @@ def test_fuzzed_messages_are_rejected_and_change_nothing():
                            speed=20.0, course=0.0, lane=0, hl_action=1, target_lane=0)
             raw = msgspec.msgpack.encode(msgspec.structs.asdict(good) | {"kind": "state"})
             payloads = {
-                "garbage": os.urandom(40),
+                "garbage": b"\xc1" + bytes(range(39)),     # 0xc1: never valid msgpack
                 "truncated": m.encode(good)[:-7],
                 "wrong-version": msgspec.msgpack.encode(msgspec.structs.asdict(good)
                                                         | {"kind": "state", "v": 99}),
@@ -124,7 +124,7 @@ def test_fuzzed_messages_are_rejected_and_change_nothing():
                     k = m.key(run, 5 if name == "spoofed" else 2, "state")
                     bus.publish(k, p)
                     bus.publish(m.key(run, 3, "safe_input"), p)
-                bus.publish(m.key(run, "world", "command", 1), os.urandom(30))
+                bus.publish(m.key(run, "world", "command", 1), b"\xc1" * 30)
                 await asyncio.sleep(0.1)
         finally:
             bus.close()

@@ -95,15 +95,18 @@ def validate(msg: V2VMessage) -> V2VMessage:
     return msg
 
 
-def decode(data: bytes) -> V2VMessage:
-    """Bytes -> validated message; raises MessageError with a counter reason."""
+def _decode_with(decoder, data: bytes):
     try:
-        msg = _decoder.decode(data)
+        return decoder.decode(data)
     except msgspec.ValidationError as e:
         raise MessageError("schema", str(e)) from None
     except msgspec.DecodeError as e:
         raise MessageError("garbage", str(e)) from None
-    return validate(msg)
+
+
+def decode(data: bytes) -> V2VMessage:
+    """Bytes -> validated message; raises MessageError with a counter reason."""
+    return validate(_decode_with(_decoder, data))
 
 
 # -- world links: sense, command, episode control ------------------------------------------------
@@ -195,12 +198,7 @@ _world_decoder = msgspec.msgpack.Decoder(WorldMessage)
 
 def decode_world(data: bytes):
     """Bytes -> a world-link message; raises MessageError."""
-    try:
-        msg = _world_decoder.decode(data)
-    except msgspec.ValidationError as e:
-        raise MessageError("schema", str(e)) from None
-    except msgspec.DecodeError as e:
-        raise MessageError("garbage", str(e)) from None
+    msg = _decode_with(_world_decoder, data)
     if msg.v != SCHEMA_VERSION:
         raise MessageError("version", f"schema {msg.v} != {SCHEMA_VERSION}")
     if isinstance(msg, Command) and not (math.isfinite(msg.accel) and math.isfinite(msg.steering)):
