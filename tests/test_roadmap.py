@@ -1,6 +1,5 @@
 """The road map against highway-env lanes built from the same description."""
 
-import math
 
 import numpy as np
 import pytest

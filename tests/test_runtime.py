@@ -3,7 +3,6 @@
 import asyncio
 import json
 import math
-import os
 import signal
 import socket
 import subprocess

@@ -1,6 +1,5 @@
 """Constructed scenes: the shield's behaviour in the situations that matter."""
 
-import numpy as np
 import pytest
 
 from simulator.metrics import headways

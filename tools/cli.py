@@ -157,7 +157,7 @@ def _progress(total: int, label: str, enabled: bool):
 
 def cmd_simulate(args) -> int:
     from simulator.render import Renderer, write_video
-    from simulator.runner import EpisodeConfig, run_episode
+    from simulator.runner import run_episode
     from simulator.metrics import summarise
     from v2x_mass.policy import make_policy
 
