@@ -129,6 +129,22 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--workers", type=_positive, default=2)
     tb.add_argument("--json", action="store_true")
 
+    fl = sub.add_parser("faults", help="communication-fault sweeps (in-process, parallel, resumable)",
+                        description="Sweep a grid of fault settings; see tools/faults.py for axes.")
+    fl.add_argument("--grid", required=True,
+                    help='e.g. "drop=0,0.1,0.3,0.5;latency=0ms,10ms,50ms,100ms"; axes: fault keys, '
+                         "sensing, traffic")
+    fl.add_argument("--controller", default=None, help="use a controller's shield and bundled policy")
+    fl.add_argument("--shield", default="mass")
+    fl.add_argument("--policy", default="best")
+    fl.add_argument("--episodes", type=_positive, default=20)
+    fl.add_argument("--seed", type=int, default=0)
+    fl.add_argument("--workers", type=_positive, default=2)
+    fl.add_argument("--out", required=True)
+    fl.add_argument("--distributed", type=int, default=0, metavar="K",
+                    help="also run the first K cells through real agents and check their digests")
+    fl.add_argument("--json", action="store_true")
+
     bench = sub.add_parser("bench", help="benchmarks (medians, p99s)",
                            description="Benchmarks. Speed is measured here, never in tests.")
     bsub = bench.add_subparsers(dest="bench", metavar="WHAT", parser_class=_Parser)
@@ -415,6 +431,60 @@ def cmd_table(args) -> int:
     return 0
 
 
+def cmd_faults(args) -> int:
+    import asyncio
+    import os
+    from pathlib import Path
+
+    from simulator import controllers
+    from tools import faults
+    from tools import run as rt
+    from v2x_mass import channel
+
+    shield, policy = args.shield, args.policy
+    if args.controller:
+        try:
+            c = controllers.get(args.controller)
+        except ValueError as e:
+            raise CliError(str(e)) from None
+        shield, policy = c.shield, args.controller
+    _check_policy(policy)
+    try:
+        axes = faults.parse_grid(args.grid)
+        faults.cells_of(axes)
+    except (faults.GridError, channel.FaultSpecError, ValueError) as e:
+        raise CliError(f"bad --grid: {e}") from None
+    out = Path(args.out)
+    with _progress(1, "faults", sys.stderr.isatty()) as prog:
+        task = prog.add_task("faults", total=1)
+        rows = faults.sweep(axes, shield, policy, args.episodes, args.seed, args.workers, out,
+                            lambda done, total: prog.update(task, completed=done, total=total))
+    checks = []
+    for r in rows[: args.distributed]:
+        from simulator.runner import EpisodeConfig
+        config = EpisodeConfig(traffic=r.get("traffic", "dense"), shield=shield,
+                               faults=channel.parse(r["faults"]),
+                               sensing_range=float(r.get("sensing", 180.0)))
+        seeds = [args.seed + k for k in range(args.episodes)]
+        vehicles = list(range(rt.max_cavs(config, seeds)))
+        port, run_id = rt.free_port(), os.urandom(4).hex()
+        ep = f"tcp/127.0.0.1:{port}"
+        groups = rt.groups_of(vehicles, 2, None)
+        doc = asyncio.run(rt.world_main(config, policy, seeds, run_id, [ep], [], vehicles, 10.0,
+                                        start_agents=lambda: rt.spawn_agents(run_id, ep, groups, 10.0)))
+        same = [e["digest"] for e in doc["episodes"]] == r["digests"]
+        checks.append({"faults": r["faults"], "digests_equal": same})
+    if checks:
+        (out / "distributed.json").write_text(json.dumps(checks, indent=1))
+        if not all(c["digests_equal"] for c in checks):
+            raise CliError(f"distributed spot check differs from in-process: {checks}")
+    if args.json:
+        print(json.dumps({"out": str(out), "cells": len(rows), "distributed": checks}))
+    else:
+        print((out / "summary.md").read_text())
+    return 0
+
+
 def main(argv=None) -> int:
     from simulator.runner import ConfigError
     from simulator.scenario import ScenarioError
@@ -442,6 +512,8 @@ def main(argv=None) -> int:
             return cmd_evaluate(args)
         if args.command == "table":
             return cmd_table(args)
+        if args.command == "faults":
+            return cmd_faults(args)
         if args.command == "router":
             import asyncio
             from tools import run as rt

@@ -1,0 +1,221 @@
+"""`v2x-mass faults`: communication-fault sweeps.
+
+A grid is `AXIS=V1,V2,...;AXIS=...`. Axes are fault-spec keys (drop, latency, jitter, ge,
+deadline, compute; `state:drop` style scopes work too) plus `sensing` (sensor range in m; 0 =
+V2V-only) and `traffic` (light | moderate | dense). Every cell of the cartesian product runs the
+same seeds in-process (in parallel workers). Per cell: collisions, min headway per tick, mean
+speed and merging (mean and standard error over episodes), the fallback rate (share of shield
+calls that fell back to strongest braking) and the cooperation rate (share of parent
+constraints that used the parent's announced safe input: 1 for MASS on a perfect channel,
+towards 0 as it degrades to HSS). Results are kept per cell, so an interrupted sweep resumes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+
+SPECIAL = ("sensing", "traffic")
+
+
+class GridError(ValueError):
+    """A grid that does not parse."""
+
+
+def parse_grid(text: str) -> list[tuple[str, list[str]]]:
+    axes = []
+    for part in (p.strip() for p in text.split(";")):
+        if not part:
+            continue
+        if "=" not in part:
+            raise GridError(f"axis {part!r} is not NAME=V1,V2,...")
+        name, values = part.split("=", 1)
+        vals = [v.strip() for v in values.split(",") if v.strip()]
+        if not vals:
+            raise GridError(f"axis {name!r} has no values")
+        axes.append((name.strip(), vals))
+    if not axes:
+        raise GridError("empty grid")
+    return axes
+
+
+def cells_of(axes) -> list[dict]:
+    from v2x_mass import channel
+    names = [a for a, _ in axes]
+    cells = []
+    for combo in itertools.product(*(v for _, v in axes)):
+        cell = dict(zip(names, combo))
+        spec = ",".join(f"{k}={v}" for k, v in cell.items() if k not in SPECIAL)
+        channel.parse(spec)                       # fail early on a bad value
+        if "sensing" in cell:
+            float(cell["sensing"])
+        cells.append({"axes": cell, "faults": spec,
+                      "sensing": float(cell.get("sensing", 180.0)),
+                      "traffic": cell.get("traffic", "dense")})
+    return cells
+
+
+def cell_key(cell: dict, shield: str, policy: str, episodes: int, seed: int) -> str:
+    raw = json.dumps([cell["axes"], shield, policy, episodes, seed], sort_keys=True)
+    return hashlib.sha256(raw.encode()).hexdigest()[:16]
+
+
+def run_cell(job) -> dict:
+    """One cell in-process: metrics with standard errors, fallback and cooperation rates."""
+    cell, shield, policy_name, episodes, seed = job
+    from simulator.runner import EpisodeConfig, run_episode
+    from v2x_mass import channel
+    from v2x_mass.policy import make_policy
+
+    config = EpisodeConfig(traffic=cell["traffic"], shield=shield,
+                           faults=channel.parse(cell["faults"]), sensing_range=cell["sensing"])
+    counts = {"calls": 0, "fallback": 0, "parents": 0, "coop": 0}
+
+    def hook(ep):
+        for core in ep.cores.values():
+            d = core.diagnostics
+            counts["calls"] += 1
+            counts["fallback"] += d.fallback is not None
+            for pid in (core.plan.parents if core.plan else ()):
+                counts["parents"] += 1
+                counts["coop"] += bool(d.cooperative.get(pid))
+    policy = make_policy(policy_name)
+    ms = [run_episode(seed + k, config, policy, hook) for k in range(episodes)]
+
+    def mean_se(xs):
+        xs = np.asarray(xs, float)
+        se = float(xs.std(ddof=1) / math.sqrt(len(xs))) if len(xs) > 1 else 0.0
+        return float(xs.mean()), se
+    speed, speed_se = mean_se([m.mean_speed_mps for m in ms])
+    merge, merge_se = mean_se([m.merge_percent for m in ms])
+    return {**cell["axes"], "faults": cell["faults"], "episodes": episodes,
+            "collisions": int(sum(m.collisions for m in ms)),
+            "min_headway_tick_s": float(min(m.min_headway_tick_s for m in ms)),
+            "speed_mps": speed, "speed_se": speed_se, "merge_percent": merge, "merge_se": merge_se,
+            "fallback_rate": counts["fallback"] / max(counts["calls"], 1),
+            "cooperation_rate": (counts["coop"] / counts["parents"]) if counts["parents"] else None,
+            "digests": [m.digest for m in ms]}
+
+
+def sweep(axes, shield: str, policy: str, episodes: int, seed: int, workers: int, out: Path,
+          progress=None) -> list[dict]:
+    out.mkdir(parents=True, exist_ok=True)
+    cdir = out / "cells"
+    cdir.mkdir(exist_ok=True)
+    cells = cells_of(axes)
+    results: dict[int, dict] = {}
+    todo = []
+    for i, cell in enumerate(cells):
+        f = cdir / f"{cell_key(cell, shield, policy, episodes, seed)}.json"
+        if f.is_file():
+            try:
+                results[i] = json.loads(f.read_text())
+                continue
+            except json.JSONDecodeError:
+                pass          # a cell file cut short by a kill: run the cell again
+        todo.append((i, cell, f))
+    if progress:
+        progress(len(results), len(cells))
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futs = {pool.submit(run_cell, (cell, shield, policy, episodes, seed)): (i, f)
+                for i, cell, f in todo}
+        for fut in as_completed(futs):
+            i, f = futs[fut]
+            res = fut.result()
+            tmp = f.with_suffix(".tmp")
+            tmp.write_text(json.dumps(res))
+            tmp.replace(f)
+            results[i] = res
+            if progress:
+                progress(len(results), len(cells))
+    rows = [results[i] for i in range(len(cells))]
+    write_outputs(axes, rows, out, shield, policy, episodes, seed)
+    return rows
+
+
+def write_outputs(axes, rows, out: Path, shield, policy, episodes, seed) -> None:
+    import csv
+
+    cols = [a for a, _ in axes] + ["collisions", "min_headway_tick_s", "speed_mps", "speed_se",
+                                   "merge_percent", "merge_se", "fallback_rate",
+                                   "cooperation_rate"]
+    with (out / "results.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=cols, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    (out / "results.json").write_text(json.dumps(
+        {"shield": shield, "policy": policy, "episodes": episodes, "seed": seed,
+         "axes": dict(axes), "cells": rows}, indent=1))
+    plot(axes, rows, out)
+    lines = [f"# Fault sweep: shield {shield}, policy {policy}, {episodes} episodes per cell "
+             f"(seeds {seed}..{seed + episodes - 1})", "",
+             "| " + " | ".join(cols[:-8] + ["collisions", "min headway s", "speed m/s",
+                                            "merging %", "fallback", "cooperation"]) + " |",
+             "|" + "---|" * (len(cols) - 2)]
+    for r in rows:
+        coop = "-" if r["cooperation_rate"] is None else f"{r['cooperation_rate']:.2f}"
+        lines.append("| " + " | ".join(str(r[a]) for a, _ in axes) +
+                     f" | {r['collisions']} | {r['min_headway_tick_s']:.3f} | "
+                     f"{r['speed_mps']:.2f} ± {r['speed_se']:.2f} | "
+                     f"{r['merge_percent']:.1f} ± {r['merge_se']:.1f} | "
+                     f"{r['fallback_rate']:.4f} | {coop} |")
+    unsafe = [r for r in rows if r["collisions"] or r["min_headway_tick_s"] < 0.5]
+    lines += ["", f"Cells where the promise broke (collision or headway < 0.5 s): {len(unsafe)}"
+              + ("" if not unsafe else ": " + "; ".join(
+                  ", ".join(f"{a}={r[a]}" for a, _ in axes) for r in unsafe))]
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+
+
+def plot(axes, rows, out: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    metrics = [("speed_mps", "mean speed [m/s]"), ("merge_percent", "merging [%]"),
+               ("min_headway_tick_s", "min headway [s]"), ("cooperation_rate", "cooperation")]
+    if len(axes) >= 2:
+        (xa, xv), (ya, yv) = axes[0], axes[1]
+        fig, axs = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.4))
+        for ax, (key, label) in zip(axs, metrics):
+            grid = np.full((len(yv), len(xv)), np.nan)
+            for r in rows:
+                if all(r[a] == v[0] for a, v in axes[2:]):
+                    val = r[key]
+                    grid[yv.index(r[ya]), xv.index(r[xa])] = np.nan if val is None else val
+            im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+            ax.set_xticks(range(len(xv)), xv)
+            ax.set_yticks(range(len(yv)), yv)
+            ax.set_xlabel(xa)
+            ax.set_ylabel(ya)
+            ax.set_title(label)
+            for (yi, xi), val in np.ndenumerate(grid):
+                if not np.isnan(val):
+                    ax.text(xi, yi, f"{val:.2f}", ha="center", va="center", color="w", fontsize=7)
+            fig.colorbar(im, ax=ax)
+        fig.tight_layout()
+        fig.savefig(out / "heatmap.png", dpi=100)
+        plt.close(fig)
+    xa, xv = axes[0]
+    fig, axs = plt.subplots(1, 2, figsize=(9, 3.4))
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault(tuple(r[a] for a, _ in axes[1:]), []).append(r)
+    for key, rs in groups.items():
+        lab = ", ".join(f"{a}={v}" for (a, _), v in zip(axes[1:], key)) or "all"
+        xs = [xv.index(r[xa]) for r in rs]
+        axs[0].errorbar(xs, [r["speed_mps"] for r in rs], [r["speed_se"] for r in rs], label=lab)
+        axs[1].errorbar(xs, [r["merge_percent"] for r in rs], [r["merge_se"] for r in rs], label=lab)
+    for ax, lab in zip(axs, ("mean speed [m/s]", "merging [%]")):
+        ax.set_xticks(range(len(xv)), xv)
+        ax.set_xlabel(xa)
+        ax.set_ylabel(lab)
+    axs[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "curves.png", dpi=100)
+    plt.close(fig)
