@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 from v2x_mass import channel as chan
 from v2x_mass.dynamics import DT_S, TICKS_PER_DECISION, TICKS_PER_EPISODE
+from v2x_mass.messages import encode
 from v2x_mass.vehicle import VehicleCore
 
 from . import observation
@@ -57,7 +58,7 @@ class Episode:
             from .supervisor import PrioritySupervisor
             self.supervisor = PrioritySupervisor()
         self.done = False
-        self.frames: list = []
+        self.tap = None          # optional (key tail, wire bytes) hook for every V2V message
 
     @property
     def tick(self) -> int:
@@ -95,6 +96,9 @@ class Episode:
         sensed = self.begin_tick()
         cores, inboxes = self.cores, self.inboxes
         states = [cores[i].sense(tick, w.observed(i), sensed[i]) for i in w.cav_ids]
+        if self.tap is not None:
+            for st in states:
+                self.tap(f"{st.sender}/state", encode(st))
         for r in w.cav_ids:
             box = inboxes[r]
             for st in states:
@@ -117,6 +121,9 @@ class Episode:
                     if arrival is not None:
                         core.on_message(msg, arrival)
             cmd, si, gp = core.resolve()
+            if self.tap is not None:
+                self.tap(f"{i}/safe_input", encode(si))
+                self.tap(f"{i}/gparam", encode(gp))
             published[i] = (si, gp)
             commands[i] = cmd
         self.end_tick(commands)

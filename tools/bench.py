@@ -139,3 +139,52 @@ def bench_runtime(episodes: int = 1) -> dict:
     out["tick_latency_p50_ms"] = out["realtime_one_process"]["tick_latency_p50_ms"]
     out["tick_latency_p99_ms"] = out["realtime_one_process"]["tick_latency_p99_ms"]
     return out
+
+
+def bench_seek(hours: float = 1.0, seeks: int = 50, path: str = "runs/bench-seek.mcap") -> dict:
+    """Seek latency in a recording of `hours` of virtual time. The recording is made in-process:
+    dense episodes (MASS, random policy, seeds 0, 1, ...), every V2V message the cores emit
+    written through the same Recorder as a live run (one channel per key, exact bytes)."""
+    import json as _json
+    from pathlib import Path
+
+    from simulator.runner import Episode, EpisodeConfig
+    from tools.record import Recorder
+    from v2x_mass import messages as m
+    from v2x_mass.dynamics import TICKS_PER_EPISODE, DT_S
+    from v2x_mass.policy import RandomPolicy
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    episodes = max(1, int(round(hours * 3600 / (TICKS_PER_EPISODE * DT_S))))
+    t0 = time.perf_counter()
+    rec = Recorder(p, {"run": "bench", "seeds": _json.dumps(list(range(episodes))),
+                       "shield": "mass", "policy": "random"})
+    for e in range(episodes):
+        ep = Episode(e, EpisodeConfig(shield="mass"))
+        rec.on_sample("v2x/bench/world/control", m.encode(m.EpisodeStart(
+            run="bench", episode=e, seed=e, cavs=list(ep.world.cav_ids), shield="mass",
+            faults="", sensing_range=180.0, policy="random")))
+        ep.tap = lambda key, data: rec.on_sample(f"v2x/bench/{key}", data)
+        pols = {i: RandomPolicy() for i in ep.world.cav_ids}
+        for i, pol in pols.items():
+            pol.reset(e, i)
+        while not ep.done:
+            ep.step_decision({i: pols[i].act(None) for i in ep.world.cav_ids})
+    rec.close()
+    made_s = time.perf_counter() - t0
+    from mcap.reader import make_reader
+    span_ns = int(episodes * (TICKS_PER_EPISODE * DT_S + 1.0) * 1e9)
+    rng = np.random.default_rng(0)
+    lat = []
+    for t in rng.integers(0, span_ns, size=seeks):
+        s0 = time.perf_counter()
+        with p.open("rb") as fh:
+            r = make_reader(fh)
+            next(r.iter_messages(start_time=int(t)), None)
+        lat.append((time.perf_counter() - s0) * 1000.0)
+    lat = np.array(lat)
+    return {"recording": str(p), "virtual_hours": episodes * TICKS_PER_EPISODE * DT_S / 3600,
+            "episodes": episodes, "messages": rec.count, "file_mb": p.stat().st_size / 1e6,
+            "made_in_s": made_s, "seeks": seeks, "seek_p50_ms": float(np.median(lat)),
+            "seek_p99_ms": float(np.percentile(lat, 99))}

@@ -73,6 +73,37 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--timeout", type=float, default=10.0, help="seconds before a missing "
                      "message is a transport fault (default 10)")
     run.add_argument("--json", action="store_true")
+    run.add_argument("--record", metavar="FILE.mcap", help="record every message of the run (MCAP)")
+
+    rc = sub.add_parser("record", help="record a run's messages to MCAP (a Zenoh subscriber)",
+                        description="Subscribe to v2x/<run>/** and write MCAP until the world "
+                                    "shuts down or SIGINT.")
+    rc.add_argument("--run", required=True)
+    rc.add_argument("--connect", action="append", required=True, metavar="ENDPOINT")
+    rc.add_argument("file")
+
+    rp = sub.add_parser("replay", help="re-publish a recording, or verify it bit for bit",
+                        description="Re-publish a recording onto Zenoh (exact bytes), or with "
+                                    "--verify re-simulate it from its recorded settings and "
+                                    "compare every V2V message bit for bit.")
+    rp.add_argument("file")
+    rp.add_argument("--verify", action="store_true")
+    rp.add_argument("--rate", type=float, default=1.0, help="1 = recorded pace, 0 = as fast as possible")
+    rp.add_argument("--from", dest="t_from", type=int, default=None, metavar="TICK")
+    rp.add_argument("--to", dest="t_to", type=int, default=None, metavar="TICK")
+    rp.add_argument("--only", default=None, help="a message kind (state, ...) or a vehicle id")
+    rp.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    rp.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    rp.add_argument("--json", action="store_true")
+
+    ip = sub.add_parser("inspect", help="summarise a recording: counts, drops, events")
+    ip.add_argument("file")
+    ip.add_argument("--json", action="store_true")
+
+    df = sub.add_parser("diff", help="the first divergent message of two recordings")
+    df.add_argument("a")
+    df.add_argument("b")
+    df.add_argument("--json", action="store_true")
 
     sp = sub.add_parser("spawn", help="start agents only (for runs that span hosts)",
                         description="Start agent processes for some vehicles of a run.")
@@ -156,6 +187,9 @@ def build_parser() -> argparse.ArgumentParser:
     br = bsub.add_parser("runtime", help="11 agents: real-time tick latency, lockstep episode time")
     br.add_argument("--episodes", type=_positive, default=1)
     br.add_argument("--json", action="store_true")
+    bk = bsub.add_parser("seek", help="seek latency in a long MCAP recording")
+    bk.add_argument("--hours", type=float, default=1.0)
+    bk.add_argument("--json", action="store_true")
     bh = bsub.add_parser("shield", help="latency of one shield call (constraints + solve)")
     bh.add_argument("--calls", type=_positive, default=100_000)
     bh.add_argument("--json", action="store_true")
@@ -249,10 +283,12 @@ def cmd_bench(args) -> int:
         result = bench.bench_sim(_config(args), args.policy, args.episodes)
     elif args.bench == "shield":
         result = bench.bench_shield(args.calls)
+    elif args.bench == "seek":
+        result = bench.bench_seek(args.hours)
     elif args.bench == "runtime":
         result = bench.bench_runtime(args.episodes)
     else:
-        raise CliError("v2x-mass bench: choose what to benchmark: sim | shield | runtime")
+        raise CliError("v2x-mass bench: choose what to benchmark: sim | shield | runtime | seek")
     if args.json:
         print(json.dumps(result))
     else:
@@ -309,7 +345,8 @@ def cmd_run(args) -> int:
         doc = asyncio.run(rt.world_main(
             config, args.policy, seeds, run_id, [endpoint], [], vehicles, args.timeout,
             start_agents=lambda: rt.spawn_agents(run_id, endpoint, groups, args.timeout),
-            progress=lambda: prog.advance(task), realtime=args.mode == "realtime"))
+            progress=lambda: prog.advance(task), realtime=args.mode == "realtime",
+            record=args.record))
     doc["runtime"]["processes"] = len(groups)
     _emit(doc, args, f"run shield={args.shield} policy={args.policy} agents={len(vehicles)} "
                      f"processes={len(groups)}")
@@ -485,6 +522,78 @@ def cmd_faults(args) -> int:
     return 0
 
 
+def cmd_record(args) -> int:
+    import asyncio
+    from tools import run as rt
+    n = asyncio.run(rt.record_main(args.run, args.connect, args.file))
+    print(f"recorded {n} messages to {args.file}")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    import asyncio
+    from tools import record
+    from tools import run as rt
+
+    if args.verify:
+        result = record.verify(args.file)
+        if args.json:
+            print(json.dumps(result))
+        else:
+            print(("identical" if result["identical"] else "DIFFERENT") +
+                  f": {result['messages']} recorded V2V messages, {result['resimulated']} "
+                  f"re-simulated; first mismatch {result['first_mismatch']}")
+        return 0 if result["identical"] else 1
+    if not args.listen and not args.connect:
+        raise CliError("replay needs --listen ENDPOINT or --connect ENDPOINT (or --verify)")
+    _, records, complete = record.read(args.file)
+    n = asyncio.run(rt.replay_main(records, args.listen, args.connect, args.rate, args.t_from,
+                                   args.t_to, args.only))
+    print(json.dumps({"published": n, "complete": complete}) if args.json else f"published {n} messages")
+    return 0
+
+
+def cmd_inspect(args) -> int:
+    from tools import record
+    doc = record.inspect(args.file)
+    if args.json:
+        print(json.dumps(doc))
+        return 0
+    print(f"{doc['file']}: {doc['messages']} messages over {doc['log_span_s']:.1f} s of virtual "
+          f"time{'' if doc['complete'] else ' (TRUNCATED: read up to the last complete chunk)'}")
+    print("per kind:    " + ", ".join(f"{k} {v}" for k, v in sorted(doc["per_kind"].items())))
+    print("per vehicle: " + ", ".join(f"{k} {v}" for k, v in sorted(doc["per_vehicle"].items(),
+                                                                   key=lambda kv: int(kv[0]))))
+    print(f"channel:     {doc['channel']}")
+    ev = doc["events"]
+    print(f"events:      fallbacks {ev['fallback_count']}, slack active {ev['slack_count']}, "
+          f"undecodable messages {ev['undecodable_messages']}")
+    return 0
+
+
+def cmd_diff(args) -> int:
+    from tools import record
+    a = record.v2v_messages(record.read(args.a)[1])
+    b = record.v2v_messages(record.read(args.b)[1])
+    first = None
+    for k in sorted(set(a) | set(b)):
+        if a.get(k) != b.get(k):
+            first = {"episode": k[0], "key": k[1], "tick": k[2], "seq": k[3],
+                     "in_a": k in a, "in_b": k in b}
+            break
+
+    def speed(msgs):
+        from v2x_mass import messages as mm
+        v = [mm.decode(d).speed for k, d in msgs.items() if k[1].endswith("/state")]
+        return sum(v) / len(v) if v else 0.0
+    doc = {"messages_a": len(a), "messages_b": len(b), "first_divergence": first,
+           "mean_state_speed_delta_mps": speed(b) - speed(a)}
+    print(json.dumps(doc) if args.json else
+          ("identical" if first is None else f"first divergent message: {first}") +
+          f"; mean State speed delta {doc['mean_state_speed_delta_mps']:+.3f} m/s")
+    return 0 if first is None else 1
+
+
 def main(argv=None) -> int:
     from simulator.runner import ConfigError
     from simulator.scenario import ScenarioError
@@ -512,6 +621,14 @@ def main(argv=None) -> int:
             return cmd_evaluate(args)
         if args.command == "table":
             return cmd_table(args)
+        if args.command == "record":
+            return cmd_record(args)
+        if args.command == "replay":
+            return cmd_replay(args)
+        if args.command == "inspect":
+            return cmd_inspect(args)
+        if args.command == "diff":
+            return cmd_diff(args)
         if args.command == "faults":
             return cmd_faults(args)
         if args.command == "router":
@@ -520,7 +637,8 @@ def main(argv=None) -> int:
             asyncio.run(rt.router_main(args.listen, args.connect))
             return 0
         raise CliError(f"unknown command {args.command}")
-    except (CliError, PolicyError, ConfigError, ScenarioError, RuntimeError, ValueError) as e:
+    except (CliError, PolicyError, ConfigError, ScenarioError, RuntimeError, ValueError,
+            OSError) as e:
         print(f"v2x-mass: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

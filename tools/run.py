@@ -9,6 +9,7 @@ against given endpoints, so that one run can span hosts.
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import socket
 import subprocess
@@ -39,13 +40,24 @@ def max_cavs(config, seeds: list[int]) -> int:
 
 async def world_main(config, policy: str, seeds: list[int], run_id: str, listen: list[str],
                      connect: list[str], vehicles: list[int], timeout_s: float,
-                     start_agents=None, progress=None, realtime: bool = False) -> dict:
+                     start_agents=None, progress=None, realtime: bool = False,
+                     record: str | None = None) -> dict:
     from simulator.world_process import WorldServer
     from v2x_mass.transport import ZenohBus
 
     bus = ZenohBus(listen=listen, connect=connect, mode="router")
     procs = []
+    rec_bus = recorder = None
     try:
+        if record:
+            from tools.record import Recorder
+            recorder = Recorder(record, {
+                "run": run_id, "seeds": json.dumps(seeds), "shield": config.shield,
+                "faults": config.faults.text, "sensing_range": config.sensing_range,
+                "traffic": config.traffic, "policy": policy,
+                "mode": "realtime" if realtime else "lockstep"})
+            rec_bus = ZenohBus(connect=listen, mode="client")
+            rec_bus.subscribe(f"v2x/{run_id}/**", recorder.on_sample)
         server = WorldServer(bus, run_id, config, policy, timeout_s, realtime)
         if start_agents is not None:
             procs = start_agents()
@@ -65,10 +77,16 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
                            "processes": len(procs) if procs else None,
                            "wall_s": wall, "faults": config.faults.text,
                            **server.runtime_summary(list(range(len(seeds))))}}
-        await asyncio.sleep(0.05)
+        await asyncio.sleep(0.3 if recorder else 0.05)     # let the last samples arrive
+        if recorder is not None:
+            doc["runtime"]["recorded_messages"] = recorder.count
         return doc
     finally:
         _reap(procs)
+        if rec_bus is not None:
+            rec_bus.close()
+        if recorder is not None:
+            recorder.close()
         bus.close()
 
 
@@ -117,3 +135,65 @@ async def router_main(listen: list[str], connect: list[str]) -> None:
         await stop.wait()
     finally:
         bus.close()
+
+
+async def record_main(run_id: str, connect: list[str], path: str) -> int:
+    """A standalone recorder until the world says Shutdown (or SIGINT/SIGTERM)."""
+    import signal
+
+    from tools.record import Recorder, classify
+    from v2x_mass.transport import ZenohBus
+
+    recorder = Recorder(path, {"run": run_id})
+    bus = ZenohBus(connect=connect, mode="client")
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+
+    def on_sample(key, payload):
+        recorder.on_sample(key, payload)
+        if key.endswith("/world/control") and classify(payload)[0] == "shutdown":
+            loop.call_later(0.3, stop.set)
+    bus.subscribe(f"v2x/{run_id}/**", on_sample)
+    try:
+        await stop.wait()
+    finally:
+        bus.close()
+        recorder.close()
+    return recorder.count
+
+
+async def replay_main(records, listen: list[str], connect: list[str], rate: float,
+                      t_from: int | None, t_to: int | None, only: str | None) -> int:
+    """Re-publish recorded samples (exact bytes) onto Zenoh, paced by log time / rate."""
+    import time
+
+    from tools.record import classify
+    from v2x_mass.transport import ZenohBus
+
+    bus = ZenohBus(listen=listen, connect=connect, mode="router" if listen else "client")
+    sent = 0
+    try:
+        await asyncio.sleep(1.5)           # let subscribers connect
+        t0_log = t0_wall = None
+        for key, kind, log_ns, data in records:
+            _, _, tick = classify(data)
+            if tick is not None and ((t_from is not None and tick < t_from)
+                                     or (t_to is not None and tick > t_to)):
+                continue
+            if only and only != kind and key.split("/")[2:3] != [only]:
+                continue
+            if t0_log is None:
+                t0_log, t0_wall = log_ns, time.perf_counter()
+            if rate > 0:
+                due = t0_wall + (log_ns - t0_log) / 1e9 / rate
+                delay = due - time.perf_counter()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+            bus.publish(key, data)
+            sent += 1
+        await asyncio.sleep(0.2)
+    finally:
+        bus.close()
+    return sent

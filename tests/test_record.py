@@ -1,0 +1,97 @@
+"""MCAP recording and replay: round trips, verify, diff, truncated and foreign files."""
+
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+CLI = [sys.executable, "-m", "tools.cli"]
+
+
+def _run(args, timeout=600):
+    return subprocess.run(CLI + args, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rec")
+    out = {}
+    for name, faults in (("clean", ""), ("faulty", "drop=0.3,latency=uniform:5ms:60ms,ge=0.05:0.5")):
+        path = d / f"{name}.mcap"
+        p = _run(["run", "--episodes", "10", "--seed", "60", "--processes", "3", "--policy",
+                  "random", "--faults", faults, "--record", str(path), "--json"])
+        assert p.returncode == 0, p.stderr[-2000:]
+        out[name] = path
+    return out
+
+
+@pytest.mark.parametrize("name", ["clean", "faulty"])
+def test_record_then_verify_bit_for_bit(recordings, name):
+    p = _run(["replay", str(recordings[name]), "--verify", "--json"])
+    doc = json.loads(p.stdout)
+    assert p.returncode == 0 and doc["identical"], doc
+    assert doc["messages"] > 10 * 300 * 3 * 6        # 10 episodes of >= 7 CAVs
+
+
+def test_inspect_counts_and_drops(recordings):
+    doc = json.loads(_run(["inspect", str(recordings["faulty"]), "--json"]).stdout)
+    assert doc["complete"] and doc["per_kind"]["episode_start"] == 10
+    assert doc["channel"]["lost"] > 0 and doc["channel"]["late"] > 0
+    assert doc["metadata"]["run"]["faults"].startswith("drop=0.3")
+
+
+def test_diff_finds_the_first_divergence(recordings):
+    p = _run(["diff", str(recordings["clean"]), str(recordings["clean"]), "--json"])
+    assert p.returncode == 0 and json.loads(p.stdout)["first_divergence"] is None
+    p = _run(["diff", str(recordings["clean"]), str(recordings["faulty"]), "--json"])
+    first = json.loads(p.stdout)["first_divergence"]
+    assert p.returncode == 1 and first["episode"] == 0
+
+
+def test_truncated_recording_is_read_up_to_its_last_chunk(recordings, tmp_path):
+    data = recordings["clean"].read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    doc = json.loads(_run(["inspect", str(cut), "--json"]).stdout)
+    full = json.loads(_run(["inspect", str(recordings["clean"]), "--json"]).stdout)
+    assert not doc["complete"] and 0 < doc["messages"] < full["messages"]
+
+
+def test_foreign_and_other_schema_files_fail_clearly(tmp_path, recordings):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"this is not mcap at all")
+    p = _run(["inspect", str(junk)])
+    assert p.returncode == 2 and "not an MCAP file" in p.stderr and "Traceback" not in p.stderr
+    from tools.record import Recorder
+    import tools.record as rec
+    orig = rec.versions
+    rec.versions = lambda: {**orig(), "schema_version": "99"}
+    try:
+        r = Recorder(tmp_path / "v99.mcap", {"run": "x"})
+        r.close()
+    finally:
+        rec.versions = orig
+    p = _run(["inspect", str(tmp_path / "v99.mcap")])
+    assert p.returncode == 2 and "schema 99" in p.stderr
+
+
+def test_replay_republishes_onto_zenoh(recordings, tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ep = f"tcp/127.0.0.1:{port}"
+    replay = subprocess.Popen(CLI + ["replay", str(recordings["clean"]), "--listen", ep, "--rate",
+                                     "0", "--json"], stdout=subprocess.PIPE, text=True)
+    time.sleep(0.7)
+    copy = tmp_path / "copy.mcap"
+    run = json.loads(_run(["inspect", str(recordings["clean"]), "--json"]).stdout)["metadata"]["run"]["run"]
+    rec = subprocess.run(CLI + ["record", "--run", run, "--connect", ep, str(copy)],
+                         capture_output=True, text=True, timeout=120)
+    out, _ = replay.communicate(timeout=120)
+    assert rec.returncode == 0 and replay.returncode == 0
+    sent = json.loads(out)["published"]
+    got = json.loads(_run(["inspect", str(copy), "--json"]).stdout)["messages"]
+    assert got == sent > 0

@@ -1,0 +1,236 @@
+"""Recording and replay of a run's messages in MCAP (the format of ROS 2 bags and Foxglove).
+
+A recorder is one more Zenoh subscriber on `v2x/<run>/**`. It writes one MCAP channel per key,
+the exact wire bytes (message encoding `msgpack`), a JSON schema per message kind (from the
+msgspec Structs), log time = the message's virtual time, and the run's metadata (seeds, fault
+spec, policy, shield, versions). Bytes that do not decode are recorded too, on their key, with the
+schema `raw`: a recording shows what was on the wire. Chunks are small (64 KiB), so a recorder
+killed mid-run leaves a file readable up to its last complete chunk.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import msgspec
+
+from v2x_mass import messages as m
+from v2x_mass.dynamics import DT_S
+
+CHUNK_BYTES = 64 * 1024
+KINDS = {"state": m.State, "safe_input": m.SafeInput, "gparam": m.GParam,
+         "sense_batch": m.SenseBatch, "command": m.Command, "episode_start": m.EpisodeStart,
+         "ready": m.Ready, "report": m.Report, "episode_end": m.EpisodeEnd,
+         "shutdown": m.Shutdown}
+
+
+class RecordingError(ValueError):
+    """A recording that cannot be read or verified."""
+
+
+def versions() -> dict[str, str]:
+    from importlib.metadata import version
+    out = {"schema_version": str(m.SCHEMA_VERSION)}
+    for pkg in ("v2x-mass", "eclipse-zenoh", "msgspec", "mcap"):
+        try:
+            out[pkg] = version(pkg)
+        except Exception:   # noqa: BLE001
+            out[pkg] = "unknown"
+    return out
+
+
+def classify(payload: bytes) -> tuple[str, float | None, int | None]:
+    """(kind, virtual time [s] or None, episode-relative tick or None) of a wire payload."""
+    try:
+        msg = m.decode(payload)
+        return type(msg).__struct_config__.tag, msg.send_time, msg.tick
+    except m.MessageError:
+        pass
+    try:
+        msg = m.decode_world(payload)
+    except m.MessageError:
+        return "raw", None, None
+    tag = type(msg).__struct_config__.tag
+    tick = getattr(msg, "tick", None)
+    return tag, None if tick is None else tick * DT_S, tick
+
+
+class Recorder:
+    def __init__(self, path: str | Path, metadata: dict):
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self._fh = self.path.open("wb")
+        self.w = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        self.w.start(profile="v2x-mass", library="v2x-mass")
+        self.w.add_metadata("run", {k: str(v) for k, v in metadata.items()})
+        self.w.add_metadata("versions", versions())
+        self.schemas = {}
+        for kind, cls in KINDS.items():
+            self.schemas[kind] = self.w.register_schema(
+                kind, "jsonschema", msgspec.json.encode(msgspec.json.schema(cls)))
+        self.schemas["raw"] = self.w.register_schema("raw", "", b"")
+        self.channels: dict[tuple[str, str], int] = {}
+        self.episode = 0
+        self.offset_s = 0.0         # virtual time of the current episode's start in the log
+        self.last_s = 0.0
+        self.count = 0
+
+    def on_sample(self, key: str, payload: bytes) -> None:
+        kind, t, _ = classify(payload)
+        if kind == "episode_start":
+            self.offset_s = self.last_s + 1.0   # episodes follow each other in log time
+        if t is not None:
+            self.last_s = max(self.last_s, self.offset_s + t)
+        log_ns = int(round((self.offset_s + t if t is not None else self.last_s) * 1e9))
+        ch = self.channels.get((key, kind))
+        if ch is None:
+            ch = self.w.register_channel(key, "msgpack", self.schemas[kind], {"kind": kind})
+            self.channels[(key, kind)] = ch
+        self.w.add_message(ch, log_time=log_ns, data=payload, publish_time=log_ns,
+                           sequence=self.count)
+        self.count += 1
+
+    def close(self) -> None:
+        self.w.finish()
+        self._fh.close()
+
+
+def read(path: str | Path):
+    """(metadata, [(key, kind, log_ns, bytes)], complete). A truncated or corrupt file is read
+    up to its last complete chunk (complete=False); a file that is not MCAP raises."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+    from mcap.stream_reader import StreamReader
+    from mcap.records import Channel, Message, Metadata
+
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(f"recording {path} not found")
+    with path.open("rb") as fh:
+        if fh.read(8) != b"\x89MCAP0\r\n":
+            raise RecordingError(f"{path}: not an MCAP file")
+    meta, out = {}, []
+    try:
+        with path.open("rb") as fh:
+            r = make_reader(fh)
+            for rec in r.iter_metadata():
+                meta[rec.name] = dict(rec.metadata)
+            for _schema, ch, msg in r.iter_messages(log_time_order=True):
+                out.append((ch.topic, ch.metadata.get("kind", ""), msg.log_time, msg.data))
+        complete = True
+    except (McapError, EOFError, ValueError, Exception):   # noqa: BLE001 - fall back to streaming
+        meta, out, channels = {}, [], {}
+        complete = False
+        try:
+            with path.open("rb") as fh:
+                for rec in StreamReader(fh, validate_crcs=True).records:
+                    if isinstance(rec, Metadata):
+                        meta[rec.name] = dict(rec.metadata)
+                    elif isinstance(rec, Channel):
+                        channels[rec.id] = rec
+                    elif isinstance(rec, Message) and rec.channel_id in channels:
+                        ch = channels[rec.channel_id]
+                        out.append((ch.topic, ch.metadata.get("kind", ""), rec.log_time, rec.data))
+        except Exception:   # noqa: BLE001 - the truncated tail
+            pass
+        out.sort(key=lambda r: r[2])
+    v = meta.get("versions", {}).get("schema_version")
+    if v is not None and v != str(m.SCHEMA_VERSION):
+        raise RecordingError(f"{path}: recorded with message schema {v}, this v2x-mass reads "
+                             f"{m.SCHEMA_VERSION} ({len(out)} messages not interpreted)")
+    return meta, out, complete
+
+
+def v2v_messages(records) -> dict[tuple[int, str, int, int], bytes]:
+    """{(episode, key tail, tick, seq): bytes} of the V2V messages of a recording."""
+    out = {}
+    episode = -1
+    for key, kind, _, data in records:
+        if kind == "episode_start":
+            episode += 1
+        if kind in ("state", "safe_input", "gparam"):
+            msg = m.decode(data)
+            out[(episode, "/".join(key.split("/")[2:]), msg.tick, msg.seq)] = data
+    return out
+
+
+def resimulate(meta: dict) -> dict[tuple[int, str, int, int], bytes]:
+    """Re-run the recorded episodes in-process and collect the V2V messages every core emits."""
+    from simulator.runner import Episode, EpisodeConfig
+    from v2x_mass import channel
+    from v2x_mass.policy import make_policy
+    import copy
+
+    run = meta["run"]
+    config = EpisodeConfig(traffic=run.get("traffic", "dense"), shield=run["shield"],
+                           faults=channel.parse(run.get("faults", "")),
+                           sensing_range=float(run.get("sensing_range", 180.0)))
+    seeds = json.loads(run["seeds"])
+    base = make_policy(run["policy"])
+    out = {}
+    for e, seed in enumerate(seeds):
+        ep = Episode(seed, config)
+
+        def tap(key, data, e=e):
+            msg = m.decode(data)
+            out[(e, key, msg.tick, msg.seq)] = data
+        ep.tap = tap
+        pols = {}
+        for i in ep.world.cav_ids:
+            pols[i] = copy.copy(base)
+            pols[i].reset(seed, i)
+        while not ep.done:
+            obs = ep.observations()
+            ep.step_decision({i: pols[i].act(obs[k]) for k, i in enumerate(ep.world.cav_ids)})
+    return out
+
+
+def verify(path: str | Path) -> dict:
+    """Re-simulate from the recorded settings; compare every V2V message bit for bit."""
+    meta, records, complete = read(path)
+    if "run" not in meta:
+        raise RecordingError(f"{path}: no run metadata to re-simulate from")
+    rec = v2v_messages(records)
+    sim = resimulate(meta)
+    mismatch = None
+    for k in sorted(set(rec) | set(sim)):
+        if rec.get(k) != sim.get(k):
+            mismatch = {"episode": k[0], "key": k[1], "tick": k[2], "seq": k[3],
+                        "in_recording": k in rec, "in_resimulation": k in sim}
+            break
+    return {"messages": len(rec), "resimulated": len(sim), "complete": complete,
+            "identical": mismatch is None and len(rec) == len(sim), "first_mismatch": mismatch}
+
+
+def inspect(path: str | Path) -> dict:
+    """Counts per kind and vehicle, drop/late statistics, and events."""
+    from collections import Counter
+
+    meta, records, complete = read(path)
+    kinds, vehicles = Counter(), Counter()
+    events = {"fallback": [], "slack": [], "raw": 0}
+    channel_counts = Counter()
+    for key, kind, log_ns, data in records:
+        kinds[kind] += 1
+        parts = key.split("/")
+        if len(parts) == 4 and parts[2].isdigit():
+            vehicles[parts[2]] += 1
+        if kind == "raw":
+            events["raw"] += 1
+        elif kind == "command":
+            c = m.decode_world(data)
+            if c.fallback:
+                events["fallback"].append({"vehicle": c.sender, "tick": c.tick, "why": c.fallback})
+            if c.slack > 1e-9:
+                events["slack"].append({"vehicle": c.sender, "tick": c.tick, "slack": c.slack})
+        elif kind == "report":
+            channel_counts.update(m.decode_world(data).channel)
+    span = (records[-1][2] - records[0][2]) / 1e9 if records else 0.0
+    return {"file": str(path), "complete": complete, "messages": len(records),
+            "log_span_s": span, "per_kind": dict(kinds), "per_vehicle": dict(vehicles),
+            "channel": dict(channel_counts), "metadata": meta,
+            "events": {"fallback": events["fallback"][:50], "fallback_count": len(events["fallback"]),
+                       "slack_active": events["slack"][:50], "slack_count": len(events["slack"]),
+                       "undecodable_messages": events["raw"]}}
