@@ -95,3 +95,40 @@ def test_replay_republishes_onto_zenoh(recordings, tmp_path):
     sent = json.loads(out)["published"]
     got = json.loads(_run(["inspect", str(copy), "--json"]).stdout)["messages"]
     assert got == sent > 0
+
+
+def test_export_json_and_headway_events(tmp_path):
+    unsafe = tmp_path / "unsafe.mcap"
+    p = _run(["run", "--seed", "1", "--processes", "2", "--shield", "none", "--policy", "random",
+              "--record", str(unsafe), "--json"])
+    assert p.returncode == 0, p.stderr[-1000:]
+    doc = json.loads(_run(["inspect", str(unsafe), "--json"]).stdout)
+    assert doc["events"]["headway_below_tau_count"] > 0      # no shield: the metric can fail
+    out = tmp_path / "unsafe.json.mcap"
+    assert _run(["export", str(unsafe), str(out)]).returncode == 0
+    from mcap.reader import make_reader
+    with out.open("rb") as fh:
+        _, ch, msg = next(make_reader(fh).iter_messages())
+    assert ch.message_encoding == "json" and json.loads(msg.data)["kind"]
+
+
+def test_recorder_killed_mid_run_leaves_a_readable_file(tmp_path):
+    import signal
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ep = f"tcp/127.0.0.1:{port}"
+    world = subprocess.Popen(CLI + ["world", "--run", "killrec", "--listen", ep, "--vehicles",
+                                    "0-8", "--seed", "3", "--json"], stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+    time.sleep(0.5)
+    path = tmp_path / "killed.mcap"
+    rec = subprocess.Popen(CLI + ["record", "--run", "killrec", "--connect", ep, str(path)])
+    agents = subprocess.Popen(CLI + ["spawn", "--run", "killrec", "--connect", ep,
+                                     "--vehicles", "0-8"])
+    time.sleep(4.0)
+    rec.send_signal(signal.SIGKILL)
+    rec.wait(timeout=10)
+    assert world.wait(timeout=120) == 0 and agents.wait(timeout=60) == 0
+    doc = json.loads(_run(["inspect", str(path), "--json"]).stdout)
+    assert not doc["complete"] and doc["messages"] > 1000

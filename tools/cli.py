@@ -100,6 +100,10 @@ def build_parser() -> argparse.ArgumentParser:
     ip.add_argument("file")
     ip.add_argument("--json", action="store_true")
 
+    ex = sub.add_parser("export", help="a JSON-encoded copy of a recording (for Foxglove)")
+    ex.add_argument("file")
+    ex.add_argument("out")
+
     df = sub.add_parser("diff", help="the first divergent message of two recordings")
     df.add_argument("a")
     df.add_argument("b")
@@ -567,6 +571,7 @@ def cmd_inspect(args) -> int:
     print(f"channel:     {doc['channel']}")
     ev = doc["events"]
     print(f"events:      fallbacks {ev['fallback_count']}, slack active {ev['slack_count']}, "
+          f"headway below 0.5 s {ev['headway_below_tau_count']}, "
           f"undecodable messages {ev['undecodable_messages']}")
     return 0
 
@@ -629,6 +634,11 @@ def main(argv=None) -> int:
             return cmd_inspect(args)
         if args.command == "diff":
             return cmd_diff(args)
+        if args.command == "export":
+            from tools import record
+            n = record.export_json(args.file, args.out)
+            print(f"wrote {n} JSON messages to {args.out}")
+            return 0
         if args.command == "faults":
             return cmd_faults(args)
         if args.command == "router":

@@ -204,6 +204,65 @@ def verify(path: str | Path) -> dict:
             "identical": mismatch is None and len(rec) == len(sim), "first_mismatch": mismatch}
 
 
+def headway_events(records, tau_s: float = 0.5) -> list[dict]:
+    """Ticks where a CAV's time headway (as the metrics define it, from the recorded States)
+    fell below tau: (x gap - L) / max(vx, 1) to the nearest CAV ahead on its lane or next lane."""
+    import math
+
+    from v2x_mass import roadmap
+    from v2x_mass.dynamics import LENGTH_M
+
+    out, episode = [], -1
+    by_tick: dict[tuple[int, int], list] = {}
+    for key, kind, _, data in records:
+        if kind == "episode_start":
+            episode += 1
+        elif kind == "state":
+            st = m.decode(data)
+            by_tick.setdefault((episode, st.tick), []).append(st)
+    for (episode, tick), states in sorted(by_tick.items()):
+        for s in states:
+            nxt = -1 if s.lane == roadmap.MERGE_LANE else roadmap.LANES[s.lane].next
+            ahead = [o.x - s.x for o in states
+                     if o.sender != s.sender and o.x > s.x and o.lane in (s.lane, nxt)]
+            if not ahead:
+                continue
+            h = (min(min(ahead), 60.0) - LENGTH_M) / max(s.speed * math.cos(s.heading), 1.0)
+            if h < tau_s:
+                out.append({"episode": episode, "tick": tick, "vehicle": s.sender,
+                            "headway_s": h})
+    return out
+
+
+def export_json(src: str | Path, dst: str | Path) -> int:
+    """A copy of a recording with JSON-encoded messages (Foxglove decodes `json` with a
+    `jsonschema`; it does not decode msgpack). Undecodable samples are left out."""
+    from mcap.writer import CompressionType, Writer
+
+    meta, records, _ = read(src)
+    n = 0
+    with Path(dst).open("wb") as fh:
+        w = Writer(fh, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        w.start(profile="v2x-mass-json", library="v2x-mass")
+        for name, data in meta.items():
+            w.add_metadata(name, data)
+        schemas = {kind: w.register_schema(kind, "jsonschema",
+                                           msgspec.json.encode(msgspec.json.schema(cls)))
+                   for kind, cls in KINDS.items()}
+        channels: dict[str, int] = {}
+        for key, kind, log_ns, data in records:
+            if kind not in KINDS:
+                continue
+            msg = m.decode(data) if kind in ("state", "safe_input", "gparam") else m.decode_world(data)
+            ch = channels.get(key)
+            if ch is None:
+                ch = channels[key] = w.register_channel(key, "json", schemas[kind], {"kind": kind})
+            w.add_message(ch, log_time=log_ns, data=msgspec.json.encode(msg), publish_time=log_ns)
+            n += 1
+        w.finish()
+    return n
+
+
 def inspect(path: str | Path) -> dict:
     """Counts per kind and vehicle, drop/late statistics, and events."""
     from collections import Counter
@@ -228,9 +287,11 @@ def inspect(path: str | Path) -> dict:
         elif kind == "report":
             channel_counts.update(m.decode_world(data).channel)
     span = (records[-1][2] - records[0][2]) / 1e9 if records else 0.0
+    low = headway_events(records)
     return {"file": str(path), "complete": complete, "messages": len(records),
             "log_span_s": span, "per_kind": dict(kinds), "per_vehicle": dict(vehicles),
             "channel": dict(channel_counts), "metadata": meta,
             "events": {"fallback": events["fallback"][:50], "fallback_count": len(events["fallback"]),
                        "slack_active": events["slack"][:50], "slack_count": len(events["slack"]),
-                       "undecodable_messages": events["raw"]}}
+                       "undecodable_messages": events["raw"],
+                       "headway_below_tau": low[:50], "headway_below_tau_count": len(low)}}
