@@ -174,6 +174,7 @@ class WorldServer:
     def runtime_summary(self, episodes: list[int]) -> dict:
         rej, chan, fb = Counter(self.mail.rejected), Counter(), Counter()
         faults = self.transport_faults
+        security = sorted({r.security for e in episodes for r in self.reports.get(e, [])})
         for e in episodes:
             for r in self.reports.get(e, []):
                 rej.update(r.rejected)
@@ -185,7 +186,8 @@ class WorldServer:
                 "tick_latency_p99_ms": float(np.percentile(lat, 99)),
                 "fallbacks": dict(fb), "rejected": dict(rej), "channel": dict(chan),
                 "transport_faults": faults, "dead_vehicle_ticks": self.dead_rule_ticks,
-                "late_commands": self.late_commands, "overruns": self.overruns}
+                "late_commands": self.late_commands, "overruns": self.overruns,
+                "security": security[0] if len(security) == 1 else security}
 
     def shutdown(self, reason: str = "done") -> None:
         self._control(m.Shutdown(reason=reason))

@@ -74,6 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "message is a transport fault (default 10)")
     run.add_argument("--json", action="store_true")
     run.add_argument("--record", metavar="FILE.mcap", help="record every message of the run (MCAP)")
+    run.add_argument("--insecure", action="store_true",
+                     help="unsigned V2V messages (default: every message signed, ECDSA P-256)")
 
     rc = sub.add_parser("record", help="record a run's messages to MCAP (a Zenoh subscriber)",
                         description="Subscribe to v2x/<run>/** and write MCAP until the world "
@@ -116,6 +118,20 @@ def build_parser() -> argparse.ArgumentParser:
                     help="e.g. tcp/127.0.0.1:7447 (repeatable)")
     sp.add_argument("--vehicles", required=True, help="vehicle ids, e.g. 0,1,2 or 0-5")
     sp.add_argument("--timeout", type=float, default=10.0)
+    sp.add_argument("--keys", default=None, metavar="DIR",
+                    help="key folder from `v2x-mass keys create` (signed V2V); default unsigned")
+
+    ks = sub.add_parser("keys", help="create and inspect run keys and vehicle certificates",
+                        description="A run authority key signs one certificate per vehicle.")
+    ksub = ks.add_subparsers(dest="keys_command", metavar="ACTION", parser_class=_Parser)
+    kc = ksub.add_parser("create", help="authority key plus a key and certificate per vehicle")
+    kc.add_argument("--out", required=True)
+    kc.add_argument("--run", required=True)
+    kc.add_argument("--vehicles", required=True, help="e.g. 0-10")
+    kc.add_argument("--validity", type=float, default=24 * 3600.0, help="seconds (default 1 day)")
+    ki = ksub.add_parser("inspect", help="what key or certificate files hold")
+    ki.add_argument("files", nargs="+")
+    ki.add_argument("--json", action="store_true")
 
     wd = sub.add_parser("world", help="start the world only (for runs that span hosts)",
                         description="Serve the world of a run and wait for its agents.")
@@ -344,13 +360,26 @@ def cmd_run(args) -> int:
     run_id = os.urandom(4).hex()
     endpoint = f"tcp/127.0.0.1:{port}"
     show = sys.stderr.isatty()
-    with _progress(len(seeds), "run", show) as prog:
-        task = prog.add_task("run", total=len(seeds))
-        doc = asyncio.run(rt.world_main(
-            config, args.policy, seeds, run_id, [endpoint], [], vehicles, args.timeout,
-            start_agents=lambda: rt.spawn_agents(run_id, endpoint, groups, args.timeout),
-            progress=lambda: prog.advance(task), realtime=args.mode == "realtime",
-            record=args.record))
+    import shutil
+    import tempfile
+    keys = None
+    if not args.insecure:
+        from pathlib import Path
+
+        from v2x_mass import security
+        keys = tempfile.mkdtemp(prefix="v2x-mass-keys-")
+        security.write_keys(Path(keys), run_id, vehicles)
+    try:
+        with _progress(len(seeds), "run", show) as prog:
+            task = prog.add_task("run", total=len(seeds))
+            doc = asyncio.run(rt.world_main(
+                config, args.policy, seeds, run_id, [endpoint], [], vehicles, args.timeout,
+                start_agents=lambda: rt.spawn_agents(run_id, endpoint, groups, args.timeout, keys),
+                progress=lambda: prog.advance(task), realtime=args.mode == "realtime",
+                record=args.record))
+    finally:
+        if keys:
+            shutil.rmtree(keys, ignore_errors=True)
     doc["runtime"]["processes"] = len(groups)
     _emit(doc, args, f"run shield={args.shield} policy={args.policy} agents={len(vehicles)} "
                      f"processes={len(groups)}")
@@ -375,8 +404,32 @@ def cmd_spawn(args) -> int:
     from tools import run as rt
 
     vehicles = _vehicles(args.vehicles)
-    asyncio.run(rt.agents_main(args.run, vehicles, [], args.connect, args.timeout))
+    if args.keys:             # fail here, in one line, before any session opens
+        from pathlib import Path
+
+        from v2x_mass import security
+        security.load_authority_public(Path(args.keys) / "authority.pub")
+        for v in vehicles:
+            security.load_signer(Path(args.keys), args.run, v)
+    asyncio.run(rt.agents_main(args.run, vehicles, [], args.connect, args.timeout, args.keys))
     return 0
+
+
+def cmd_keys(args) -> int:
+    from pathlib import Path
+
+    from v2x_mass import security
+    if args.keys_command == "create":
+        security.write_keys(Path(args.out), args.run, _vehicles(args.vehicles), args.validity)
+        print(f"wrote the authority key and {len(_vehicles(args.vehicles))} vehicle keys and "
+              f"certificates to {args.out}")
+        return 0
+    if args.keys_command == "inspect":
+        docs = [security.describe(Path(f)) for f in args.files]
+        print(json.dumps(docs) if args.json else "\n".join(
+            ", ".join(f"{k}={v}" for k, v in d.items()) for d in docs))
+        return 0
+    raise CliError("v2x-mass keys: choose create or inspect")
 
 
 def cmd_world(args) -> int:
@@ -626,6 +679,8 @@ def main(argv=None) -> int:
             return cmd_evaluate(args)
         if args.command == "table":
             return cmd_table(args)
+        if args.command == "keys":
+            return cmd_keys(args)
         if args.command == "record":
             return cmd_record(args)
         if args.command == "replay":

@@ -100,22 +100,25 @@ def _reap(procs) -> None:
             p.wait()
 
 
-def spawn_agents(run_id: str, connect: str, groups: list[list[int]], timeout_s: float) -> list:
+def spawn_agents(run_id: str, connect: str, groups: list[list[int]], timeout_s: float,
+                 keys: str | None = None) -> list:
     env = dict(os.environ)
+    extra = ["--keys", keys] if keys else []
     return [subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "spawn", "--run", run_id, "--connect", connect,
-         "--vehicles", ",".join(map(str, g)), "--timeout", str(timeout_s)],
+         "--vehicles", ",".join(map(str, g)), "--timeout", str(timeout_s)] + extra,
         env=env, stdin=subprocess.DEVNULL) for g in groups]
 
 
 async def agents_main(run_id: str, vehicles: list[int], listen: list[str], connect: list[str],
-                      timeout_s: float) -> None:
+                      timeout_s: float, keys: str | None = None) -> None:
     from v2x_mass.agent import AgentProcess
     from v2x_mass.transport import ZenohBus
 
     bus = ZenohBus(listen=listen, connect=connect, mode="client")
     try:
-        await AgentProcess(bus, run_id, vehicles, timeout_s).serve()
+        agent = AgentProcess(bus, run_id, vehicles, timeout_s, keys)
+        await agent.serve()
     finally:
         bus.close()
 

@@ -30,6 +30,7 @@ from . import channel as chan
 from . import messages as m
 from .dynamics import DT_S
 from .policy import make_policy
+from .security import TICK_WINDOW
 from .vehicle import Observed, VehicleCore
 
 log = logging.getLogger("v2x_mass.agent")
@@ -44,9 +45,12 @@ def observed(o: m.ObservedMsg) -> Observed:
 class Mailbox:
     """Validated messages of one run, with waiters; shared by the agents of one process."""
 
-    def __init__(self, run: str, local: frozenset[int] = frozenset()):
+    def __init__(self, run: str, local: frozenset[int] = frozenset(), verifier=None):
         self.run = run
         self.local = local       # vehicles hosted by this process: their messages come in-memory
+        self.verifier = verifier  # security.Verifier, or None for an unauthenticated run
+        self.episode = -1
+        self.tick = 0            # newest tick the world has sensed for us
         self.v2v: dict[tuple[str, int, int], object] = {}   # (kind, sender, tick) -> msg
         self.received_at: dict[tuple[str, int, int], float] = {}   # wall time of receipt
         self.world: dict[tuple, object] = {}
@@ -67,9 +71,16 @@ class Mailbox:
         parts = key.split("/")
         if len(parts) == 4 and parts[2].isdigit() and int(parts[2]) in self.local:
             return
-        self.on_v2v(key, payload)
+        certified = None
+        if self.verifier is not None:
+            from .security import RejectedMessage
+            try:
+                certified, payload = self.verifier.unwrap(payload, self.episode)
+            except RejectedMessage as e:
+                return self.reject(e.reason, key)
+        self.on_v2v(key, payload, certified)
 
-    def on_v2v(self, key: str, payload: bytes) -> None:
+    def on_v2v(self, key: str, payload: bytes, certified: int | None = None) -> None:
         parts = key.split("/")
         try:
             sender, kind = int(parts[2]), parts[3]
@@ -84,6 +95,10 @@ class Mailbox:
             return self.reject("kind-mismatch", key)
         if msg.sender != sender:
             return self.reject("sender-mismatch", key)
+        if certified is not None and certified != msg.sender:
+            return self.reject("sender-not-certified", key)
+        if self.verifier is not None and msg.tick < self.tick - TICK_WINDOW:
+            return self.reject("replay", key)
         last = self._last_seq.get((kind, sender), -1)
         if msg.seq <= last:
             return self.reject("stale-seq", key)
@@ -98,6 +113,7 @@ class Mailbox:
         except m.MessageError as e:
             return self.reject(e.reason, key)
         if isinstance(msg, m.SenseBatch):
+            self.tick = max(self.tick, msg.tick)
             for sense in msg.senses:
                 if sense.vehicle in self.local:
                     self.world[("sense", sense.vehicle, sense.tick)] = sense
@@ -105,6 +121,8 @@ class Mailbox:
             self.world[("sense", msg.vehicle, msg.tick)] = msg
         elif isinstance(msg, (m.EpisodeStart, m.EpisodeEnd, m.Shutdown)):
             if isinstance(msg, m.EpisodeStart):    # a new episode: ticks and seqs restart
+                self.episode = msg.episode
+                self.tick = 0
                 self._last_seq.clear()
                 self.v2v.clear()
                 self.world = {k: v for k, v in self.world.items() if k[0] != "sense"}
@@ -154,12 +172,25 @@ class Mailbox:
 class AgentProcess:
     """The agents of one OS process: one Zenoh session, one loop, the given vehicle ids."""
 
-    def __init__(self, bus, run: str, vehicles: list[int], timeout_s: float = 10.0):
+    def __init__(self, bus, run: str, vehicles: list[int], timeout_s: float = 10.0,
+                 keys=None):
+        """`keys`: a folder from `v2x-mass keys create` (authority.pub, vehicle-<id>.key/.cert),
+        or None for an unauthenticated run."""
         self.bus = bus
         self.run = run
         self.vehicles = vehicles
         self.timeout_s = timeout_s
-        self.mail = Mailbox(run, frozenset(vehicles))
+        self.signers = {}
+        verifier = None
+        if keys is not None:
+            from pathlib import Path
+
+            from . import security
+            keys = Path(keys)
+            verifier = security.Verifier(run, security.load_authority_public(keys / "authority.pub"))
+            self.signers = {v: security.load_signer(keys, run, v) for v in vehicles}
+        self.security = "ecdsa-p256" if keys is not None else "off"
+        self.mail = Mailbox(run, frozenset(vehicles), verifier)
         self.transport_faults = 0
         self._channel_counts: Counter = Counter()
         self._fallbacks: Counter = Counter()
@@ -197,9 +228,13 @@ class AgentProcess:
                                  m.encode(self._report(msg.episode)))
 
     def _publish_v2v(self, key: str, payload: bytes) -> None:
-        """To the bus for other processes, and straight into our own mailbox (the vehicles of
-        one process share a session; their exchange needs no network hop)."""
-        self.bus.publish(key, payload)
+        """To the bus for other processes (signed when the run is authenticated), and straight
+        into our own mailbox (co-hosted vehicles share a session: no network hop)."""
+        if self.signers:
+            vid = int(key.split("/")[2])
+            self.bus.publish(key, self.signers[vid].wrap(self.mail.episode, payload))
+        else:
+            self.bus.publish(key, payload)
         self.mail.on_v2v(key, payload)
 
     async def _realtime_usable(self, inbox, kind: str, senders, tick: int, sense) -> list:
@@ -230,6 +265,7 @@ class AgentProcess:
     def _report(self, episode: int) -> m.Report:
         """This episode's counters (rejections since the last report included)."""
         r = m.Report(sender=self.vehicles[0], episode=episode, vehicles=list(self.vehicles),
+                     security=self.security,
                      rejected=dict(self.mail.rejected), channel=dict(self._channel_counts),
                      fallbacks=dict(self._fallbacks), transport_faults=self.transport_faults)
         self.mail.rejected.clear()

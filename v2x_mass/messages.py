@@ -182,6 +182,7 @@ class Report(_World, tag="report"):
     channel: dict[str, int]
     fallbacks: dict[str, int]
     transport_faults: int
+    security: str = "off"
 
 
 class EpisodeEnd(_World, tag="episode_end"):

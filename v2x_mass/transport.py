@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import fnmatch
 import json
+import time
 from typing import Callable
 
 Handler = Callable[[str, bytes], None]
@@ -38,12 +39,21 @@ def zenoh_config(listen=(), connect=(), mode: str = "peer"):
 class ZenohBus:
     """A Zenoh session bridged to one asyncio loop."""
 
-    def __init__(self, listen=(), connect=(), mode: str = "peer", express: bool = True):
+    def __init__(self, listen=(), connect=(), mode: str = "peer", express: bool = True,
+                 connect_timeout_s: float = 30.0):
         import zenoh
 
         self._zenoh = zenoh
         self.loop = asyncio.get_running_loop()
-        self.session = zenoh.open(zenoh_config(listen, connect, mode))
+        deadline = time.monotonic() + connect_timeout_s
+        while True:               # a client fails at once while its router is not up yet
+            try:
+                self.session = zenoh.open(zenoh_config(listen, connect, mode))
+                break
+            except zenoh.ZError as e:
+                if mode != "client" or time.monotonic() > deadline:
+                    raise ConnectionError(f"cannot open a Zenoh {mode} session ({e})") from None
+                time.sleep(0.2)
         self._pubs: dict[str, object] = {}
         self.express = express          # no batching: a tick's messages are latency-bound
         self._entities: list = []

@@ -1,0 +1,127 @@
+"""Authenticated V2V: attacks on a real run over Zenoh, bad key material, replay windows."""
+
+import asyncio
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from v2x_mass import messages as m
+from v2x_mass import security
+
+CLI = [sys.executable, "-m", "tools.cli"]
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _run(args, timeout=300):
+    return subprocess.run(CLI + args, capture_output=True, text=True, timeout=timeout)
+
+
+def test_attacks_are_rejected_and_change_nothing(tmp_path):
+    run, port = "atk", _free_port()
+    keys, rogue = tmp_path / "keys", tmp_path / "rogue"
+    assert _run(["keys", "create", "--out", str(keys), "--run", run, "--vehicles", "0-8"]).returncode == 0
+    assert _run(["keys", "create", "--out", str(rogue), "--run", run, "--vehicles", "0-8"]).returncode == 0
+    ep = f"tcp/127.0.0.1:{port}"
+    world = subprocess.Popen(CLI + ["world", "--run", run, "--listen", ep, "--vehicles", "0-8",
+                                    "--seed", "3", "--json"], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    time.sleep(0.5)
+    agents = [subprocess.Popen(CLI + ["spawn", "--run", run, "--connect", ep, "--vehicles", g,
+                                      "--keys", str(keys)]) for g in ("0-3", "4-8")]
+
+    async def attack():
+        from cryptography.hazmat.primitives import serialization
+        from v2x_mass.transport import ZenohBus
+        bus = ZenohBus(connect=[ep], mode="client")
+        captured = []
+        bus.subscribe(m.key(run, 3, "state"), lambda k, p: captured.append(p))
+        try:
+            await asyncio.sleep(2.5)
+            assert captured, "no traffic to capture"
+            insider = security.load_signer(keys, run, 0)           # a compromised vehicle 0
+            outsider = security.load_signer(rogue, run, 5)         # a key outside the run
+            auth = serialization.load_pem_private_key((keys / "authority.key").read_bytes(), None)
+            k_old = security.new_key()
+            old_run = security.Signer("old-run", k_old, security.issue(auth, "old-run", 3, k_old))
+            forged = m.encode(m.SafeInput(sender=5, tick=10**6, seq=10**9, send_time=1.0,
+                                          accel=6.0, next_speed=40.0, steering=0.0))
+            env = security._dec_signed.decode(captured[-1])
+            tampered = security._enc.encode(security.Signed(
+                env.cert, env.episode, env.payload[:-1] + bytes([env.payload[-1] ^ 1]),
+                env.signature))
+            for _ in range(20):
+                bus.publish(m.key(run, 5, "safe_input"), insider.wrap(0, forged))
+                bus.publish(m.key(run, 3, "state"), captured[0])              # replay
+                bus.publish(m.key(run, 3, "state"), tampered)
+                bus.publish(m.key(run, 5, "safe_input"), outsider.wrap(0, forged))
+                bus.publish(m.key(run, 3, "state"), old_run.wrap(0, env.payload))
+                bus.publish(m.key(run, 3, "state"), env.payload)              # unsigned
+                await asyncio.sleep(0.1)
+        finally:
+            bus.close()
+    asyncio.run(attack())
+    out, err = world.communicate(timeout=240)
+    for a in agents:
+        assert a.wait(timeout=30) == 0
+    assert world.returncode == 0, err[-2000:]
+    doc = json.loads(out)
+    rej = doc["runtime"]["rejected"]
+    for reason in ("sender-not-certified", "bad-signature", "bad-certificate", "wrong-run",
+                   "unsigned"):
+        assert rej.get(reason, 0) > 0, rej
+    assert rej.get("replay", 0) + rej.get("stale-seq", 0) > 0, rej
+    assert doc["runtime"]["security"] == "ecdsa-p256"
+    assert doc["episodes"][0]["collisions"] == 0
+    ref = json.loads(_run(["simulate", "--seed", "3", "--shield", "mass", "--policy", "best",
+                           "--json"]).stdout)
+    assert doc["episodes"][0]["digest"] == ref["episodes"][0]["digest"]
+
+
+def test_run_is_secure_by_default_and_says_so():
+    on = json.loads(_run(["run", "--seed", "4", "--processes", "2", "--policy", "random",
+                          "--json"]).stdout)
+    off = json.loads(_run(["run", "--seed", "4", "--processes", "2", "--policy", "random",
+                           "--insecure", "--json"]).stdout)
+    assert on["runtime"]["security"] == "ecdsa-p256" and off["runtime"]["security"] == "off"
+    assert on["episodes"][0]["digest"] == off["episodes"][0]["digest"]
+
+
+def test_bad_key_material_is_one_line_exit_2(tmp_path):
+    keys = tmp_path / "k"
+    assert _run(["keys", "create", "--out", str(keys), "--run", "r", "--vehicles", "0-1"]).returncode == 0
+    expired = tmp_path / "old"
+    assert _run(["keys", "create", "--out", str(expired), "--run", "r", "--vehicles", "0",
+                 "--validity", "-30"]).returncode == 0
+    (tmp_path / "corrupt").mkdir()
+    for f in ("authority.pub", "vehicle-0.key", "vehicle-0.cert"):
+        (tmp_path / "corrupt" / f).write_bytes((keys / f).read_bytes()[:20])
+    cases = [(tmp_path / "missing", "not found"), (tmp_path / "corrupt", "corrupt"),
+             (expired, "expired")]
+    for folder, needle in cases:
+        p = _run(["spawn", "--run", "r", "--connect", "tcp/127.0.0.1:9", "--vehicles", "0",
+                  "--keys", str(folder)], timeout=60)
+        assert p.returncode == 2 and needle in p.stderr and p.stderr.count("\n") == 1, p.stderr
+    p = _run(["keys", "inspect", str(keys / "vehicle-1.cert"), "--json"])
+    assert json.loads(p.stdout)[0]["vehicle"] == 1
+
+
+def test_verifier_unit_rejections():
+    auth, k = security.new_key(), security.new_key()
+    cert = security.issue(auth, "r", 2, k)
+    signer = security.Signer("r", k, cert)
+    v = security.Verifier("r", auth.public_key())
+    assert v.unwrap(signer.wrap(0, b"hello"), 0) == (2, b"hello")
+    with pytest.raises(security.RejectedMessage, match="replay"):
+        v.unwrap(signer.wrap(0, b"hello"), 1)
+    with pytest.raises(security.RejectedMessage, match="expired"):
+        v.unwrap(signer.wrap(0, b"hello"), 0, now=time.time() + 10 * 24 * 3600)
