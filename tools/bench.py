@@ -99,7 +99,8 @@ def mean_joint_gap(n_episodes: int = 2, seed: int = 700) -> dict:
 def bench_runtime(episodes: int = 1) -> dict:
     """11 agents. Real-time mode: tick resolution latency, from the tick's start until every
     CAV's command (its safe input) is in, with all agents in one process and with one process
-    per agent. Lockstep: episode wall time against the in-process runner, same seeds."""
+    per agent, each with and without signed messages. Lockstep: episode wall time against the
+    in-process runner, same seeds. Also the cost of one signature and one verification."""
     import asyncio
     import os
 
@@ -118,24 +119,41 @@ def bench_runtime(episodes: int = 1) -> dict:
     inproc = (time.perf_counter() - t0) / len(seeds)
     out["inprocess_episode_s"] = inproc
 
-    def once(groups, realtime):
+    def once(groups, realtime, secure=False):
+        import shutil
+        import tempfile
+        from pathlib import Path
+
+        from v2x_mass import security
         port = rt.free_port()
         run_id = os.urandom(4).hex()
         ep = f"tcp/127.0.0.1:{port}"
-        doc = asyncio.run(rt.world_main(
-            config, "rule", seeds, run_id, [ep], [], vehicles, 10.0,
-            start_agents=lambda: rt.spawn_agents(run_id, ep, groups, 10.0), realtime=realtime))
+        keys = None
+        if secure:
+            keys = tempfile.mkdtemp(prefix="v2x-mass-bench-")
+            security.write_keys(Path(keys), run_id, vehicles)
+        try:
+            doc = asyncio.run(rt.world_main(
+                config, "rule", seeds, run_id, [ep], [], vehicles, 10.0,
+                start_agents=lambda: rt.spawn_agents(run_id, ep, groups, 10.0, keys),
+                realtime=realtime))
+        finally:
+            if keys:
+                shutil.rmtree(keys, ignore_errors=True)
         return doc["runtime"]
 
     for label, groups in (("one_process", [vehicles]), ("process_per_agent", [[v] for v in vehicles])):
-        r = once(groups, True)
-        out[f"realtime_{label}"] = {k: r[k] for k in ("tick_latency_p50_ms", "tick_latency_p99_ms",
-                                                      "late_commands", "overruns")}
+        for secure in (False, True):
+            r = once(groups, True, secure)
+            out[f"realtime_{label}" + ("_secure" if secure else "")] = {
+                k: r[k] for k in ("tick_latency_p50_ms", "tick_latency_p99_ms", "late_commands",
+                                  "overruns", "security")}
         r = once(groups, False)
         out[f"lockstep_{label}"] = {"episode_s": r["wall_s"] / len(seeds),
                                     "ratio_to_inprocess": r["wall_s"] / len(seeds) / inproc,
                                     "tick_latency_p50_ms": r["tick_latency_p50_ms"],
                                     "tick_latency_p99_ms": r["tick_latency_p99_ms"]}
+    out.update(crypto_costs())
     out["tick_latency_p50_ms"] = out["realtime_one_process"]["tick_latency_p50_ms"]
     out["tick_latency_p99_ms"] = out["realtime_one_process"]["tick_latency_p99_ms"]
     return out
@@ -188,3 +206,34 @@ def bench_seek(hours: float = 1.0, seeks: int = 50, path: str = "runs/bench-seek
             "episodes": episodes, "messages": rec.count, "file_mb": p.stat().st_size / 1e6,
             "made_in_s": made_s, "seeks": seeks, "seek_p50_ms": float(np.median(lat)),
             "seek_p99_ms": float(np.percentile(lat, 99))}
+
+
+def crypto_costs(n: int = 2000) -> dict:
+    """Median cost of signing and verifying one V2V envelope (ECDSA P-256), and of Ed25519."""
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from v2x_mass import messages as m
+    from v2x_mass import security
+
+    auth, k = security.new_key(), security.new_key()
+    signer = security.Signer("b", k, security.issue(auth, "b", 1, k))
+    ver = security.Verifier("b", auth.public_key())
+    payload = m.encode(m.SafeInput(sender=1, tick=5, seq=9, send_time=0.3, accel=1.0,
+                                   next_speed=20.0, steering=0.0))
+    env = signer.wrap(0, payload)
+    ver.unwrap(env, 0)
+
+    def med(fn):
+        ts = []
+        for _ in range(n):
+            t0 = time.perf_counter_ns()
+            fn()
+            ts.append(time.perf_counter_ns() - t0)
+        return float(np.median(ts)) / 1000.0
+    ed = Ed25519PrivateKey.generate()
+    sig = ed.sign(payload)
+    return {"sign_us": med(lambda: signer.wrap(0, payload)),
+            "verify_us": med(lambda: ver.unwrap(env, 0)),
+            "ed25519_sign_us": med(lambda: ed.sign(payload)),
+            "ed25519_verify_us": med(lambda: ed.public_key().verify(sig, payload)),
+            "envelope_bytes": len(env), "payload_bytes": len(payload)}
