@@ -126,7 +126,7 @@ def test_recorder_killed_mid_run_leaves_a_readable_file(tmp_path):
     rec = subprocess.Popen(CLI + ["record", "--run", "killrec", "--connect", ep, str(path)])
     agents = subprocess.Popen(CLI + ["spawn", "--run", "killrec", "--connect", ep,
                                      "--vehicles", "0-8"])
-    time.sleep(4.0)
+    time.sleep(8.0)
     rec.send_signal(signal.SIGKILL)
     rec.wait(timeout=10)
     assert world.wait(timeout=120) == 0 and agents.wait(timeout=60) == 0

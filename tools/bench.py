@@ -194,18 +194,27 @@ def bench_seek(hours: float = 1.0, seeks: int = 50, path: str = "runs/bench-seek
     from mcap.reader import make_reader
     span_ns = int(episodes * (TICKS_PER_EPISODE * DT_S + 1.0) * 1e9)
     rng = np.random.default_rng(0)
-    lat = []
+    lat, warm = [], []
     for t in rng.integers(0, span_ns, size=seeks):
         s0 = time.perf_counter()
-        with p.open("rb") as fh:
+        with p.open("rb") as fh:            # open the file, read its index, seek
             r = make_reader(fh)
-            next(r.iter_messages(start_time=int(t)), None)
+            next(r.iter_messages(starting_at=int(t)), None)
         lat.append((time.perf_counter() - s0) * 1000.0)
-    lat = np.array(lat)
+    with p.open("rb") as fh:                # seeks in a recording already open (as replay does)
+        r = make_reader(fh)
+        r.get_summary()
+        for t in rng.integers(0, span_ns, size=seeks):
+            s0 = time.perf_counter()
+            next(r.iter_messages(starting_at=int(t)), None)
+            warm.append((time.perf_counter() - s0) * 1000.0)
+    lat, warm = np.array(lat), np.array(warm)
     return {"recording": str(p), "virtual_hours": episodes * TICKS_PER_EPISODE * DT_S / 3600,
             "episodes": episodes, "messages": rec.count, "file_mb": p.stat().st_size / 1e6,
             "made_in_s": made_s, "seeks": seeks, "seek_p50_ms": float(np.median(lat)),
-            "seek_p99_ms": float(np.percentile(lat, 99))}
+            "seek_p99_ms": float(np.percentile(lat, 99)),
+            "seek_open_reader_p50_ms": float(np.median(warm)),
+            "seek_open_reader_p99_ms": float(np.percentile(warm, 99))}
 
 
 def crypto_costs(n: int = 2000) -> dict:

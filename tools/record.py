@@ -4,7 +4,7 @@ A recorder is one more Zenoh subscriber on `v2x/<run>/**`. It writes one MCAP ch
 the exact wire bytes (message encoding `msgpack`), a JSON schema per message kind (from the
 msgspec Structs), log time = the message's virtual time, and the run's metadata (seeds, fault
 spec, policy, shield, versions). Bytes that do not decode are recorded too, on their key, with the
-schema `raw`: a recording shows what was on the wire. Chunks are small (64 KiB), so a recorder
+schema `raw`: a recording shows what was on the wire. Chunks are 256 KiB, so a recorder
 killed mid-run leaves a file readable up to its last complete chunk.
 """
 
@@ -18,7 +18,7 @@ import msgspec
 from v2x_mass import messages as m
 from v2x_mass.dynamics import DT_S
 
-CHUNK_BYTES = 64 * 1024
+CHUNK_BYTES = 256 * 1024
 KINDS = {"state": m.State, "safe_input": m.SafeInput, "gparam": m.GParam,
          "sense_batch": m.SenseBatch, "command": m.Command, "episode_start": m.EpisodeStart,
          "ready": m.Ready, "report": m.Report, "episode_end": m.EpisodeEnd,
