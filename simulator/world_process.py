@@ -36,6 +36,16 @@ def observed_msg(o) -> m.ObservedMsg:
                          o.width, o.is_cav, o.age_ticks)
 
 
+class _Gone:
+    """Vehicles without a live agent: dead (liveliness lost) or never hosted by any agent."""
+
+    def __init__(self, server):
+        self.server = server
+
+    def __contains__(self, vid: int) -> bool:
+        return vid in self.server.mail.dead or vid not in self.server.alive
+
+
 def dead_vehicle_command(world, i: int) -> tuple[float, float]:
     """Fail-safe of a vehicle whose agent is gone: full braking, keep the current lane."""
     lane = int(world.lane[i])
@@ -52,6 +62,7 @@ class WorldServer:
         self.policy = policy
         self.timeout_s = timeout_s
         self.mail = Mailbox(run)
+        self.gone = _Gone(self)
         self.commands: dict[tuple[int, int], m.Command] = {}    # (tick, vehicle) -> command
         self.ready: set[tuple[int, int]] = set()
         self.reports: dict[int, list] = {}
@@ -101,7 +112,7 @@ class WorldServer:
         self._control(m.EpisodeStart(run=self.run, episode=index, seed=seed, cavs=list(w.cav_ids),
                                      shield=self.config.shield, faults=spec.text,
                                      sensing_range=self.config.sensing_range, policy=self.policy))
-        await self.mail.wait(lambda: all((index, i) in self.ready or i in self.mail.dead
+        await self.mail.wait(lambda: all((index, i) in self.ready or i in self.gone
                                          for i in w.cav_ids), self.timeout_s)
         next_start = time.time()
         gc.collect()
@@ -114,7 +125,7 @@ class WorldServer:
 
         def reported():
             done = {v for r in self.reports.get(index, []) for v in r.vehicles}
-            return all(i in done or i in self.mail.dead for i in w.cav_ids)
+            return all(i in done or i in self.gone for i in w.cav_ids)
         await self.mail.wait(reported, self.timeout_s)
         return ep.finish()
 
@@ -128,10 +139,10 @@ class WorldServer:
             deadline = t0 + spec.deadline if self.realtime else 0.0
             sensed = ep.begin_tick()
             obs = ep.observations() if tick % TICKS_PER_DECISION == 0 else None
-            live = [i for i in w.cav_ids if i not in self.mail.dead]
+            live = [i for i in w.cav_ids if i not in self.gone]
             senses = []
             for k, i in enumerate(w.cav_ids):
-                if i in self.mail.dead:
+                if i in self.gone:
                     continue
                 o = None if obs is None else obs[k].astype(np.float64).tolist()
                 senses.append(m.Sense(
@@ -141,7 +152,7 @@ class WorldServer:
             self.bus.publish(m.key(self.run, "world", "sense"),
                              m.encode(m.SenseBatch(tick=tick, senses=senses)))
             wait_s = max(0.0, deadline - time.time()) if self.realtime else self.timeout_s
-            ok = await self.mail.wait(lambda: all((tick, i) in self.commands or i in self.mail.dead
+            ok = await self.mail.wait(lambda: all((tick, i) in self.commands or i in self.gone
                                                   for i in live), wait_s)
             if ok:
                 self.tick_latency_ms.append((time.time() - t0) * 1000.0)

@@ -295,6 +295,7 @@ class AgentProcess:
             own = observed(sense.own)
             state = core.sense(tick, own, [observed(o) for o in sense.seen])
             self._publish_v2v(m.key(run, vid, "state"), m.encode(state))
+            live = set(sense.live)          # a CAV without a live agent sends nothing
             others = [j for j in sense.live if j != vid]
             realtime = sense.deadline_unix > 0.0
             wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
@@ -320,7 +321,8 @@ class AgentProcess:
             wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
             if parents and not await mail.wait(
                     lambda: all((("safe_input", p, tick) in mail.v2v and ("gparam", p, tick) in mail.v2v)
-                                or p in mail.dead for p in parents), wait_s) and not realtime:
+                                or p in mail.dead or p not in live for p in parents), wait_s) \
+                    and not realtime:
                 self.transport_faults += 1
                 log.error("vehicle %d: parent inputs of tick %d missing", vid, tick)
             for kind in ("safe_input", "gparam"):
