@@ -160,22 +160,58 @@ def bench_runtime(episodes: int = 1) -> dict:
 
 
 def bench_seek(hours: float = 1.0, seeks: int = 50, path: str = "runs/bench-seek.mcap") -> dict:
-    """Seek latency in a recording of `hours` of virtual time. The recording is made in-process:
-    dense episodes (MASS, random policy, seeds 0, 1, ...), every V2V message the cores emit
-    written through the same Recorder as a live run (one channel per key, exact bytes)."""
-    import json as _json
+    """Seek latency in a recording of `hours` of virtual time. The recording is made in-process
+    (and reused when it exists): dense episodes (MASS, random policy, seeds 0, 1, ...), every
+    V2V message the cores emit written through the same Recorder as a live run."""
     from pathlib import Path
 
-    from simulator.runner import Episode, EpisodeConfig
-    from tools.record import Recorder
-    from v2x_mass import messages as m
+    from mcap.reader import make_reader
+
     from v2x_mass.dynamics import TICKS_PER_EPISODE, DT_S
-    from v2x_mass.policy import RandomPolicy
 
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     episodes = max(1, int(round(hours * 3600 / (TICKS_PER_EPISODE * DT_S))))
+    stamp = p.with_suffix(".episodes")
     t0 = time.perf_counter()
+    reused = p.is_file() and stamp.is_file() and stamp.read_text() == str(episodes)
+    if not reused:
+        _make_seek_recording(p, episodes)
+        stamp.write_text(str(episodes))
+    made_s = time.perf_counter() - t0
+    span_ns = int(episodes * (TICKS_PER_EPISODE * DT_S + 1.0) * 1e9)
+    rng = np.random.default_rng(0)
+    lat, warm = [], []
+    for t in rng.integers(0, span_ns, size=seeks):
+        s0 = time.perf_counter()
+        with p.open("rb") as fh:            # open the file, read its index, seek
+            r = make_reader(fh)
+            next(r.iter_messages(starting_at=int(t)), None)
+        lat.append((time.perf_counter() - s0) * 1000.0)
+    with p.open("rb") as fh:                # seeks in a recording already open (as replay does)
+        r = make_reader(fh)
+        messages = sum(s.message_count for s in [r.get_summary().statistics])
+        for t in rng.integers(0, span_ns, size=seeks):
+            s0 = time.perf_counter()
+            next(r.iter_messages(starting_at=int(t)), None)
+            warm.append((time.perf_counter() - s0) * 1000.0)
+    lat, warm = np.array(lat), np.array(warm)
+    return {"recording": str(p), "virtual_hours": episodes * TICKS_PER_EPISODE * DT_S / 3600,
+            "episodes": episodes, "messages": messages, "reused": reused,
+            "file_mb": p.stat().st_size / 1e6, "made_in_s": made_s, "seeks": seeks,
+            "seek_p50_ms": float(np.median(lat)), "seek_p99_ms": float(np.percentile(lat, 99)),
+            "seek_open_reader_p50_ms": float(np.median(warm)),
+            "seek_open_reader_p99_ms": float(np.percentile(warm, 99))}
+
+
+def _make_seek_recording(p, episodes: int) -> None:
+    import json as _json
+
+    from simulator.runner import Episode, EpisodeConfig
+    from tools.record import Recorder
+    from v2x_mass import messages as m
+    from v2x_mass.policy import RandomPolicy
+
     rec = Recorder(p, {"run": "bench", "seeds": _json.dumps(list(range(episodes))),
                        "shield": "mass", "policy": "random"})
     for e in range(episodes):
@@ -190,31 +226,6 @@ def bench_seek(hours: float = 1.0, seeks: int = 50, path: str = "runs/bench-seek
         while not ep.done:
             ep.step_decision({i: pols[i].act(None) for i in ep.world.cav_ids})
     rec.close()
-    made_s = time.perf_counter() - t0
-    from mcap.reader import make_reader
-    span_ns = int(episodes * (TICKS_PER_EPISODE * DT_S + 1.0) * 1e9)
-    rng = np.random.default_rng(0)
-    lat, warm = [], []
-    for t in rng.integers(0, span_ns, size=seeks):
-        s0 = time.perf_counter()
-        with p.open("rb") as fh:            # open the file, read its index, seek
-            r = make_reader(fh)
-            next(r.iter_messages(starting_at=int(t)), None)
-        lat.append((time.perf_counter() - s0) * 1000.0)
-    with p.open("rb") as fh:                # seeks in a recording already open (as replay does)
-        r = make_reader(fh)
-        r.get_summary()
-        for t in rng.integers(0, span_ns, size=seeks):
-            s0 = time.perf_counter()
-            next(r.iter_messages(starting_at=int(t)), None)
-            warm.append((time.perf_counter() - s0) * 1000.0)
-    lat, warm = np.array(lat), np.array(warm)
-    return {"recording": str(p), "virtual_hours": episodes * TICKS_PER_EPISODE * DT_S / 3600,
-            "episodes": episodes, "messages": rec.count, "file_mb": p.stat().st_size / 1e6,
-            "made_in_s": made_s, "seeks": seeks, "seek_p50_ms": float(np.median(lat)),
-            "seek_p99_ms": float(np.percentile(lat, 99)),
-            "seek_open_reader_p50_ms": float(np.median(warm)),
-            "seek_open_reader_p99_ms": float(np.percentile(warm, 99))}
 
 
 def crypto_costs(n: int = 2000) -> dict:
