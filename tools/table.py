@@ -12,15 +12,28 @@ from simulator import controllers
 
 
 def _evaluate(job):
+    """(controller, seed, metrics) of one actor; cached beside the actor (keyed by its bytes)."""
+    import hashlib
+    import json
+
     from simulator.mappo import evaluate_actor
     name, seed, path, episodes = job
+    digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+    cache = Path(path).with_name(f"{Path(path).stem}.eval-{episodes}-{digest}.json")
+    if cache.is_file():
+        return name, seed, json.loads(cache.read_text())
     ms = evaluate_actor(Path(path), controllers.get(name).shield, episodes, seed=0)
-    return name, seed, {
+    result = {
         "min_headway_s": min(m.min_headway_s for m in ms),
         "mean_speed_mps": float(np.mean([m.mean_speed_mps for m in ms])),
         "merge_percent": float(np.mean([m.merge_percent for m in ms])),
         "collisions": int(sum(m.collisions for m in ms)),
     }
+    try:
+        cache.write_text(json.dumps(result))
+    except OSError:
+        pass                      # a read-only location (bundled policies): no cache
+    return name, seed, result
 
 
 def find_actors(runs: Path) -> list[tuple[str, int, Path]]:
