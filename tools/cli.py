@@ -642,7 +642,7 @@ def cmd_diff(args) -> int:
 
     def speed(msgs):
         from v2x_mass import messages as mm
-        v = [mm.decode(d).speed for k, d in msgs.items() if k[1].endswith("/state")]
+        v = [mm.decode(d).speed for k, d in msgs.items() if k[1].endswith("state")]
         return sum(v) / len(v) if v else 0.0
     doc = {"messages_a": len(a), "messages_b": len(b), "first_divergence": first,
            "mean_state_speed_delta_mps": speed(b) - speed(a)}

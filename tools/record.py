@@ -1,7 +1,8 @@
 """Recording and replay of a run's messages in MCAP (the format of ROS 2 bags and Foxglove).
 
 A recorder is one more Zenoh subscriber on `v2x/<run>/**`. It writes one MCAP channel per key,
-the exact wire bytes (message encoding `msgpack`), a JSON schema per message kind (from the
+the exact wire bytes (message encoding `msgpack`; in a secure run the signed envelope, read
+through to the message inside for inspect, verify and diff), a JSON schema per message kind (from the
 msgspec Structs), log time = the message's virtual time, and the run's metadata (seeds, fault
 spec, policy, shield, versions). Bytes that do not decode are recorded too, on their key, with the
 schema `raw`: a recording shows what was on the wire. Chunks are 256 KiB, so a recorder
@@ -17,6 +18,7 @@ import msgspec
 
 from v2x_mass import messages as m
 from v2x_mass.dynamics import DT_S
+from v2x_mass.security import inner_payload
 
 CHUNK_BYTES = 256 * 1024
 KINDS = {"state": m.State, "safe_input": m.SafeInput, "gparam": m.GParam,
@@ -41,7 +43,9 @@ def versions() -> dict[str, str]:
 
 
 def classify(payload: bytes) -> tuple[str, float | None, int | None]:
-    """(kind, virtual time [s] or None, episode-relative tick or None) of a wire payload."""
+    """(kind, virtual time [s] or None, episode-relative tick or None) of a wire payload
+    (a signed envelope is classified by the message inside it)."""
+    payload = inner_payload(payload)
     try:
         msg = m.decode(payload)
         return type(msg).__struct_config__.tag, msg.send_time, msg.tick
@@ -151,6 +155,7 @@ def v2v_messages(records) -> dict[tuple[int, str, int, int], bytes]:
         if kind == "episode_start":
             episode += 1
         if kind in ("state", "safe_input", "gparam"):
+            data = inner_payload(data)
             msg = m.decode(data)
             out[(episode, "/".join(key.split("/")[2:]), msg.tick, msg.seq)] = data
     return out
@@ -218,7 +223,7 @@ def headway_events(records, tau_s: float = 0.5) -> list[dict]:
         if kind == "episode_start":
             episode += 1
         elif kind == "state":
-            st = m.decode(data)
+            st = m.decode(inner_payload(data))
             by_tick.setdefault((episode, st.tick), []).append(st)
     for (episode, tick), states in sorted(by_tick.items()):
         for s in states:
@@ -253,6 +258,7 @@ def export_json(src: str | Path, dst: str | Path) -> int:
         for key, kind, log_ns, data in records:
             if kind not in KINDS:
                 continue
+            data = inner_payload(data)
             msg = m.decode(data) if kind in ("state", "safe_input", "gparam") else m.decode_world(data)
             ch = channels.get(key)
             if ch is None:

@@ -135,6 +135,14 @@ class Verifier:
         return body.vehicle, env.payload
 
 
+def inner_payload(data: bytes) -> bytes:
+    """The message inside a signed envelope (not verified), or `data` itself if unsigned."""
+    try:
+        return _dec_signed.decode(data).payload
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return data
+
+
 class RejectedMessage(Exception):
     def __init__(self, reason: str):
         super().__init__(reason)
