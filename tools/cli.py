@@ -395,7 +395,8 @@ def _emit(doc: dict, args, title: str) -> None:
     if rt:
         print(f"tick resolution latency: p50 {rt['tick_latency_p50_ms']:.2f} ms, "
               f"p99 {rt['tick_latency_p99_ms']:.2f} ms; fallbacks {rt['fallbacks']}; "
-              f"rejected {rt['rejected']}; transport faults {rt['transport_faults']}")
+              f"rejected {rt['rejected']}; transport faults {rt['transport_faults']}; "
+              f"security {rt.get('security', 'off')}")
 
 
 def cmd_spawn(args) -> int:
