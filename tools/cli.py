@@ -513,6 +513,8 @@ def cmd_table(args) -> int:
 
     if args.runs:
         actors = table.find_actors(Path(args.runs))
+        if actors:
+            table.plot_over_seeds(Path(args.runs))
     else:
         actors = []
         for p in sorted(BUNDLED_DIR.glob("*.npz")):

@@ -80,3 +80,54 @@ def markdown(doc: dict) -> str:
             f" | {r['merge_percent']:.2f} ({r['merge_percent_se']:.2f}) | {r['collisions']} | "
             f"{p['min_headway_s']:.2f} / {p['mean_speed_mps']:.2f} / {p['merge_percent']:.2f} |")
     return "\n".join(lines)
+
+
+def plot_over_seeds(runs: Path) -> list[Path]:
+    """learning-over-seeds.png (mean speed and merging, mean ± std over seeds, per controller)
+    and headway-over-seeds.png (min headway per update) in `runs` (the paper's Fig. 6/7 kinds)."""
+    import csv
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = {}
+    for name in controllers.CONTROLLERS:
+        per_seed = []
+        for d in sorted(runs.glob(f"{name}-s*")):
+            f = d / "metrics.csv"
+            if f.is_file() and d.name[len(name) + 2:].isdigit():
+                rows = list(csv.DictReader(f.open()))
+                if rows:
+                    per_seed.append(rows)
+        if per_seed:
+            n = min(len(r) for r in per_seed)
+            curves[name] = {k: np.array([[float(r[i][k]) for i in range(n)] for r in per_seed])
+                            for k in ("episodes", "speed", "merge", "min_headway")}
+    out = []
+    for fname, keys in (("learning-over-seeds.png", (("speed", "mean speed [m/s]"),
+                                                     ("merge", "merging [%]"))),
+                        ("headway-over-seeds.png", (("min_headway", "min time headway [s]"),))):
+        fig, axs = plt.subplots(1, len(keys), figsize=(6 * len(keys), 3.6), squeeze=False)
+        for ax, (key, label) in zip(axs[0], keys):
+            for name, c in curves.items():
+                x = c["episodes"][0]
+                y = c[key]
+                k = 5                                  # smooth over 5 updates
+                ker = np.ones(k) / k
+                mean = np.convolve(y.mean(axis=0), ker, mode="valid")
+                std = np.convolve(y.std(axis=0), ker, mode="valid")
+                x = x[k // 2: k // 2 + len(mean)]
+                ax.plot(x, mean, label=controllers.get(name).paper_row)
+                ax.fill_between(x, mean - std, mean + std, alpha=0.15)
+            if key == "min_headway":
+                ax.axhline(0.5, color="k", ls="--", lw=0.8)
+                ax.set_ylim(-1.0, 1.5)
+            ax.set_xlabel("training episodes")
+            ax.set_ylabel(label)
+        axs[0][-1].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(runs / fname, dpi=100)
+        plt.close(fig)
+        out.append(runs / fname)
+    return out
