@@ -83,16 +83,17 @@ def test_replay_republishes_onto_zenoh(recordings, tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     ep = f"tcp/127.0.0.1:{port}"
-    replay = subprocess.Popen(CLI + ["replay", str(recordings["clean"]), "--listen", ep, "--rate",
-                                     "0", "--json"], stdout=subprocess.PIPE, text=True)
-    time.sleep(0.7)
-    copy = tmp_path / "copy.mcap"
     run = json.loads(_run(["inspect", str(recordings["clean"]), "--json"]).stdout)["metadata"]["run"]["run"]
-    rec = subprocess.run(CLI + ["record", "--run", run, "--connect", ep, str(copy)],
-                         capture_output=True, text=True, timeout=120)
-    out, _ = replay.communicate(timeout=120)
-    assert rec.returncode == 0 and replay.returncode == 0
-    sent = json.loads(out)["published"]
+    copy = tmp_path / "copy.mcap"
+    # the recorder first: a client retries until the replay's router listens
+    rec = subprocess.Popen(CLI + ["record", "--run", run, "--connect", ep, str(copy)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.0)
+    replay = subprocess.run(CLI + ["replay", str(recordings["clean"]), "--listen", ep, "--rate",
+                                   "0", "--json"], capture_output=True, text=True, timeout=180)
+    rec.wait(timeout=60)
+    assert rec.returncode == 0 and replay.returncode == 0, replay.stderr
+    sent = json.loads(replay.stdout)["published"]
     got = json.loads(_run(["inspect", str(copy), "--json"]).stdout)["messages"]
     assert got == sent > 0
 

@@ -178,7 +178,7 @@ async def replay_main(records, listen: list[str], connect: list[str], rate: floa
     bus = ZenohBus(listen=listen, connect=connect, mode="router" if listen else "client")
     sent = 0
     try:
-        await asyncio.sleep(1.5)           # let subscribers connect
+        await asyncio.sleep(2.0)           # let subscribers connect
         t0_log = t0_wall = None
         for key, kind, log_ns, data in records:
             _, _, tick = classify(data)
