@@ -634,21 +634,8 @@ def cmd_inspect(args) -> int:
 
 def cmd_diff(args) -> int:
     from tools import record
-    a = record.v2v_messages(record.read(args.a)[1])
-    b = record.v2v_messages(record.read(args.b)[1])
-    first = None
-    for k in sorted(set(a) | set(b)):
-        if a.get(k) != b.get(k):
-            first = {"episode": k[0], "key": k[1], "tick": k[2], "seq": k[3],
-                     "in_a": k in a, "in_b": k in b}
-            break
-
-    def speed(msgs):
-        from v2x_mass import messages as mm
-        v = [mm.decode(d).speed for k, d in msgs.items() if k[1].endswith("state")]
-        return sum(v) / len(v) if v else 0.0
-    doc = {"messages_a": len(a), "messages_b": len(b), "first_divergence": first,
-           "mean_state_speed_delta_mps": speed(b) - speed(a)}
+    doc = record.diff(args.a, args.b)
+    first = doc["first_divergence"]
     print(json.dumps(doc) if args.json else
           ("identical" if first is None else f"first divergent message: {first}") +
           f"; mean State speed delta {doc['mean_state_speed_delta_mps']:+.3f} m/s")

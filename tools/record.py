@@ -192,6 +192,27 @@ def resimulate(meta: dict) -> dict[tuple[int, str, int, int], bytes]:
     return out
 
 
+def first_divergence(a: dict, b: dict, name_a: str, name_b: str) -> dict | None:
+    """The first (episode, key, tick, seq) at which two V2V message sets differ, or None."""
+    for k in sorted(set(a) | set(b)):
+        if a.get(k) != b.get(k):
+            return {"episode": k[0], "key": k[1], "tick": k[2], "seq": k[3],
+                    name_a: k in a, name_b: k in b}
+    return None
+
+
+def diff(path_a: str | Path, path_b: str | Path) -> dict:
+    """First divergent V2V message of two recordings, and the mean State speed delta."""
+    a, b = v2v_messages(read(path_a)[1]), v2v_messages(read(path_b)[1])
+
+    def speed(msgs):
+        v = [m.decode(d).speed for k, d in msgs.items() if k[1].endswith("state")]
+        return sum(v) / len(v) if v else 0.0
+    return {"messages_a": len(a), "messages_b": len(b),
+            "first_divergence": first_divergence(a, b, "in_a", "in_b"),
+            "mean_state_speed_delta_mps": speed(b) - speed(a)}
+
+
 def verify(path: str | Path) -> dict:
     """Re-simulate from the recorded settings; compare every V2V message bit for bit."""
     meta, records, complete = read(path)
@@ -199,12 +220,7 @@ def verify(path: str | Path) -> dict:
         raise RecordingError(f"{path}: no run metadata to re-simulate from")
     rec = v2v_messages(records)
     sim = resimulate(meta)
-    mismatch = None
-    for k in sorted(set(rec) | set(sim)):
-        if rec.get(k) != sim.get(k):
-            mismatch = {"episode": k[0], "key": k[1], "tick": k[2], "seq": k[3],
-                        "in_recording": k in rec, "in_resimulation": k in sim}
-            break
+    mismatch = first_divergence(rec, sim, "in_recording", "in_resimulation")
     return {"messages": len(rec), "resimulated": len(sim), "complete": complete,
             "identical": mismatch is None and len(rec) == len(sim), "first_mismatch": mismatch}
 
