@@ -1,8 +1,9 @@
 """The world as a process: the highway-env world behind a per-tick barrier over a bus.
 
 Per tick it publishes every live CAV's `Sense` (own state, sensed vehicles, the policy
-observation on decision ticks, the list of live CAVs) in one `SenseBatch`, waits until every live CAV's `Command`
-of the tick has arrived, and integrates. The same `Episode` code as the in-process runner does
+observation on decision ticks, the list of live CAVs) in one `SenseBatch`, waits until every
+live CAV's `Command` of the tick has arrived (in one `CommandBatch` per agent process), and
+integrates. The same `Episode` code as the in-process runner does
 the sensing, stepping and metrics, so both modes give the same digest.
 
 In real-time mode ticks start every 1/15 s of wall time; Sense carries the tick's wall deadline
@@ -29,11 +30,6 @@ from v2x_mass.dynamics import A_MIN_MPS2, DT_S, TICKS_PER_DECISION
 from v2x_mass.agent import Mailbox
 
 from .runner import Episode, EpisodeConfig
-
-
-def observed_msg(o) -> m.ObservedMsg:
-    return m.ObservedMsg(o.id, o.x, o.y, o.heading, o.speed, o.course, o.lane, o.length,
-                         o.width, o.is_cav, o.age_ticks)
 
 
 class _Gone:
@@ -67,7 +63,8 @@ class WorldServer:
         self.ready: set[tuple[int, int]] = set()
         self.reports: dict[int, list] = {}
         self.alive: set[int] = set()
-        self.tick_latency_ms: list[float] = []
+        self.tick_latency_ms: list[float] = []   # tick start -> every live CAV's command in
+        self.sense_latency_ms: list[float] = []  # tick start -> the SenseBatch published
         self.transport_faults = 0
         self.dead_rule_ticks = 0
         self.realtime = realtime          # wall-clock 15 Hz ticks with wall deadlines
@@ -77,6 +74,8 @@ class WorldServer:
         bus.subscribe(m.key(run, "world", "ready", "*"), self._on_world)
         bus.subscribe(m.key(run, "world", "report", "*"), self._on_world)
         bus.watch_liveliness(m.key(run, "alive", "*"), self._on_alive)
+        self._sense_key = m.key(run, "world", "sense")
+        bus.prepare([self._sense_key, m.key(run, "world", "control")])
 
     def _on_alive(self, key: str, alive: bool) -> None:
         vid = int(key.rsplit("/", 1)[1])
@@ -91,8 +90,9 @@ class WorldServer:
         sender = key.rsplit("/", 1)[1]
         if getattr(msg, "sender", None) is None or str(msg.sender) != sender:
             return self.mail.reject("sender-mismatch", key)
-        if isinstance(msg, m.Command):
-            self.commands[(msg.tick, msg.sender)] = msg
+        if isinstance(msg, m.CommandBatch):
+            for c in msg.commands:
+                self.commands[(c.tick, c.sender)] = c
         elif isinstance(msg, m.Ready):
             self.ready.add((msg.episode, msg.sender))
         elif isinstance(msg, m.Report):
@@ -114,11 +114,10 @@ class WorldServer:
                                      sensing_range=self.config.sensing_range, policy=self.policy))
         await self.mail.wait(lambda: all((index, i) in self.ready or i in self.gone
                                          for i in w.cav_ids), self.timeout_s)
-        next_start = time.time()
         gc.collect()
         gc.disable()          # no collector pauses inside a tick; collect between episodes
         try:
-            await self._ticks(ep, spec, next_start)
+            await self._ticks(ep, spec, time.time())
         finally:
             gc.enable()
         self._control(m.EpisodeEnd(episode=index))
@@ -129,28 +128,47 @@ class WorldServer:
         await self.mail.wait(reported, self.timeout_s)
         return ep.finish()
 
+    def _sense_batch(self, ep, t0: float, deadline: float) -> tuple[bytes, list[int]]:
+        """The encoded SenseBatch of the world's current tick, and the live CAVs in it."""
+        w = ep.world
+        tick = w.tick
+        sensed = ep.begin_tick()
+        obs = ep.observations() if tick % TICKS_PER_DECISION == 0 else None
+        live = [i for i in w.cav_ids if i not in self.gone]
+        senses = []
+        for k, i in enumerate(w.cav_ids):
+            if i in self.gone:
+                continue
+            o = None if obs is None else obs[k].astype(np.float64).tolist()
+            senses.append(m.Sense(
+                tick=tick, vehicle=i, own=w.observed(i), seen=sensed[i], obs=o, live=live,
+                deadline_unix=deadline, tick_start_unix=t0 if self.realtime else 0.0))
+        return m.encode(m.SenseBatch(tick=tick, senses=senses)), live
+
+    async def _until(self, t: float) -> None:
+        """Sleep until wall time t: the loop's timers wake up to ~1 ms late, so sleep short,
+        then spin to the boundary so that the tick really starts on time."""
+        delay = t - time.time()
+        if delay > 0.002:
+            await asyncio.sleep(delay - 0.002)
+        while time.time() < t:
+            pass
+
     async def _ticks(self, ep, spec, next_start: float) -> None:
         w = ep.world
         while not ep.done:
             tick = w.tick
-            t0 = time.time()
-            if self.realtime:
-                t0 = next_start
+            t0 = next_start if self.realtime else time.time()
             deadline = t0 + spec.deadline if self.realtime else 0.0
-            sensed = ep.begin_tick()
-            obs = ep.observations() if tick % TICKS_PER_DECISION == 0 else None
-            live = [i for i in w.cav_ids if i not in self.gone]
-            senses = []
-            for k, i in enumerate(w.cav_ids):
-                if i in self.gone:
-                    continue
-                o = None if obs is None else obs[k].astype(np.float64).tolist()
-                senses.append(m.Sense(
-                    tick=tick, vehicle=i, own=observed_msg(w.observed(i)),
-                    seen=[observed_msg(s) for s in sensed[i]], obs=o, live=live,
-                    deadline_unix=deadline, tick_start_unix=t0 if self.realtime else 0.0))
-            self.bus.publish(m.key(self.run, "world", "sense"),
-                             m.encode(m.SenseBatch(tick=tick, senses=senses)))
+            # the simulated world does not move between ticks: in real-time mode it is sensed
+            # (and the batch encoded) before the tick's start, and published at the start
+            batch, live = self._sense_batch(ep, t0, deadline)
+            if self.realtime:
+                await self._until(t0)
+                if live != [i for i in w.cav_ids if i not in self.gone]:    # an agent died
+                    batch, live = self._sense_batch(ep, t0, deadline)
+            self.bus.publish(self._sense_key, batch)
+            self.sense_latency_ms.append((time.time() - t0) * 1000.0)
             wait_s = max(0.0, deadline - time.time()) if self.realtime else self.timeout_s
             ok = await self.mail.wait(lambda: all((tick, i) in self.commands or i in self.gone
                                                   for i in live), wait_s)
@@ -171,14 +189,7 @@ class WorldServer:
             ep.end_tick(commands)
             if self.realtime:
                 next_start = t0 + DT_S
-                delay = next_start - time.time()
-                if delay > 0:
-                    # the loop's timers wake up to ~1 ms late: sleep short, then spin to the
-                    # tick boundary so that the tick really starts on time
-                    await asyncio.sleep(max(0.0, delay - 0.002))
-                    while time.time() < next_start:
-                        pass
-                else:
+                if time.time() > next_start:
                     self.overruns += 1
                     next_start = time.time()
 
@@ -193,8 +204,11 @@ class WorldServer:
                 fb.update(r.fallbacks)
                 faults += r.transport_faults
         lat = np.array(self.tick_latency_ms) if self.tick_latency_ms else np.zeros(1)
+        sense = np.array(self.sense_latency_ms) if self.sense_latency_ms else np.zeros(1)
         return {"tick_latency_p50_ms": float(np.median(lat)),
                 "tick_latency_p99_ms": float(np.percentile(lat, 99)),
+                "sense_published_p50_ms": float(np.median(sense)),
+                "sense_published_p99_ms": float(np.percentile(sense, 99)),
                 "fallbacks": dict(fb), "rejected": dict(rej), "channel": dict(chan),
                 "transport_faults": faults, "dead_vehicle_ticks": self.dead_rule_ticks,
                 "late_commands": self.late_commands, "overruns": self.overruns,

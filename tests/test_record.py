@@ -120,15 +120,17 @@ def test_recorder_killed_mid_run_leaves_a_readable_file(tmp_path):
         port = s.getsockname()[1]
     ep = f"tcp/127.0.0.1:{port}"
     world = subprocess.Popen(CLI + ["world", "--run", "killrec", "--listen", ep, "--vehicles",
-                                    "0-8", "--seed", "3", "--episodes", "4", "--json"],
+                                    "0-8", "--seed", "3", "--episodes", "30", "--json"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(0.5)
     path = tmp_path / "killed.mcap"
     rec = subprocess.Popen(CLI + ["record", "--run", "killrec", "--connect", ep, str(path)])
     agents = subprocess.Popen(CLI + ["spawn", "--run", "killrec", "--connect", ep,
                                      "--vehicles", "0-8"])
-    time.sleep(8.0)
-    assert rec.poll() is None, "the run ended before the recorder could be killed"
+    deadline = time.monotonic() + 60.0        # kill once a few chunks are on disk
+    while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 1 << 20):
+        time.sleep(0.1)
+    assert world.poll() is None and rec.poll() is None, "the run ended before the kill"
     rec.send_signal(signal.SIGKILL)
     rec.wait(timeout=10)
     assert world.wait(timeout=120) == 0 and agents.wait(timeout=60) == 0

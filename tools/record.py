@@ -22,7 +22,7 @@ from v2x_mass.security import inner_payload
 
 CHUNK_BYTES = 256 * 1024
 KINDS = {"state": m.State, "safe_input": m.SafeInput, "gparam": m.GParam,
-         "sense_batch": m.SenseBatch, "command": m.Command, "episode_start": m.EpisodeStart,
+         "sense_batch": m.SenseBatch, "command_batch": m.CommandBatch, "episode_start": m.EpisodeStart,
          "ready": m.Ready, "report": m.Report, "episode_end": m.EpisodeEnd,
          "shutdown": m.Shutdown}
 
@@ -300,12 +300,12 @@ def inspect(path: str | Path) -> dict:
             vehicles[parts[2]] += 1
         if kind == "raw":
             events["raw"] += 1
-        elif kind == "command":
-            c = m.decode_world(data)
-            if c.fallback:
-                events["fallback"].append({"vehicle": c.sender, "tick": c.tick, "why": c.fallback})
-            if c.slack > 1e-9:
-                events["slack"].append({"vehicle": c.sender, "tick": c.tick, "slack": c.slack})
+        elif kind == "command_batch":
+            for c in m.decode_world(data).commands:
+                if c.fallback:
+                    events["fallback"].append({"vehicle": c.sender, "tick": c.tick, "why": c.fallback})
+                if c.slack > 1e-9:
+                    events["slack"].append({"vehicle": c.sender, "tick": c.tick, "slack": c.slack})
         elif kind == "report":
             channel_counts.update(m.decode_world(data).channel)
     span = (records[-1][2] - records[0][2]) / 1e9 if records else 0.0

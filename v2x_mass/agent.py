@@ -7,7 +7,8 @@ Lockstep protocol, per tick and vehicle (DESIGN §3):
 3. on decision ticks the policy picks a meta-action from the world's observation;
 4. `core.prepare` -> parents; wait for each live parent's SafeInput and GParam of this tick;
    the channel admits them or not (lost / late by virtual time);
-5. `core.resolve` -> publish SafeInput, GParam and the Command for the world.
+5. `core.resolve` -> publish SafeInput, GParam; the Command for the world goes out in one
+   `CommandBatch` per process once every co-hosted CAV of the tick has resolved.
 
 Transport is reliable and blocking; a message that never arrives within `timeout_s` is a counted
 transport fault (the sender is then treated as dead: worst case), never a silent hang. Every
@@ -31,19 +32,24 @@ from . import messages as m
 from .dynamics import DT_S
 from .policy import make_policy
 from .security import TICK_WINDOW
-from .vehicle import Observed, VehicleCore
+from .vehicle import VehicleCore
 
 log = logging.getLogger("v2x_mass.agent")
 V2V_KINDS = {"state": m.State, "safe_input": m.SafeInput, "gparam": m.GParam}
 
 
-def observed(o: m.ObservedMsg) -> Observed:
-    return Observed(o.id, o.x, o.y, o.heading, o.speed, o.course, o.lane, o.length, o.width,
-                    o.is_cav, o.age_ticks)
+def _expire(fut: asyncio.Future) -> None:
+    if not fut.done():
+        fut.set_result(False)
 
 
 class Mailbox:
-    """Validated messages of one run, with waiters; shared by the agents of one process."""
+    """Validated messages of one run, with waiters; shared by the agents of one process.
+
+    Two kinds of waits: `wait_messages(keys)` for V2V messages (indexed by key: an arrival wakes
+    only the waits that named it, so a tick costs O(messages), not O(messages x waits)), and
+    `wait(predicate)` for anything else (re-checked on world messages and liveliness changes).
+    """
 
     def __init__(self, run: str, local: frozenset[int] = frozenset(), verifier=None):
         self.run = run
@@ -59,6 +65,7 @@ class Mailbox:
         self._last_seq: dict[tuple[str, int], int] = {}
         self._logged: set[str] = set()
         self._waiters: list[tuple] = []
+        self._by_key: dict[tuple[str, int, int], list] = {}   # key -> [(pending keys, future)]
 
     def reject(self, reason: str, detail: str = "") -> None:
         self.rejected[reason] += 1
@@ -67,7 +74,7 @@ class Mailbox:
             log.warning("rejected message (%s) %s", reason, detail)
 
     def on_bus(self, key: str, payload: bytes) -> None:
-        """A V2V sample from the bus; our own vehicles' echoes are already in (in-memory)."""
+        """A V2V sample from the bus; our own vehicles' messages are handed over in memory."""
         parts = key.split("/")
         if len(parts) == 4 and parts[2].isdigit() and int(parts[2]) in self.local:
             return
@@ -103,9 +110,21 @@ class Mailbox:
         if msg.seq <= last:
             return self.reject("stale-seq", key)
         self._last_seq[(kind, sender)] = msg.seq
-        self.v2v[(kind, sender, msg.tick)] = msg
-        self.received_at[(kind, sender, msg.tick)] = time.time()
-        self._notify()
+        self.store(kind, msg)
+
+    def store(self, kind: str, msg) -> None:
+        """Keep a valid V2V message (a co-hosted vehicle's comes here directly) and wake the
+        waits that named it."""
+        k = (kind, msg.sender, msg.tick)
+        self.v2v[k] = msg
+        self.received_at[k] = time.time()
+        self._arrived(k)
+
+    def _arrived(self, k: tuple) -> None:
+        for pending, fut in self._by_key.pop(k, ()):
+            pending.discard(k)
+            if not pending and not fut.done():
+                fut.set_result(True)
 
     def on_world(self, key: str, payload: bytes) -> None:
         try:
@@ -125,6 +144,7 @@ class Mailbox:
                 self.tick = 0
                 self._last_seq.clear()
                 self.v2v.clear()
+                self._by_key.clear()
                 self.world = {k: v for k, v in self.world.items() if k[0] != "sense"}
             self.world[("control",)] = msg
             self.world.setdefault(("controls",), []).append(msg)
@@ -139,6 +159,8 @@ class Mailbox:
             self.dead.discard(vid)
         else:
             self.dead.add(vid)
+            for k in [k for k in self._by_key if k[1] == vid]:    # a dead sender: wait no more
+                self._arrived(k)
         self._notify()
 
     def _notify(self) -> None:
@@ -152,20 +174,38 @@ class Mailbox:
                 still.append((pred, fut))
         self._waiters = still
 
+    @staticmethod
+    async def _within(fut: asyncio.Future, timeout: float) -> bool:
+        handle = asyncio.get_running_loop().call_later(timeout, _expire, fut)
+        try:
+            return await fut
+        finally:
+            handle.cancel()
+
     async def wait(self, pred, timeout: float) -> bool:
+        """Until `pred()` holds (True) or `timeout` seconds passed (False)."""
         if pred():
             return True
         fut = asyncio.get_running_loop().create_future()
         self._waiters.append((pred, fut))
-        try:
-            await asyncio.wait_for(fut, timeout)
+        return await self._within(fut, timeout)
+
+    async def wait_messages(self, keys, timeout: float) -> bool:
+        """Until every V2V message `(kind, sender, tick)` in `keys` is in, or its sender is dead
+        (True), or `timeout` seconds passed (False)."""
+        pending = {k for k in keys if k not in self.v2v and k[1] not in self.dead}
+        if not pending:
             return True
-        except asyncio.TimeoutError:
-            return False
+        fut = asyncio.get_running_loop().create_future()
+        entry = (pending, fut)
+        for k in pending:
+            self._by_key.setdefault(k, []).append(entry)
+        return await self._within(fut, timeout)
 
     def forget_before(self, tick: int) -> None:
         self.v2v = {k: v for k, v in self.v2v.items() if k[2] >= tick - 1}
         self.received_at = {k: v for k, v in self.received_at.items() if k[2] >= tick - 1}
+        self._by_key = {k: v for k, v in self._by_key.items() if k[2] >= tick - 1}
         self.world = {k: v for k, v in self.world.items() if k[0] != "sense" or k[2] >= tick}
 
 
@@ -194,11 +234,16 @@ class AgentProcess:
         self.transport_faults = 0
         self._channel_counts: Counter = Counter()
         self._fallbacks: Counter = Counter()
+        self._outbox: dict[int, list[m.Command]] = {}     # tick -> resolved commands
         for kind in V2V_KINDS:
             bus.subscribe(m.key(run, "*", kind), self.mail.on_bus)
         bus.subscribe(m.key(run, "world", "control"), self.mail.on_world)
         bus.subscribe(m.key(run, "world", "sense"), self.mail.on_world)
         bus.watch_liveliness(m.key(run, "alive", "*"), self.mail.on_liveliness)
+        self._keys = {(vid, kind): m.key(run, vid, kind) for vid in vehicles for kind in V2V_KINDS}
+        self._command_key = m.key(run, "world", "command", vehicles[0])
+        bus.prepare([*self._keys.values(), self._command_key]
+                    + [m.key(run, "world", "ready", vid) for vid in vehicles])
         for vid in vehicles:
             bus.liveliness(m.key(run, "alive", vid))
 
@@ -217,6 +262,7 @@ class AgentProcess:
                 return
             if isinstance(msg, m.EpisodeStart):
                 self._channel_counts, self._fallbacks = Counter(), Counter()
+                self._outbox.clear()
                 ours = [v for v in self.vehicles if v in msg.cavs]
                 gc.collect()
                 gc.disable()      # no collector pauses inside a tick; collect between episodes
@@ -227,38 +273,56 @@ class AgentProcess:
                 self.bus.publish(m.key(self.run, "world", "report", self.vehicles[0]),
                                  m.encode(self._report(msg.episode)))
 
-    def _publish_v2v(self, key: str, payload: bytes) -> None:
-        """To the bus for other processes (signed when the run is authenticated), and straight
-        into our own mailbox (co-hosted vehicles share a session: no network hop)."""
+    def _publish_v2v(self, kind: str, msg) -> None:
+        """Straight into our own mailbox (co-hosted vehicles share a process: no encoding, no
+        network hop), and onto the bus (signed when the run is authenticated) only when a
+        subscriber in another process matches: nobody else, nothing to encode or sign."""
+        self.mail.store(kind, msg)
+        key = self._keys[(msg.sender, kind)]
+        if not self.bus.has_subscribers(key):
+            return
+        payload = m.encode(msg)
         if self.signers:
-            vid = int(key.split("/")[2])
-            self.bus.publish(key, self.signers[vid].wrap(self.mail.episode, payload))
-        else:
-            self.bus.publish(key, payload)
-        self.mail.on_v2v(key, payload)
+            payload = self.signers[msg.sender].wrap(self.mail.episode, payload)
+        self.bus.publish(key, payload)
+
+    def _send_command(self, command: m.Command, sense: m.Sense) -> None:
+        """Queue a resolved Command; publish the tick's batch when every co-hosted CAV that the
+        world sensed this tick has resolved (all of them wait on the same deadline)."""
+        batch = self._outbox.setdefault(command.tick, [])
+        batch.append(command)
+        if len(batch) == sum(1 for j in sense.live if j in self.mail.local):
+            del self._outbox[command.tick]
+            self.bus.publish(self._command_key, m.encode(
+                m.CommandBatch(sender=self.vehicles[0], tick=command.tick, commands=batch)))
+            if command.tick % 30 == 0:      # housekeeping once per process, after the tick's work
+                self.mail.forget_before(command.tick)
 
     async def _realtime_usable(self, inbox, kind: str, senders, tick: int, sense) -> list:
         """Real-time mode: the channel really delays or withholds. A message is usable if its
         receipt time plus the channel's latency is before the wall deadline; it is handed over
         only once that time has come. Returns [(msg, virtual arrival)]."""
         out = []
-        ch = inbox.channel
+        decide, me, counts = inbox.channel.decide, inbox.receiver, inbox.counts
+        v2v, received_at = self.mail.v2v, self.mail.received_at
+        now = time.time()
         for j in sorted(senders):
-            msg = self.mail.v2v.get((kind, j, tick))
+            k = (kind, j, tick)
+            msg = v2v.get(k)
             if msg is None:
                 continue
-            lat = ch.decide(j, inbox.receiver, kind, tick)
+            lat = decide(j, me, kind, tick)
             if lat is None:
-                inbox.counts["lost"] += 1
+                counts["lost"] += 1
                 continue
-            at = self.mail.received_at[(kind, j, tick)] + lat
+            at = received_at[k] + lat
             if at > sense.deadline_unix:
-                inbox.counts["late"] += 1
+                counts["late"] += 1
                 continue
-            delay = at - time.time()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            inbox.counts["used"] += 1
+            if at > now:
+                await asyncio.sleep(at - now)
+                now = time.time()
+            counts["used"] += 1
             out.append((msg, tick * DT_S + max(0.0, at - sense.tick_start_unix)))
         return out
 
@@ -292,15 +356,14 @@ class AgentProcess:
                 if not got:
                     self.transport_faults += 1
                 break
-            own = observed(sense.own)
-            state = core.sense(tick, own, [observed(o) for o in sense.seen])
-            self._publish_v2v(m.key(run, vid, "state"), m.encode(state))
+            state = core.sense(tick, sense.own, sense.seen)
+            self._publish_v2v("state", state)
             live = set(sense.live)          # a CAV without a live agent sends nothing
             others = [j for j in sense.live if j != vid]
             realtime = sense.deadline_unix > 0.0
             wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
-            if not await mail.wait(lambda: all(("state", j, tick) in mail.v2v or j in mail.dead
-                                               for j in others), wait_s) and not realtime:
+            if not await mail.wait_messages([("state", j, tick) for j in others], wait_s) \
+                    and not realtime:
                 self.transport_faults += 1
                 missing = [j for j in others if ("state", j, tick) not in mail.v2v
                            and j not in mail.dead]
@@ -319,10 +382,9 @@ class AgentProcess:
                 core.decide(policy.act(np.asarray(sense.obs, dtype=np.float32)))
             parents = core.prepare()
             wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
-            if parents and not await mail.wait(
-                    lambda: all((("safe_input", p, tick) in mail.v2v and ("gparam", p, tick) in mail.v2v)
-                                or p in mail.dead or p not in live for p in parents), wait_s) \
-                    and not realtime:
+            if parents and not await mail.wait_messages(
+                    [(kind, p, tick) for p in parents if p in live for kind in ("safe_input", "gparam")],
+                    wait_s) and not realtime:
                 self.transport_faults += 1
                 log.error("vehicle %d: parent inputs of tick %d missing", vid, tick)
             for kind in ("safe_input", "gparam"):
@@ -337,15 +399,12 @@ class AgentProcess:
                         if arrival is not None:
                             core.on_message(msg, arrival)
             (accel, steer), si, gp = core.resolve()
-            self._publish_v2v(m.key(run, vid, "safe_input"), m.encode(si))
-            self._publish_v2v(m.key(run, vid, "gparam"), m.encode(gp))
+            self._publish_v2v("safe_input", si)
+            self._publish_v2v("gparam", gp)
             d = core.diagnostics
             if d.fallback:
                 self._fallbacks[d.fallback] += 1
-            self.bus.publish(m.key(run, "world", "command", vid), m.encode(m.Command(
-                sender=vid, tick=tick, accel=accel, steering=steer, fallback=d.fallback,
-                slack=d.slack)))
-            if tick % 30 == 0:
-                mail.forget_before(tick)
+            self._send_command(m.Command(sender=vid, tick=tick, accel=accel, steering=steer,
+                                         fallback=d.fallback, slack=d.slack), sense)
             tick += 1
         self._channel_counts.update(inbox.counts)

@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 KINDS = ("state", "safe_input", "gparam")
 _KIND_CODE = {"state": 1, "safe_input": 2, "gparam": 3}
@@ -49,7 +50,7 @@ class LinkModel:
     latency: tuple = ("const", 0.0)                       # ("const", s) | ("uniform", a, b) | ("gamma", k, theta)
     jitter: float = 0.0
 
-    @property
+    @cached_property
     def perfect(self) -> bool:
         return self.drop == 0 and self.ge is None and self.latency == ("const", 0.0) \
             and self.jitter == 0
@@ -71,7 +72,7 @@ class FaultSpec:
             return m
         return self.per_kind.get(kind, self.base)
 
-    @property
+    @cached_property
     def perfect(self) -> bool:
         return (self.base.perfect and all(m.perfect for m in self.per_kind.values())
                 and all(m.perfect for m in self.per_link.values()) and not self.crashes)
@@ -238,6 +239,8 @@ class Channel:
     def decide(self, sender: int, receiver: int, kind: str, tick: int) -> float | None:
         """The message's latency [s], or None if it is lost."""
         spec = self.spec
+        if spec.perfect:
+            return 0.0
         crash = spec.crashes.get(sender)
         if crash is not None and tick >= crash:
             return None

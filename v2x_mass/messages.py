@@ -12,6 +12,8 @@ from typing import Union
 
 import msgspec
 
+from .dynamics import LENGTH_M, WIDTH_M
+
 SCHEMA_VERSION = 1
 
 
@@ -111,20 +113,21 @@ def decode(data: bytes) -> V2VMessage:
 
 # -- world links: sense, command, episode control ------------------------------------------------
 
-class ObservedMsg(msgspec.Struct, array_like=True, frozen=True):
-    """A vehicle as the world's sensors report it (fields of `vehicle.Observed`)."""
+class Observed(msgspec.Struct, array_like=True, frozen=True):
+    """What a CAV knows of one vehicle (or the obstacle): as the world's sensors report it, on
+    the wire inside `Sense`, and in the vehicle core's knowledge (one type, no conversions)."""
 
     id: int
-    x: float
-    y: float
-    heading: float
-    speed: float
-    course: float
+    x: float                 # [m]
+    y: float                 # [m]
+    heading: float           # [rad]
+    speed: float             # [m/s]
+    course: float            # heading + slip angle of its command in effect [rad]
     lane: int
-    length: float
-    width: float
-    is_cav: bool
-    age_ticks: int
+    length: float = LENGTH_M  # [m]
+    width: float = WIDTH_M    # [m]
+    is_cav: bool = True
+    age_ticks: int = 0       # 0: sensed this tick; k: from a message k ticks old
 
 
 class _World(msgspec.Struct, tag_field="kind", frozen=True, kw_only=True):
@@ -145,8 +148,8 @@ class EpisodeStart(_World, tag="episode_start"):
 class Sense(_World, tag="sense"):
     tick: int
     vehicle: int
-    own: ObservedMsg
-    seen: list[ObservedMsg]
+    own: Observed
+    seen: list[Observed]
     obs: Union[list[float], None] = None      # policy observation on decision ticks
     live: list[int] = []                      # CAVs whose messages to expect this tick
     deadline_unix: float = 0.0                # real-time mode: the tick's wall deadline; 0 = lockstep
@@ -161,12 +164,24 @@ class SenseBatch(_World, tag="sense_batch"):
 
 
 class Command(_World, tag="command"):
+    """One CAV's safe input for the world to apply this tick."""
+
     sender: int
     tick: int
     accel: float
     steering: float
     fallback: Union[str, None] = None
     slack: float = 0.0
+
+
+class CommandBatch(_World, tag="command_batch"):
+    """The Commands of one tick from all CAVs of one agent process, in one sample (one
+    publication per process and tick: a Zenoh put that reaches a subscriber costs tens of µs,
+    with ms tails). `sender` is the process's first vehicle, the last part of the key."""
+
+    sender: int
+    tick: int
+    commands: list[Command]
 
 
 class Ready(_World, tag="ready"):
@@ -193,7 +208,7 @@ class Shutdown(_World, tag="shutdown"):
     reason: str = "done"
 
 
-WorldMessage = Union[EpisodeStart, Sense, SenseBatch, Command, Ready, Report, EpisodeEnd, Shutdown]
+WorldMessage = Union[EpisodeStart, Sense, SenseBatch, CommandBatch, Ready, Report, EpisodeEnd, Shutdown]
 _world_decoder = msgspec.msgpack.Decoder(WorldMessage)
 
 
@@ -202,8 +217,12 @@ def decode_world(data: bytes):
     msg = _decode_with(_world_decoder, data)
     if msg.v != SCHEMA_VERSION:
         raise MessageError("version", f"schema {msg.v} != {SCHEMA_VERSION}")
-    if isinstance(msg, Command) and not (math.isfinite(msg.accel) and math.isfinite(msg.steering)):
-        raise MessageError("non-finite", "command")
+    if isinstance(msg, CommandBatch):
+        for c in msg.commands:
+            if c.tick != msg.tick:
+                raise MessageError("range", "command of another tick in the batch")
+            if not (math.isfinite(c.accel) and math.isfinite(c.steering) and math.isfinite(c.slack)):
+                raise MessageError("non-finite", "command")
     return msg
 
 

@@ -17,14 +17,14 @@ Every parent is therefore ahead of its child, so the graph is acyclic and a fron
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import Iterable, NamedTuple, Sequence
 
 from . import roadmap
 
 
-@dataclass(frozen=True)
-class Node:
-    """What the topology needs to know of a vehicle. target_lane None = intent unknown."""
+class Node(NamedTuple):
+    """What the topology needs to know of a vehicle. target_lane None = intent unknown.
+    (A tuple: every CAV builds one per known vehicle and tick.)"""
 
     id: int
     x: float

@@ -1,7 +1,9 @@
 """Transports behind one small interface: a Zenoh bus and an in-memory bus.
 
-`Bus.publish(key, payload)`, `Bus.subscribe(keyexpr, handler)`, `Bus.liveliness(token)`,
-`Bus.watch_liveliness(keyexpr, handler)`, `Bus.close()`. Handlers run on the asyncio loop
+`Bus.publish(key, payload)`, `Bus.has_subscribers(key)` (does any other process listen: a
+sender can then skip signing what nobody receives), `Bus.prepare(keys)` (declare publishers
+ahead, so that the first tick does not pay for it), `Bus.subscribe(keyexpr, handler)`,
+`Bus.liveliness(token)`, `Bus.watch_liveliness(keyexpr, handler)`, `Bus.close()`. Handlers run on the asyncio loop
 thread: the Zenoh callback only hands (key, bytes) over with `call_soon_threadsafe` (calling Zenoh
 or blocking inside its callbacks can deadlock). Every session is closed, always: an unclosed
 session with a callback subscriber hangs interpreter exit.
@@ -59,7 +61,7 @@ class ZenohBus:
         self._entities: list = []
         self._closed = False
 
-    def publish(self, key: str, payload: bytes) -> None:
+    def _publisher(self, key: str):
         pub = self._pubs.get(key)
         if pub is None:
             z = self._zenoh
@@ -70,7 +72,18 @@ class ZenohBus:
                                                  express=self.express,
                                                  allowed_destination=z.Locality.REMOTE)
             self._pubs[key] = pub
-        pub.put(payload)
+        return pub
+
+    def prepare(self, keys) -> None:
+        for key in keys:
+            self._publisher(key)
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self._publisher(key).put(payload)
+
+    def has_subscribers(self, key: str) -> bool:
+        """Whether a subscriber in another session matches (Zenoh's matching status)."""
+        return self._publisher(key).matching_status.matching
 
     def _bridge(self, handler: Handler):
         loop = self.loop
@@ -141,6 +154,12 @@ class InMemoryBus:
         for expr, handler in list(self._subs):
             if self.matches(expr, key):
                 handler(key, payload)
+
+    def has_subscribers(self, key: str) -> bool:
+        return any(self.matches(expr, key) for expr, _ in self._subs)
+
+    def prepare(self, keys) -> None:
+        pass
 
     def subscribe(self, keyexpr: str, handler: Handler) -> None:
         self._subs.append((keyexpr, handler))

@@ -15,12 +15,14 @@ known only from an old message is predicted worst case over the message's age.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
+
+from msgspec.structs import replace
 
 from . import control, roadmap, shield, topology
-from .dynamics import A_MAX_MPS2, DT_S, LENGTH_M, WIDTH_M, course_cos
+from .dynamics import A_MAX_MPS2, DT_S, course_cos
 from .geometry import half_extent_y
-from .messages import GParam, SafeInput, State
+from .messages import GParam, Observed, SafeInput, State
 
 SHIELDS = ("none", "hss", "mass")
 PERCEPTION_M = 180.0          # the paper's perception / communication distance
@@ -28,23 +30,6 @@ LATERAL_MARGIN_M = 0.5        # a vehicle this close laterally (beyond footprint
 AGED_LATERAL_SHARE = math.sin(math.pi / 4)   # the lane controller's heading-command limit
 OBSTACLE_ID = -1
 VIRTUAL_ID = -3
-
-
-@dataclass(frozen=True, slots=True)
-class Observed:
-    """What a CAV knows of one vehicle (or the obstacle)."""
-
-    id: int
-    x: float
-    y: float
-    heading: float
-    speed: float
-    course: float            # heading + slip angle of its command in effect
-    lane: int
-    length: float = LENGTH_M
-    width: float = WIDTH_M
-    is_cav: bool = True
-    age_ticks: int = 0       # 0: sensed this tick; k: from a message k ticks old
 
 
 def predict_worst_front(o: Observed, ticks: int) -> Observed:
@@ -192,11 +177,11 @@ class VehicleCore:
         if self.shield == "none":
             self.plan = Plan(a, steer, g, [], (), lane_change)
             return ()
-        others = [self._node(o, self.intent.get(o.id)) for o in self.known.values()
-                  if o.id >= 0]
-        links = topology.parents_of(me, others)
+        nodes = {o.id: self._node(o, self.intent.get(o.id)) for o in self.known.values()
+                 if o.id >= 0}
+        links = topology.parents_of(me, list(nodes.values()))
         parents = links.parents if self.shield == "mass" else ()
-        fronts = self._fronts(own, t, me, links)
+        fronts = self._fronts(own, t, me, links, nodes)
         self.plan = Plan(a, steer, g, fronts, parents, lane_change)
         return parents
 
@@ -264,16 +249,15 @@ class VehicleCore:
         return shield.lane_change_allowed(ego, f, r)
 
     def _fronts(self, own: Observed, t: control.Targets, me: topology.Node,
-                links: topology.Parents) -> list:
-        """The vehicles the ego must stay behind, each with its role."""
+                links: topology.Parents, nodes: dict[int, topology.Node]) -> list:
+        """The vehicles the ego must stay behind, each with its role (`nodes`: the topology's
+        view of every known vehicle)."""
         out: dict[int, tuple] = {}
         hy_e = half_extent_y(own.heading, own.length, own.width)
         changing = topology.is_changing_lane(me)
         for o in self.known.values():
-            if o.id == OBSTACLE_ID:
-                continue
-            n = self._node(o, self.intent.get(o.id))
-            if not topology.ahead(n, me):
+            n = nodes.get(o.id)           # None for the obstacle
+            if n is None or not topology.ahead(n, me):
                 continue
             # a neighbour known only from an old message may have moved sideways since: widen
             # its lateral window by the most a CAV can drift (lateral speed <= v sin(pi/4))
