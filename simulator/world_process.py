@@ -63,8 +63,12 @@ class WorldServer:
         self.ready: set[tuple[int, int]] = set()
         self.reports: dict[int, list] = {}
         self.alive: set[int] = set()
-        self.tick_latency_ms: list[float] = []   # tick start -> every live CAV's command in
-        self.sense_latency_ms: list[float] = []  # tick start -> the SenseBatch published
+        # tick start -> every live CAV's safe input published (by the agents' wall clocks: one
+        # host, or synchronised clocks as real-time mode assumes anyway)
+        self.tick_latency_ms: list[float] = []
+        self.command_latency_ms: list[float] = []   # tick start -> every command in, here
+        self.sense_latency_ms: list[float] = []     # tick start -> the SenseBatch published
+        self.published: dict[int, float] = {}       # tick -> newest batch publication [unix s]
         self.transport_faults = 0
         self.dead_rule_ticks = 0
         self.realtime = realtime          # wall-clock 15 Hz ticks with wall deadlines
@@ -93,6 +97,7 @@ class WorldServer:
         if isinstance(msg, m.CommandBatch):
             for c in msg.commands:
                 self.commands[(c.tick, c.sender)] = c
+            self.published[msg.tick] = max(self.published.get(msg.tick, 0.0), msg.published_unix)
         elif isinstance(msg, m.Ready):
             self.ready.add((msg.episode, msg.sender))
         elif isinstance(msg, m.Report):
@@ -109,6 +114,8 @@ class WorldServer:
         ep = Episode(seed, self.config)
         w = ep.world
         spec = self.config.faults
+        self.commands.clear()         # late ones of the last episode
+        self.published.clear()
         self._control(m.EpisodeStart(run=self.run, episode=index, seed=seed, cavs=list(w.cav_ids),
                                      shield=self.config.shield, faults=spec.text,
                                      sensing_range=self.config.sensing_range, policy=self.policy))
@@ -172,8 +179,10 @@ class WorldServer:
             wait_s = max(0.0, deadline - time.time()) if self.realtime else self.timeout_s
             ok = await self.mail.wait(lambda: all((tick, i) in self.commands or i in self.gone
                                                   for i in live), wait_s)
+            published = self.published.pop(tick, 0.0)
             if ok:
-                self.tick_latency_ms.append((time.time() - t0) * 1000.0)
+                self.command_latency_ms.append((time.time() - t0) * 1000.0)
+                self.tick_latency_ms.append((max(published, t0) - t0) * 1000.0)
             elif self.realtime:
                 self.late_commands += sum(1 for i in live if (tick, i) not in self.commands)
             else:
@@ -203,12 +212,13 @@ class WorldServer:
                 chan.update(r.channel)
                 fb.update(r.fallbacks)
                 faults += r.transport_faults
-        lat = np.array(self.tick_latency_ms) if self.tick_latency_ms else np.zeros(1)
-        sense = np.array(self.sense_latency_ms) if self.sense_latency_ms else np.zeros(1)
-        return {"tick_latency_p50_ms": float(np.median(lat)),
-                "tick_latency_p99_ms": float(np.percentile(lat, 99)),
-                "sense_published_p50_ms": float(np.median(sense)),
-                "sense_published_p99_ms": float(np.percentile(sense, 99)),
+        def stats(name, values):
+            v = np.array(values) if values else np.zeros(1)
+            return {f"{name}_p50_ms": float(np.median(v)), f"{name}_p99_ms": float(np.percentile(v, 99)),
+                    f"{name}_max_ms": float(v.max())}
+        return {**stats("tick_latency", self.tick_latency_ms),
+                **stats("command_latency", self.command_latency_ms),
+                **stats("sense_published", self.sense_latency_ms),
                 "fallbacks": dict(fb), "rejected": dict(rej), "channel": dict(chan),
                 "transport_faults": faults, "dead_vehicle_ticks": self.dead_rule_ticks,
                 "late_commands": self.late_commands, "overruns": self.overruns,

@@ -141,3 +141,33 @@ def test_trained_policy_gives_the_same_digest_in_agent_processes():
     dist = _json(["run", "--processes", "2"] + args)
     local = _json(["simulate"] + args)
     assert [e["digest"] for e in dist["episodes"]] == [e["digest"] for e in local["episodes"]]
+
+
+def test_asyncio_shell_over_the_in_memory_bus_equals_simulate():
+    """The same world server and agents, one event loop, the in-memory bus behind the same
+    interface: same digests as the in-process runner, with and without faults."""
+    from simulator.runner import EpisodeConfig, run_episode
+    from simulator.world_process import WorldServer
+    from v2x_mass import channel
+    from v2x_mass.agent import AgentProcess
+    from v2x_mass.policy import make_policy
+    from v2x_mass.transport import InMemoryBus
+
+    for faults in ("", FAULTS):
+        config = EpisodeConfig(shield="mass", faults=channel.parse(faults))
+
+        async def main():
+            bus = InMemoryBus()
+            server = WorldServer(bus, "mem", config, "random", 10.0)
+            agents = AgentProcess(bus, "mem", list(range(11)), 10.0)
+            serving = asyncio.ensure_future(agents.serve())
+            digests = [(await server.episode(k, 40 + k)).digest for k in range(3)]
+            server.shutdown()
+            await serving
+            return digests, server.runtime_summary([0, 1, 2])
+
+        digests, summary = asyncio.run(main())
+        local = [run_episode(40 + k, config, make_policy("random")).digest for k in range(3)]
+        assert digests == local
+        assert summary["transport_faults"] == 0 and summary["dead_vehicle_ticks"] == 0
+        assert (summary["channel"].get("lost", 0) > 0) == bool(faults)

@@ -96,35 +96,38 @@ def mean_joint_gap(n_episodes: int = 2, seed: int = 700) -> dict:
             "max_decentralised_violation": float(np.max(viol)) if viol else 0.0}
 
 
-def bench_runtime(episodes: int = 1) -> dict:
-    """11 agents. Real-time mode: tick resolution latency, from the tick's start until every
-    CAV's command (its safe input) is in, with all agents in one process and with one process
-    per agent, each with and without signed messages. Lockstep: episode wall time against the
-    in-process runner, same seeds. Also the cost of one signature and one verification."""
+def bench_runtime(episodes: int = 3) -> dict:
+    """11 agents. Real-time mode (15 Hz wall-clock ticks): tick resolution latency, from the
+    tick's start until every CAV's safe input is published (`tick_latency_*`), and until every
+    command is in at the world (`command_latency_*`, one transport leg more), over `episodes`
+    episodes (300 ticks each, every tick counted, the first ones of a fresh Zenoh session
+    included), with the agents in one process, in two (6 + 5: V2V crosses processes, so
+    signatures are really made and checked), and one process per agent (1 episode), each with
+    and without signed messages. Lockstep: episode wall time against the in-process runner, same
+    seeds. Also the cost of one signature and one verification."""
     import asyncio
     import os
+    import shutil
+    import tempfile
+    from pathlib import Path
 
     from simulator.runner import EpisodeConfig, run_episode
     from simulator.scenario import generate
     from tools import run as rt
+    from v2x_mass import security
     from v2x_mass.policy import RulePolicy
 
     seeds = [s for s in range(2000) if len(generate("dense", s)) == 11][:episodes]
     config = EpisodeConfig(shield="mass")
     vehicles = list(range(11))
-    out = {"agents": 11, "episodes": episodes, "policy": "rule"}
+    out = {"agents": 11, "episodes": episodes, "policy": "rule", "ticks_per_episode": 300}
     t0 = time.perf_counter()
     for s in seeds:
         run_episode(s, config, RulePolicy())
     inproc = (time.perf_counter() - t0) / len(seeds)
     out["inprocess_episode_s"] = inproc
 
-    def once(groups, realtime, secure=False):
-        import shutil
-        import tempfile
-        from pathlib import Path
-
-        from v2x_mass import security
+    def once(groups, realtime, secure, run_seeds):
         port = rt.free_port()
         run_id = os.urandom(4).hex()
         ep = f"tcp/127.0.0.1:{port}"
@@ -134,7 +137,7 @@ def bench_runtime(episodes: int = 1) -> dict:
             security.write_keys(Path(keys), run_id, vehicles)
         try:
             doc = asyncio.run(rt.world_main(
-                config, "rule", seeds, run_id, [ep], [], vehicles, 10.0,
+                config, "rule", run_seeds, run_id, [ep], [], vehicles, 10.0,
                 start_agents=lambda: rt.spawn_agents(run_id, ep, groups, 10.0, keys),
                 realtime=realtime))
         finally:
@@ -142,20 +145,28 @@ def bench_runtime(episodes: int = 1) -> dict:
                 shutil.rmtree(keys, ignore_errors=True)
         return doc["runtime"]
 
-    for label, groups in (("one_process", [vehicles]), ("process_per_agent", [[v] for v in vehicles])):
+    keep = ("tick_latency_p50_ms", "tick_latency_p99_ms", "tick_latency_max_ms",
+            "command_latency_p50_ms", "command_latency_p99_ms", "sense_published_p50_ms",
+            "late_commands", "overruns", "transport_faults", "security")
+    layouts = (("one_process", [vehicles], seeds), ("two_processes", rt.groups_of(vehicles, 2, None), seeds),
+               ("process_per_agent", [[v] for v in vehicles], seeds[:1]))
+    for label, groups, run_seeds in layouts:
         for secure in (False, True):
-            r = once(groups, True, secure)
+            r = once(groups, True, secure, run_seeds)
             out[f"realtime_{label}" + ("_secure" if secure else "")] = {
-                k: r[k] for k in ("tick_latency_p50_ms", "tick_latency_p99_ms", "late_commands",
-                                  "overruns", "security")}
-        r = once(groups, False)
+                "episodes": len(run_seeds), **{k: r[k] for k in keep}}
+    for label, groups, run_seeds in layouts[::2]:
+        r = once(groups, False, False, seeds)
         out[f"lockstep_{label}"] = {"episode_s": r["wall_s"] / len(seeds),
                                     "ratio_to_inprocess": r["wall_s"] / len(seeds) / inproc,
                                     "tick_latency_p50_ms": r["tick_latency_p50_ms"],
                                     "tick_latency_p99_ms": r["tick_latency_p99_ms"]}
     out.update(crypto_costs())
-    out["tick_latency_p50_ms"] = out["realtime_one_process"]["tick_latency_p50_ms"]
-    out["tick_latency_p99_ms"] = out["realtime_one_process"]["tick_latency_p99_ms"]
+    for k in ("tick_latency_p50_ms", "tick_latency_p99_ms", "command_latency_p99_ms"):
+        out[k] = out["realtime_one_process"][k]
+    out["secure_over_plain_two_processes_p99"] = (
+        out["realtime_two_processes_secure"]["tick_latency_p99_ms"]
+        / out["realtime_two_processes"]["tick_latency_p99_ms"])
     return out
 
 

@@ -204,8 +204,14 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--policy", default="idle", help="idle | random (default idle)")
     bs.add_argument("--episodes", type=_positive, default=10)
     bs.add_argument("--json", action="store_true")
-    br = bsub.add_parser("runtime", help="11 agents: real-time tick latency, lockstep episode time")
-    br.add_argument("--episodes", type=_positive, default=1)
+    br = bsub.add_parser("runtime", help="11 agents: real-time tick latency, lockstep episode time",
+                         description="11 agents over loopback Zenoh. Real-time tick latency "
+                         "(tick start -> every safe input published; -> every command in at the "
+                         "world) with the agents in 1, 2 and 11 processes, each with and without "
+                         "signed messages; lockstep episode time against the in-process runner. "
+                         "About 20 s of wall time per real-time episode.")
+    br.add_argument("--episodes", type=_positive, default=3,
+                    help="real-time episodes per 1- and 2-process layout (default 3)")
     br.add_argument("--json", action="store_true")
     bk = bsub.add_parser("seek", help="seek latency in a long MCAP recording")
     bk.add_argument("--hours", type=float, default=1.0)
@@ -394,7 +400,8 @@ def _emit(doc: dict, args, title: str) -> None:
     rt = doc.get("runtime")
     if rt:
         print(f"tick resolution latency: p50 {rt['tick_latency_p50_ms']:.2f} ms, "
-              f"p99 {rt['tick_latency_p99_ms']:.2f} ms; fallbacks {rt['fallbacks']}; "
+              f"p99 {rt['tick_latency_p99_ms']:.2f} ms (commands in at the world: p99 "
+              f"{rt['command_latency_p99_ms']:.2f} ms); fallbacks {rt['fallbacks']}; "
               f"rejected {rt['rejected']}; transport faults {rt['transport_faults']}; "
               f"security {rt.get('security', 'off')}")
 

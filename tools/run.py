@@ -157,7 +157,7 @@ async def record_main(run_id: str, connect: list[str], path: str) -> int:
     def on_sample(key, payload):
         recorder.on_sample(key, payload)
         if key.endswith("/world/control") and classify(payload)[0] == "shutdown":
-            loop.call_later(0.3, stop.set)
+            loop.call_later(1.0, stop.set)     # what is still in flight comes in
     bus.subscribe(f"v2x/{run_id}/**", on_sample)
     try:
         await stop.wait()
@@ -196,7 +196,7 @@ async def replay_main(records, listen: list[str], connect: list[str], rate: floa
                     await asyncio.sleep(delay)
             bus.publish(key, data)
             sent += 1
-        await asyncio.sleep(0.2)
+        await asyncio.sleep(1.0)           # let the router deliver its backlog before closing
     finally:
         bus.close()
     return sent

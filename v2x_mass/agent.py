@@ -294,7 +294,8 @@ class AgentProcess:
         if len(batch) == sum(1 for j in sense.live if j in self.mail.local):
             del self._outbox[command.tick]
             self.bus.publish(self._command_key, m.encode(
-                m.CommandBatch(sender=self.vehicles[0], tick=command.tick, commands=batch)))
+                m.CommandBatch(sender=self.vehicles[0], tick=command.tick, commands=batch,
+                               published_unix=time.time())))
             if command.tick % 30 == 0:      # housekeeping once per process, after the tick's work
                 self.mail.forget_before(command.tick)
 

@@ -182,6 +182,7 @@ class CommandBatch(_World, tag="command_batch"):
     sender: int
     tick: int
     commands: list[Command]
+    published_unix: float = 0.0     # wall time [s] the batch (so the last safe input) went out
 
 
 class Ready(_World, tag="ready"):
