@@ -138,19 +138,27 @@ class WorldServer:
     def _sense_batch(self, ep, t0: float, deadline: float) -> tuple[bytes, list[int]]:
         """The encoded SenseBatch of the world's current tick, and the live CAVs in it."""
         w = ep.world
-        tick = w.tick
         sensed = ep.begin_tick()
-        obs = ep.observations() if tick % TICKS_PER_DECISION == 0 else None
+        obs = ep.observations() if w.tick % TICKS_PER_DECISION == 0 else None
         live = [i for i in w.cav_ids if i not in self.gone]
+        table: list = []
+        index: dict[int, int] = {}
+
+        def at(o) -> int:          # every vehicle's state once (all sensed ones are exact)
+            k = index.get(o.id)
+            if k is None:
+                k = index[o.id] = len(table)
+                table.append(o)
+            return k
         senses = []
         for k, i in enumerate(w.cav_ids):
             if i in self.gone:
                 continue
             o = None if obs is None else obs[k].astype(np.float64).tolist()
-            senses.append(m.Sense(
-                tick=tick, vehicle=i, own=w.observed(i), seen=sensed[i], obs=o, live=live,
-                deadline_unix=deadline, tick_start_unix=t0 if self.realtime else 0.0))
-        return m.encode(m.SenseBatch(tick=tick, senses=senses)), live
+            senses.append(m.Sensed(i, at(w.observed(i)), [at(s) for s in sensed[i]], o))
+        return m.encode(m.SenseBatch(tick=w.tick, vehicles=table, senses=senses, live=live,
+                                     deadline_unix=deadline,
+                                     tick_start_unix=t0 if self.realtime else 0.0)), live
 
     async def _until(self, t: float) -> None:
         """Sleep until wall time t: the loop's timers wake up to ~1 ms late, so sleep short,

@@ -133,11 +133,8 @@ class Mailbox:
             return self.reject(e.reason, key)
         if isinstance(msg, m.SenseBatch):
             self.tick = max(self.tick, msg.tick)
-            for sense in msg.senses:
-                if sense.vehicle in self.local:
-                    self.world[("sense", sense.vehicle, sense.tick)] = sense
-        elif isinstance(msg, m.Sense):
-            self.world[("sense", msg.vehicle, msg.tick)] = msg
+            for sense in m.senses_of(msg, self.local):
+                self.world[("sense", sense.vehicle, sense.tick)] = sense
         elif isinstance(msg, (m.EpisodeStart, m.EpisodeEnd, m.Shutdown)):
             if isinstance(msg, m.EpisodeStart):    # a new episode: ticks and seqs restart
                 self.episode = msg.episode

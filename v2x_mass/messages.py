@@ -145,22 +145,46 @@ class EpisodeStart(_World, tag="episode_start"):
     policy: str
 
 
-class Sense(_World, tag="sense"):
-    tick: int
+class Sensed(msgspec.Struct, array_like=True, frozen=True):
+    """One CAV's part of a SenseBatch: indices into the batch's `vehicles`."""
+
     vehicle: int
-    own: Observed
-    seen: list[Observed]
+    own: int
+    seen: list[int]
     obs: Union[list[float], None] = None      # policy observation on decision ticks
+
+
+class SenseBatch(_World, tag="sense_batch"):
+    """Every live CAV's sensing of one tick in one sample (one publication per tick). Each
+    sensed vehicle travels once (a dense tick: 12 states instead of ~120)."""
+
+    tick: int
+    vehicles: list[Observed]
+    senses: list[Sensed]
     live: list[int] = []                      # CAVs whose messages to expect this tick
     deadline_unix: float = 0.0                # real-time mode: the tick's wall deadline; 0 = lockstep
     tick_start_unix: float = 0.0
 
 
-class SenseBatch(_World, tag="sense_batch"):
-    """Every live CAV's Sense of one tick in one sample (one publication per tick)."""
+class Sense(msgspec.Struct, frozen=True):
+    """One CAV's view of a SenseBatch, as its agent uses it (not a wire message)."""
 
     tick: int
-    senses: list[Sense]
+    vehicle: int
+    own: Observed
+    seen: list[Observed]
+    obs: Union[list[float], None]
+    live: list[int]
+    deadline_unix: float
+    tick_start_unix: float
+
+
+def senses_of(batch: SenseBatch, vehicles) -> list[Sense]:
+    """The Senses of the given CAVs in a (validated) batch."""
+    table = batch.vehicles
+    return [Sense(batch.tick, s.vehicle, table[s.own], [table[k] for k in s.seen], s.obs,
+                  batch.live, batch.deadline_unix, batch.tick_start_unix)
+            for s in batch.senses if s.vehicle in vehicles]
 
 
 class Command(_World, tag="command"):
@@ -209,7 +233,7 @@ class Shutdown(_World, tag="shutdown"):
     reason: str = "done"
 
 
-WorldMessage = Union[EpisodeStart, Sense, SenseBatch, CommandBatch, Ready, Report, EpisodeEnd, Shutdown]
+WorldMessage = Union[EpisodeStart, SenseBatch, CommandBatch, Ready, Report, EpisodeEnd, Shutdown]
 _world_decoder = msgspec.msgpack.Decoder(WorldMessage)
 
 
@@ -218,6 +242,11 @@ def decode_world(data: bytes):
     msg = _decode_with(_world_decoder, data)
     if msg.v != SCHEMA_VERSION:
         raise MessageError("version", f"schema {msg.v} != {SCHEMA_VERSION}")
+    if isinstance(msg, SenseBatch):
+        n = len(msg.vehicles)
+        for s in msg.senses:
+            if not (0 <= s.own < n and all(0 <= k < n for k in s.seen)):
+                raise MessageError("range", "sense index outside the batch")
     if isinstance(msg, CommandBatch):
         for c in msg.commands:
             if c.tick != msg.tick:
