@@ -169,9 +169,9 @@ def next_gap(rear_x: float, rear_heading: float, rear_speed: float, rear_g: floa
 
 
 def _check(values: Sequence[float]) -> None:
-    for v in values:
-        if not math.isfinite(v):
-            raise ShieldInputError(f"non-finite shield input {v!r}")
+    # inf or NaN in any term propagates to the sum (so would an absurd, overflowing value)
+    if not math.isfinite(sum(values)):
+        raise ShieldInputError(f"non-finite shield input in {tuple(values)!r}")
 
 
 def build_rows(ego: Ego, nominal_next_speed: float, fronts: Sequence[Front]) -> list[Row]:

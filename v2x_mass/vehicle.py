@@ -105,10 +105,11 @@ class VehicleCore:
     # -- events ------------------------------------------------------------------------------
     def sense(self, tick: int, own: Observed, seen: list[Observed]) -> State:
         """Start of a tick: own exact state and the sensed neighbours. Returns own State."""
+        n_lanes, isfinite = roadmap.N_LANES, math.isfinite
         for o in (own, *seen):
-            if not 0 <= o.lane < roadmap.N_LANES and o.id != OBSTACLE_ID:
+            if not 0 <= o.lane < n_lanes and o.id != OBSTACLE_ID:
                 raise shield.ShieldInputError(f"vehicle {o.id} on unknown lane {o.lane}")
-            if not (math.isfinite(o.x) and math.isfinite(o.y) and math.isfinite(o.speed)):
+            if not isfinite(o.x + o.y + o.speed):      # inf or NaN in any term propagates
                 raise shield.ShieldInputError(f"non-finite state of vehicle {o.id}")
         self.tick = tick
         self.own = own
