@@ -1,10 +1,10 @@
 """The world as a process: the highway-env world behind a per-tick barrier over a bus.
 
-Per tick it publishes every live CAV's `Sense` (own state, sensed vehicles, the policy
+Per tick it publishes every live CAV's sensing (own state, sensed vehicles, the policy
 observation on decision ticks, the list of live CAVs) in one `SenseBatch`, waits until every
 live CAV's `Command` of the tick has arrived (in one `CommandBatch` per agent process), and
-integrates. The same `Episode` code as the in-process runner does
-the sensing, stepping and metrics, so both modes give the same digest.
+integrates. The same `Episode` code as the in-process runner does the sensing, stepping and
+metrics, so both modes give the same digest.
 
 In real-time mode ticks start every 1/15 s of wall time; Sense carries the tick's wall deadline
 (start + the fault spec's deadline, 50 ms by default); a command not in by then is late and the
@@ -220,6 +220,7 @@ class WorldServer:
                 chan.update(r.channel)
                 fb.update(r.fallbacks)
                 faults += r.transport_faults
+
         def stats(name, values):
             v = np.array(values) if values else np.zeros(1)
             return {f"{name}_p50_ms": float(np.median(v)), f"{name}_p99_ms": float(np.percentile(v, 99)),
