@@ -28,15 +28,17 @@ def _run(args, timeout=300):
 def test_attacks_are_rejected_and_change_nothing(tmp_path):
     run, port = "atk", _free_port()
     keys, rogue = tmp_path / "keys", tmp_path / "rogue"
-    assert _run(["keys", "create", "--out", str(keys), "--run", run, "--vehicles", "0-8"]).returncode == 0
-    assert _run(["keys", "create", "--out", str(rogue), "--run", run, "--vehicles", "0-8"]).returncode == 0
+    assert _run(["keys", "create", "--out", str(keys), "--run", run, "--vehicles", "0-10"]).returncode == 0
+    assert _run(["keys", "create", "--out", str(rogue), "--run", run, "--vehicles", "0-10"]).returncode == 0
     ep = f"tcp/127.0.0.1:{port}"
-    world = subprocess.Popen(CLI + ["world", "--run", run, "--listen", ep, "--vehicles", "0-8",
-                                    "--seed", "3", "--json"], stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
+    # several episodes: the attack starts as soon as there is traffic and lands inside one of
+    # them, however fast the runtime has become
+    world = subprocess.Popen(CLI + ["world", "--run", run, "--listen", ep, "--vehicles", "0-10",
+                                    "--seed", "3", "--episodes", "4", "--json"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(0.5)
     agents = [subprocess.Popen(CLI + ["spawn", "--run", run, "--connect", ep, "--vehicles", g,
-                                      "--keys", str(keys)]) for g in ("0-3", "4-8")]
+                                      "--keys", str(keys)]) for g in ("0-4", "5-10")]
 
     async def attack():
         from cryptography.hazmat.primitives import serialization
@@ -45,7 +47,9 @@ def test_attacks_are_rejected_and_change_nothing(tmp_path):
         captured = []
         bus.subscribe(m.key(run, 3, "state"), lambda k, p: captured.append(p))
         try:
-            await asyncio.sleep(2.5)
+            deadline = time.monotonic() + 60.0
+            while len(captured) < 5 and time.monotonic() < deadline:
+                await asyncio.sleep(0.02)
             assert captured, "no traffic to capture"
             insider = security.load_signer(keys, run, 0)           # a compromised vehicle 0
             outsider = security.load_signer(rogue, run, 5)         # a key outside the run
@@ -58,14 +62,14 @@ def test_attacks_are_rejected_and_change_nothing(tmp_path):
             tampered = security._enc.encode(security.Signed(
                 env.cert, env.episode, env.payload[:-1] + bytes([env.payload[-1] ^ 1]),
                 env.signature))
-            for _ in range(20):
+            for _ in range(10):
                 bus.publish(m.key(run, 5, "safe_input"), insider.wrap(0, forged))
                 bus.publish(m.key(run, 3, "state"), captured[0])              # replay
                 bus.publish(m.key(run, 3, "state"), tampered)
                 bus.publish(m.key(run, 5, "safe_input"), outsider.wrap(0, forged))
                 bus.publish(m.key(run, 3, "state"), old_run.wrap(0, env.payload))
                 bus.publish(m.key(run, 3, "state"), env.payload)              # unsigned
-                await asyncio.sleep(0.1)
+                await asyncio.sleep(0.02)
         finally:
             bus.close()
     asyncio.run(attack())
@@ -80,10 +84,11 @@ def test_attacks_are_rejected_and_change_nothing(tmp_path):
         assert rej.get(reason, 0) > 0, rej
     assert rej.get("replay", 0) + rej.get("stale-seq", 0) > 0, rej
     assert doc["runtime"]["security"] == "ecdsa-p256"
-    assert doc["episodes"][0]["collisions"] == 0
-    ref = json.loads(_run(["simulate", "--seed", "3", "--shield", "mass", "--policy", "best",
-                           "--json"]).stdout)
-    assert doc["episodes"][0]["digest"] == ref["episodes"][0]["digest"]
+    assert all(e["collisions"] == 0 for e in doc["episodes"])
+    assert doc["runtime"]["dead_vehicle_ticks"] == 0 and doc["runtime"]["transport_faults"] == 0
+    ref = json.loads(_run(["simulate", "--seed", "3", "--episodes", "4", "--shield", "mass",
+                           "--policy", "best", "--json"]).stdout)
+    assert [e["digest"] for e in doc["episodes"]] == [e["digest"] for e in ref["episodes"]]
 
 
 def test_run_is_secure_by_default_and_says_so():

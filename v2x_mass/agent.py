@@ -1,7 +1,8 @@
 """The asyncio shell around vehicle cores: one process hosts one or more CAV agents.
 
 Lockstep protocol, per tick and vehicle (DESIGN §3):
-1. wait for the world's `Sense` of this tick (all CAVs' Senses come in one `SenseBatch`); `core.sense` -> publish `State`;
+1. wait for the world's sensing of this tick (all CAVs' in one `SenseBatch`); `core.sense` ->
+   publish `State`;
 2. wait until every expected CAV's State of this tick has physically arrived (or its agent is
    dead); the receiver-side channel (`Inbox`) decides which ones are usable;
 3. on decision ticks the policy picks a meta-action from the world's observation;
