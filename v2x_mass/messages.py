@@ -115,7 +115,8 @@ def decode(data: bytes) -> V2VMessage:
 
 class Observed(msgspec.Struct, array_like=True, frozen=True):
     """What a CAV knows of one vehicle (or the obstacle): as the world's sensors report it, on
-    the wire inside `Sense`, and in the vehicle core's knowledge (one type, no conversions)."""
+    the wire inside `SenseBatch`, and in the vehicle core's knowledge (one type, no
+    conversions)."""
 
     id: int
     x: float                 # [m]

@@ -3,8 +3,8 @@
 `Bus.publish(key, payload)`, `Bus.has_subscribers(key)` (does any other process listen: a
 sender can then skip signing what nobody receives), `Bus.prepare(keys)` (declare publishers
 ahead, so that the first tick does not pay for it), `Bus.subscribe(keyexpr, handler)`,
-`Bus.liveliness(token)`, `Bus.watch_liveliness(keyexpr, handler)`, `Bus.close()`. Handlers run on the asyncio loop
-thread: the Zenoh callback only hands (key, bytes) over with `call_soon_threadsafe` (calling Zenoh
+`Bus.liveliness(token)`, `Bus.watch_liveliness(keyexpr, handler)`, `Bus.close()`. Handlers run
+on the asyncio loop thread: the Zenoh callback only hands (key, bytes) over with `call_soon_threadsafe` (calling Zenoh
 or blocking inside its callbacks can deadlock). Every session is closed, always: an unclosed
 session with a callback subscriber hangs interpreter exit.
 
