@@ -4,8 +4,8 @@
 sender can then skip signing what nobody receives), `Bus.prepare(keys)` (declare publishers
 ahead, so that the first tick does not pay for it), `Bus.subscribe(keyexpr, handler)`,
 `Bus.liveliness(token)`, `Bus.watch_liveliness(keyexpr, handler)`, `Bus.close()`. Handlers run
-on the asyncio loop thread: the Zenoh callback only hands (key, bytes) over with `call_soon_threadsafe` (calling Zenoh
-or blocking inside its callbacks can deadlock). Every session is closed, always: an unclosed
+on the asyncio loop thread: the Zenoh callback only hands (key, bytes) over with
+`call_soon_threadsafe` (calling Zenoh or blocking inside its callbacks can deadlock). Every session is closed, always: an unclosed
 session with a callback subscriber hangs interpreter exit.
 
 Zenoh configuration: multicast scouting off, explicit loopback endpoints (`tcp/127.0.0.1:PORT`).
