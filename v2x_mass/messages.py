@@ -14,7 +14,7 @@ import msgspec
 
 from .dynamics import LENGTH_M, WIDTH_M
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2      # 2: SenseBatch with one vehicle table, CommandBatch
 
 
 class _V2V(msgspec.Struct, tag_field="kind", frozen=True, kw_only=True):
