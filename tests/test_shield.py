@@ -98,11 +98,14 @@ def test_closed_form_equals_clarabel(ego_v, a_nom, fronts):
         assert b.next_speed == pytest.approx(a.next_speed, abs=2e-5)
         assert b.slack == pytest.approx(a.slack, abs=2e-5)
     else:
-        # both brake at the maximum; with slack the penalised QP is badly conditioned (weight
-        # 1e9), so Clarabel's interior point lands within 1e-3 of the exact closed form
+        # both brake at the maximum. With slack, the penalised QP (weight 1e9) is badly
+        # conditioned: Clarabel's default relative gap of 1e-8 is taken of an objective ~1e9,
+        # and its interior point stops up to ~1e-2 m/s short of the bound (worst seen: 8.8e-3;
+        # tighter tolerances end AlmostSolved at the same point). The closed form, which the
+        # runtime uses, is exact.
         v_min = max(0.0, ego_v - 12.5 * DT_S)
         assert a.next_speed == pytest.approx(v_min, abs=1e-12)
-        assert b.next_speed == pytest.approx(v_min, abs=1e-3) and b.slack > 0
+        assert v_min - 1e-9 <= b.next_speed <= v_min + 2e-2 and b.slack > 0
 
 
 @settings(max_examples=200, deadline=None)
