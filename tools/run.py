@@ -180,8 +180,9 @@ async def replay_main(records, listen: list[str], connect: list[str], rate: floa
     try:
         await asyncio.sleep(2.0)           # let subscribers connect
         t0_log = t0_wall = None
+        window = t_from is not None or t_to is not None
         for key, kind, log_ns, data in records:
-            _, _, tick = classify(data)
+            tick = classify(data)[2] if window else None     # decode only to filter by tick
             if tick is not None and ((t_from is not None and tick < t_from)
                                      or (t_to is not None and tick > t_to)):
                 continue

@@ -45,7 +45,7 @@ The closed form: with every row of the form coef * dv - eps <= rhs (coef > 0), t
 dv = min(0, min_j rhs_j / coef_j, hi) if that is >= lo, eps = 0; else dv = lo (strongest
 braking) and eps = max_j (coef_j lo - rhs_j). A property test shows it equal to Clarabel on
 random feasible instances (2e-5); on infeasible ones both brake at the maximum, Clarabel within
-1e-3 because the slack penalty conditions the QP badly. Clarabel (solver reused, data updated in
+2e-2 because the slack penalty conditions the QP badly. Clarabel (solver reused, data updated in
 place) stays selectable.
 """
 
