@@ -15,6 +15,8 @@ import numpy as np
 from v2x_mass import roadmap
 from v2x_mass.dynamics import LENGTH_M
 
+from .invariants import InvariantMonitor
+
 HEADWAY_CAP_M = 60.0
 _NEXT = np.array([ln.next for ln in roadmap.LANES])
 
@@ -50,6 +52,13 @@ class EpisodeMetrics:
     merge_percent: float
     ticks: int
     digest: str
+    # the shield's proven invariants on ground truth (simulator.invariants); None: not observed
+    min_barrier_m: float | None = None
+    min_gap_margin_m: float | None = None
+    barrier_violations: int = 0
+    gap_violations: int = 0
+    unexplained_violations: int | None = None
+    announce_mismatches: int | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -60,12 +69,17 @@ class MetricsRecorder:
 
     def __init__(self, world):
         self.world = world
+        self.invariants = InvariantMonitor(world)
         self.min_tick = np.inf
         self.min_decision = np.inf
         self.speeds: list[float] = []
 
-    def after_tick(self, decision_boundary: bool) -> None:
+    def after_tick(self, decision_boundary: bool, explained: set[int] | None = None,
+                   announced: dict[int, float] | None = None) -> None:
+        """After the world moved: headways, speeds and the invariants (`explained`, `announced`
+        as `InvariantMonitor.after_tick`)."""
         w = self.world
+        self.invariants.after_tick(explained, announced)
         h = float(headways(w).min())
         self.min_tick = min(self.min_tick, h)
         if decision_boundary:
@@ -82,7 +96,8 @@ class MetricsRecorder:
             n_ramp_cavs=int((w.on_ramp_at_start & w.is_cav).sum()),
             collisions=int(w.collisions), min_headway_s=float(self.min_decision),
             min_headway_tick_s=float(self.min_tick), mean_speed_mps=float(np.mean(self.speeds)),
-            merge_percent=float(w.merge_percent()), ticks=int(w.tick), digest=w.digest)
+            merge_percent=float(w.merge_percent()), ticks=int(w.tick), digest=w.digest,
+            **self.invariants.summary())
 
 
 def summarise(episodes: list[EpisodeMetrics]) -> dict:
@@ -97,4 +112,20 @@ def summarise(episodes: list[EpisodeMetrics]) -> dict:
         "min_headway_tick_s": min(e.min_headway_tick_s for e in episodes),
         "mean_speed_mps": float(np.mean([e.mean_speed_mps for e in episodes])),
         "merge_percent": float(np.mean([e.merge_percent for e in episodes])),
+        "min_barrier_m": _min_known(e.min_barrier_m for e in episodes),
+        "barrier_violations": sum(e.barrier_violations for e in episodes),
+        "gap_violations": sum(e.gap_violations for e in episodes),
+        "unexplained_violations": _sum_known(e.unexplained_violations for e in episodes),
+        "announce_mismatches": _sum_known(e.announce_mismatches for e in episodes),
     }
+
+
+def _min_known(values) -> float | None:
+    known = [v for v in values if v is not None]
+    return min(known) if known else None
+
+
+def _sum_known(values) -> int | None:
+    """The sum, or None when any episode did not observe it."""
+    values = list(values)
+    return None if any(v is None for v in values) else sum(values)

@@ -82,11 +82,19 @@ class Episode:
         """Sensing for every CAV at the start of a tick: {cav id: [Observed]}."""
         return self.world.sense_all(self.config.sensing_range)
 
-    def end_tick(self, commands: dict[int, tuple[float, float]]) -> None:
-        """Integrate the CAVs' commands, record metrics, detect the episode's end."""
+    def end_tick(self, commands: dict[int, tuple[float, float]],
+                 announced: dict[int, float] | None = None) -> None:
+        """Integrate the CAVs' commands, record metrics, detect the episode's end.
+
+        `announced`: each CAV's announced next speed (in-process only; the invariants then also
+        check that the world applied it, and which barrier exceptions the shield reported)."""
         w = self.world
         w.step(commands)
-        self.metrics.after_tick(decision_boundary=w.tick % TICKS_PER_DECISION == 0)
+        explained = None
+        if announced is not None:
+            explained = {i for i, c in self.cores.items()
+                         if c.diagnostics.slack > 1e-9 or c.diagnostics.fallback is not None}
+        self.metrics.after_tick(w.tick % TICKS_PER_DECISION == 0, explained, announced)
         if w.any_cav_crashed or w.tick >= TICKS_PER_EPISODE:
             self.done = True
 
@@ -112,6 +120,7 @@ class Episode:
         order = sorted(w.cav_ids, key=lambda i: (-w.x[i], i))
         published: dict[int, tuple] = {}
         commands = {}
+        announced = {}
         for i in order:
             core = cores[i]
             box = inboxes[i]
@@ -126,7 +135,8 @@ class Episode:
                 self.tap(f"{i}/gparam", encode(gp))
             published[i] = (si, gp)
             commands[i] = cmd
-        self.end_tick(commands)
+            announced[i] = si.next_speed
+        self.end_tick(commands, announced if self.config.shield in ("hss", "mass") else None)
 
     def finish(self) -> EpisodeMetrics:
         return self.metrics.finish()

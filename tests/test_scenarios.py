@@ -20,11 +20,26 @@ def _run(ep, actions_fn, decisions, forced=None):
     """Run decisions; `forced` {id: accel} overrides a CAV's command after the shield (a
     misbehaving leader the followers cannot know about)."""
     mins = []
+    if forced:
+        end = ep.end_tick
+
+        def misbehave(commands, announced=None):
+            end({i: (forced.get(i, c[0]), c[1]) for i, c in commands.items()}, announced)
+        ep.end_tick = misbehave
     for k in range(decisions):
         ep.step_decision(actions_fn(k), on_tick=lambda e: mins.append(headways(e.world).min()))
         if ep.done:
             break
     return min(mins)
+
+
+def _assert_invariants(ep):
+    """The proven invariants at every tick, not only the outcome: the braking barrier and the
+    gap on ground truth, and every announced next speed applied by the world."""
+    inv = ep.metrics.invariants
+    assert inv.barrier_violations == 0, inv.first_violation
+    assert inv.gap_violations == 0 and inv.min_barrier_m >= 0.0
+    assert inv.announce_mismatches == 0 and inv.unexplained_violations == 0
 
 
 @pytest.mark.parametrize("shield", ["hss", "mass"])
@@ -43,6 +58,35 @@ def test_leader_brakes_at_the_maximum(shield):
     h = _run(ep, acts, 60)
     assert ep.world.collisions == 0 and h >= 0.5
     assert ep.world.speed[2] < 1.0
+    _assert_invariants(ep)
+    # the followers pressed against the barrier (FASTER behind a braking leader)
+    assert ep.metrics.invariants.min_barrier_m < 1.0
+
+
+@pytest.mark.parametrize("shield", ["hss", "mass"])
+def test_closing_fast_on_a_braking_front_keeps_the_barrier(shield):
+    # 30 m/s behind a 12 m/s front that brakes to standstill: closing faster than tau b
+    ep = _episode([(0, 100.0, 30.0), (0, 175.0, 12.0)], shield)
+    core = ep.cores[1]
+    orig = core.prepare
+
+    def brake_hard():
+        core.targets = control.Targets(core.targets.lane, 0.0)
+        return orig()
+    core.prepare = brake_hard
+    _run(ep, lambda k: {0: control.FASTER, 1: control.SLOWER}, 40)
+    assert ep.world.collisions == 0
+    _assert_invariants(ep)
+    assert ep.metrics.invariants.min_barrier_m < 2.5   # the bound's conservatism at speed
+
+
+def test_a_leader_breaking_its_announcement_is_detected():
+    """MASS's premise (a parent applies the safe input it announced) is checked: a leader that
+    brakes harder than it announced is counted, and its follower's barrier is what breaks."""
+    ep = _episode([(0, 100.0, 25.0), (0, 119.0, 25.0)], "mass")
+    _run(ep, lambda k: {0: control.FASTER, 1: control.IDLE}, 6, forced={1: -12.5})
+    inv = ep.metrics.invariants
+    assert inv.announce_mismatches > 0
 
 
 @pytest.mark.parametrize("shield", ["hss", "mass"])
@@ -53,6 +97,7 @@ def test_cut_in_from_the_ramp(shield):
                             3: control.IDLE}, 40)
     assert ep.world.collisions == 0 and h >= 0.5
     assert ep.world.merge_percent() == 100.0
+    _assert_invariants(ep)
 
 
 @pytest.mark.parametrize("shield", ["hss", "mass"])
@@ -62,17 +107,19 @@ def test_simultaneous_lane_changes(shield):
     h = _run(ep, lambda k: {i: control.LANE_LEFT for i in range(5)}, 60)
     assert ep.world.collisions == 0 and h >= 0.5
     assert ep.world.merge_percent() > 0
+    _assert_invariants(ep)
 
 
 def test_ramp_cav_stops_at_the_obstacle_and_restarts_when_a_gap_opens():
     # the ramp CAV idles towards the obstacle while a platoon passes on the main road
-    platoon = [(0, 250.0 - 14.0 * k, 20.0) for k in range(6)]
+    platoon = [(0, 250.0 - 21.0 * k, 20.0) for k in range(6)]   # spaced at their barrier
     ep = _episode([(5, 340.0, 20.0)] + platoon, "mass")
     stopped_at = None
     for k in range(100):
         ramp_action = control.IDLE if k < 25 else control.LANE_LEFT
         ep.step_decision({0: ramp_action, **{i: control.FASTER for i in range(1, 7)}})
         assert ep.world.collisions == 0
+        _assert_invariants(ep)
         if stopped_at is None and ep.world.speed[0] < 0.5:
             stopped_at = float(ep.world.x[0])
         if ep.done:

@@ -72,7 +72,7 @@ def test_result_satisfies_every_row_or_reports_slack(ego_v, a_nom, fronts):
             continue                                             # dropped yield row
         assert row.coef * dv - r.slack <= row.rhs + 1e-9
     if r.slack > 0:
-        assert not r.feasible and r.next_speed == pytest.approx(v_min) and r.fallback == "infeasible"
+        assert not r.feasible and r.next_speed == pytest.approx(v_min) and r.fallback.startswith("infeasible")
     else:
         assert r.feasible
         # the braking barrier holds at the chosen speed for every mandatory front
@@ -93,19 +93,14 @@ def test_closed_form_equals_clarabel(ego_v, a_nom, fronts):
     ego, fs = _make(ego_v, fronts)
     a = shield.safe_input(ego, a_nom, fs)
     b = shield.safe_input(ego, a_nom, fs, QP)
-    assume(b.fallback in (None, "infeasible"))
-    if a.feasible:
-        assert b.next_speed == pytest.approx(a.next_speed, abs=2e-5)
-        assert b.slack == pytest.approx(a.slack, abs=2e-5)
-    else:
-        # both brake at the maximum. With slack, the penalised QP (weight 1e9) is badly
-        # conditioned: Clarabel's default relative gap of 1e-8 is taken of an objective ~1e9,
-        # and its interior point stops up to ~1e-2 m/s short of the bound (worst seen: 8.8e-3;
-        # tighter tolerances end AlmostSolved at the same point). The closed form, which the
-        # runtime uses, is exact.
-        v_min = max(0.0, ego_v - 12.5 * DT_S)
-        assert a.next_speed == pytest.approx(v_min, abs=1e-12)
-        assert v_min - 1e-9 <= b.next_speed <= v_min + 2e-2 and b.slack > 0
+    assume(b.fallback is None or b.fallback.startswith("infeasible"))
+    # Clarabel solves lexicographically (least slack, then least change of speed): it equals
+    # the exact closed form on feasible and infeasible instances alike
+    assert b.next_speed == pytest.approx(a.next_speed, abs=1e-6)
+    assert b.slack == pytest.approx(a.slack, abs=1e-6)
+    assert b.feasible == a.feasible
+    if not a.feasible:
+        assert a.next_speed == pytest.approx(max(0.0, ego_v - 12.5 * DT_S), abs=1e-12)
 
 
 @settings(max_examples=200, deadline=None)

@@ -219,6 +219,15 @@ def build_parser() -> argparse.ArgumentParser:
     bh = bsub.add_parser("shield", help="latency of one shield call (constraints + solve)")
     bh.add_argument("--calls", type=_positive, default=100_000)
     bh.add_argument("--json", action="store_true")
+    bm = bsub.add_parser("mutants", help="share of planted safety-core bugs the fast tests kill",
+                         description="Applies each curated mutant (one source edit in "
+                         "v2x_mass/shield.py, vehicle.py, topology.py or channel.py) to a copy of "
+                         "the tree and runs the fast tests against it; reports the killed share "
+                         "overall, per module and for the safety core (shield, vehicle). About "
+                         "10-40 s per mutant on 2 cores.")
+    bm.add_argument("--only", nargs="+", metavar="NAME",
+                    help="run only these mutants (default: all; names in tools/mutants.py)")
+    bm.add_argument("--json", action="store_true", help="one JSON document on stdout")
     return ap
 
 
@@ -313,8 +322,19 @@ def cmd_bench(args) -> int:
         result = bench.bench_seek(args.hours)
     elif args.bench == "runtime":
         result = bench.bench_runtime(args.episodes)
+    elif args.bench == "mutants":
+        from tools import mutants
+
+        def show(r):
+            state = "killed by " + str(r["killed_by"]) if r["killed"] else "SURVIVED"
+            print(f"{r['mutant']:>32}: {state} ({r['seconds']} s)", file=sys.stderr, flush=True)
+        try:
+            result = mutants.bench_mutants(args.only, show)
+        except mutants.MutantError as e:
+            raise CliError(str(e)) from None
     else:
-        raise CliError("v2x-mass bench: choose what to benchmark: sim | shield | runtime | seek")
+        raise CliError("v2x-mass bench: choose what to benchmark: sim | shield | runtime | seek "
+                       "| mutants")
     if args.json:
         print(json.dumps(result))
     else:

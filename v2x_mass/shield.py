@@ -43,10 +43,9 @@ Reference bugs (spec §9) fixed, not copied:
 
 The closed form: with every row of the form coef * dv - eps <= rhs (coef > 0), the optimum is
 dv = min(0, min_j rhs_j / coef_j, hi) if that is >= lo, eps = 0; else dv = lo (strongest
-braking) and eps = max_j (coef_j lo - rhs_j). A property test shows it equal to Clarabel on
-random feasible instances (2e-5); on infeasible ones both brake at the maximum, Clarabel within
-2e-2 because the slack penalty conditions the QP badly. Clarabel (solver reused, data updated in
-place) stays selectable.
+braking) and eps = max_j (coef_j lo - rhs_j). Clarabel stays selectable: it solves the problem
+lexicographically (least slack, then least change of speed; `ClarabelQP`), and a property test
+shows it equal to the closed form on random feasible and infeasible instances (1e-6).
 """
 
 from __future__ import annotations
@@ -69,10 +68,15 @@ BUFFER_M = TAU_S * A_MAX_MPS2 * DT_S
 STANDSTILL_GAP_M = LENGTH_M + BUFFER_M      # d0 for vehicles: the reference's d_safe at v = 0
 # The obstacle at the merge lane's end: a CAV that is not changing lane stops 10 m short of it,
 # room enough to steer out later (reaching 2.5 m lateral offset takes ~8 m of travel with the
-# lane controller); while a permitted lane change is under way the gap may shrink to 1 m.
+# lane controller); while a permitted lane change is under way the gap may shrink to 1 m. The 1 m
+# barrier is the safety row, always present; the 10 m one is an optional row: after an abort
+# (target back to the ramp within 10 m of it) no input can meet it, and it is dropped instead of
+# making the barrier infeasible.
 OBSTACLE_STOP_GAP_M = 10.0
 OBSTACLE_PASS_GAP_M = 1.0
 SLACK_WEIGHT = 1e9
+TOL = 1e-9
+STAGE2_SCALE = 1e4    # stage 2's objective scale: an absolute gap TOL then means ~3e-7 m/s
 MIN_COEF = 1e-3 * DT_S
 
 
@@ -212,10 +216,20 @@ def solve_closed_form(rows: Sequence[Row], lo: float, hi: float) -> tuple[float,
 
 
 class ClarabelQP:
-    """The same QP through Clarabel, one solver reused with in-place data updates.
+    """The same problem through Clarabel, solved lexicographically (two reused solvers).
 
-    Variables z = [dv, eps]; P = diag(1, K); rows: barrier rows [coef, -1] z <= rhs (padded to
-    `max_rows` with slack ones), dv <= hi, -dv <= -lo, -eps <= 0.
+    The penalised QP min dv^2 + K eps^2 (K = 1e9, `explicit`) is badly conditioned: Clarabel's
+    relative gap is taken of an objective ~K, and its interior point stopped up to 1e-2 m/s short
+    of the bound on infeasible instances. Its limit K -> infinity is the lexicographic problem
+    solved here, each stage well conditioned with tight tolerances:
+
+    1. the least slack: the LP min eps s.t. coef dv - eps <= rhs (every row), lo <= dv <= hi,
+       eps >= 0 (variables z = [dv, eps]);
+    2. the least change of speed at that slack: min dv^2 s.t. coef dv <= rhs + eps*,
+       lo <= dv <= hi (variable dv).
+
+    Rows are padded to `max_rows` with inactive ones; data are updated in place. Tolerances
+    TOL = 1e-9, stage 2 scaled by STAGE2_SCALE (tighter settings end AlmostSolved or stall).
     """
 
     def __init__(self, max_rows: int = 32, max_iter: int = 200):
@@ -224,28 +238,35 @@ class ClarabelQP:
 
         self._clarabel = clarabel
         self.max_rows = max_rows
-        m = max_rows + 3
-        a = np.zeros((m, 2))
-        a[:max_rows, 0] = 1.0
-        a[:max_rows, 1] = -1.0
-        a[max_rows, 0] = 1.0
-        a[max_rows + 1, 0] = -1.0
-        a[max_rows + 2, 1] = -1.0
-        self.A = sp.csc_matrix(a)
-        self.P = sp.csc_matrix(np.diag([1.0, SLACK_WEIGHT]))
-        self.b = np.full(m, 1e6)
-        self.b[max_rows + 2] = 0.0
+        mr = max_rows
         st = clarabel.DefaultSettings()
         st.verbose = False
         st.presolve_enable = False
         st.max_iter = max_iter
-        self.solver = clarabel.DefaultSolver(self.P, np.zeros(2), self.A, self.b,
-                                             [clarabel.NonnegativeConeT(m)], st)
-        # CSC order: column 0 rows 0..max_rows+1, then column 1 rows 0..max_rows-1, max_rows+2
-        self._adata = self.A.data.copy()
+        for name in ("tol_gap_abs", "tol_gap_rel", "tol_feas", "tol_ktratio"):
+            setattr(st, name, TOL)
+        # stage 1: rows [coef, -1], dv <= hi, -dv <= -lo, -eps <= 0
+        a1 = np.zeros((mr + 3, 2))
+        a1[:mr, 0], a1[:mr, 1] = 1.0, -1.0
+        a1[mr, 0], a1[mr + 1, 0], a1[mr + 2, 1] = 1.0, -1.0, -1.0
+        self._a1 = sp.csc_matrix(a1)
+        self._b1 = np.full(mr + 3, 1e6)
+        self._b1[mr + 2] = 0.0
+        self._lp = clarabel.DefaultSolver(sp.csc_matrix((2, 2)), np.array([0.0, 1.0]), self._a1,
+                                          self._b1, [clarabel.NonnegativeConeT(mr + 3)], st)
+        # CSC order: column 0 rows 0..mr+1, then column 1 rows 0..mr-1, mr+2
+        self._ad1 = self._a1.data.copy()
+        # stage 2: rows [coef], dv <= hi, -dv <= -lo
+        a2 = np.ones((mr + 2, 1))
+        a2[mr + 1, 0] = -1.0
+        self._a2 = sp.csc_matrix(a2)
+        self._b2 = np.full(mr + 2, 1e6)
+        self._qp = clarabel.DefaultSolver(sp.csc_matrix(np.eye(1)) * STAGE2_SCALE, np.zeros(1), self._a2,
+                                          self._b2, [clarabel.NonnegativeConeT(mr + 2)], st)
+        self._ad2 = self._a2.data.copy()
 
     def explicit(self, rows: Sequence[Row], lo: float, hi: float):
-        """(P, q, A, b) of the QP as dense numpy arrays, for inspection and tests."""
+        """(P, q, A, b) of the penalised QP (the paper's form) as dense numpy arrays."""
         n = len(rows)
         a = np.zeros((n + 3, 2))
         b = np.zeros(n + 3)
@@ -258,25 +279,35 @@ class ClarabelQP:
         return np.diag([1.0, SLACK_WEIGHT]), np.zeros(2), a, b
 
     def solve(self, rows: Sequence[Row], lo: float, hi: float) -> tuple[float, float, str]:
+        """(dv, eps, status): status "Solved" or the first failing stage's Clarabel status."""
         if len(rows) > self.max_rows:
             raise ShieldInputError(f"{len(rows)} barrier rows exceed the solver's {self.max_rows}")
         mr = self.max_rows
-        ad = self._adata
-        ad[:mr] = 1.0
-        self.b[:mr] = 1e6
+        ad1, b1, ad2, b2 = self._ad1, self._b1, self._ad2, self._b2
+        ad1[:mr] = 0.0          # inactive padding rows: 0 dv - eps <= 1 (and 0 dv <= 1)
+        b1[:mr] = 1.0
+        ad2[:mr] = 0.0
+        b2[:mr] = 1.0
         for k, r in enumerate(rows):
-            ad[k] = r.coef
-            self.b[k] = r.rhs
-        self.b[mr] = hi
-        self.b[mr + 1] = -lo
-        if not (np.isfinite(ad).all() and np.isfinite(self.b).all()):
+            ad1[k] = ad2[k] = r.coef
+            b1[k] = r.rhs
+        b1[mr], b1[mr + 1] = hi, -lo
+        if not (np.isfinite(ad1).all() and np.isfinite(b1).all()):
             return lo, 0.0, "NonFinite"
-        self.solver.update(A=ad, b=self.b)
-        sol = self.solver.solve()
-        status = str(sol.status)
-        if sol.status != self._clarabel.SolverStatus.Solved:
-            return lo, 0.0, status
-        return float(sol.x[0]), float(sol.x[1]), status
+        self._lp.update(A=ad1, b=b1)
+        s1 = self._lp.solve()
+        if s1.status != self._clarabel.SolverStatus.Solved:
+            return lo, 0.0, str(s1.status)
+        eps = max(float(s1.x[1]), 0.0)
+        relax = 1e-8 * (1.0 + eps)   # room at the least slack (a single point when eps > 0)
+        for k, r in enumerate(rows):
+            b2[k] = r.rhs + eps + relax
+        b2[mr], b2[mr + 1] = hi, -lo
+        self._qp.update(A=ad2, b=b2)
+        s2 = self._qp.solve()
+        if s2.status != self._clarabel.SolverStatus.Solved:
+            return lo, 0.0, str(s2.status)
+        return float(s2.x[0]), eps, "Solved"
 
 
 def safe_input(ego: Ego, nominal_accel: float, fronts: Sequence[Front],
@@ -302,7 +333,10 @@ def safe_input(ego: Ego, nominal_accel: float, fronts: Sequence[Front],
     u = v_nom + dv
     feasible = eps <= 1e-9 and fallback is None
     if eps > 1e-9 and fallback is None:
-        fallback = "infeasible"
+        # which rows no input met: the barrier's (never, while every front behaves no worse than
+        # predicted; see the module docstring) or only the paper's CBF rows (not invariant)
+        broken = any(r.kind == "brake" and r.coef * lo > r.rhs + 1e-9 for r in rows)
+        fallback = "infeasible:barrier" if broken else "infeasible:cbf"
     active = [(r.front, r.kind) for r in rows if r.coef * dv - eps >= r.rhs - 1e-9]
     coop = {f.id: f.cooperative for f in fronts}
     return SafeResult(accel=(u - v) / DT_S, next_speed=u, nominal_next_speed=v_nom,

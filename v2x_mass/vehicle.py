@@ -30,6 +30,7 @@ LATERAL_MARGIN_M = 0.5        # a vehicle this close laterally (beyond footprint
 AGED_LATERAL_SHARE = math.sin(math.pi / 4)   # the lane controller's heading-command limit
 OBSTACLE_ID = -1
 VIRTUAL_ID = -3
+OBSTACLE_STOP_KEY = "obstacle-stop"   # the obstacle's second (optional) row in a front list
 
 
 def predict_worst_front(o: Observed, ticks: int) -> Observed:
@@ -276,9 +277,9 @@ class VehicleCore:
         ob = self.known.get(OBSTACLE_ID)
         if ob is not None and ob.x > own.x and (
                 own.lane in (4, 5) or abs(ob.y - own.y) < hy_e + ob.width / 2 + LATERAL_MARGIN_M):
-            stays_on_ramp = t.lane in roadmap.RAMP_LANES
-            gap = shield.OBSTACLE_STOP_GAP_M if stays_on_ramp else shield.OBSTACLE_PASS_GAP_M
-            out[OBSTACLE_ID] = (ob, "obstacle", False, gap)
+            out[OBSTACLE_ID] = (ob, "obstacle", False, shield.OBSTACLE_PASS_GAP_M)
+            if t.lane in roadmap.RAMP_LANES:     # staying on the ramp: stop short of it
+                out[OBSTACLE_STOP_KEY] = (ob, "obstacle-stop", True, shield.OBSTACLE_STOP_GAP_M)
         if links.leader is None:   # unknown vehicles beyond the perception edge: stopped
             edge = Observed(VIRTUAL_ID, own.x + PERCEPTION_M + 1.0, own.y, 0.0, 0.0, 0.0, own.lane)
             out[VIRTUAL_ID] = (edge, "virtual", False, shield.STANDSTILL_GAP_M)

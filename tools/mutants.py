@@ -1,0 +1,172 @@
+"""`v2x-mass bench mutants`: the share of planted bugs in the safety core that the fast tests kill.
+
+A curated set of mutants (one source edit each) over `v2x_mass/shield.py`, `vehicle.py`,
+`topology.py` and `channel.py`. Each is applied to a fresh copy of the tree in a temporary
+folder, and the fast tests run against that copy (`PYTHONPATH` first, so the copy is what they
+import); a mutant is killed when the tests fail. The tree itself is never edited.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+FAST_TESTS = ("tests/test_shield.py", "tests/test_invariants.py", "tests/test_vehicle.py",
+              "tests/test_topology.py", "tests/test_channel.py", "tests/test_scenarios.py")
+
+
+@dataclass(frozen=True)
+class Mutant:
+    name: str
+    module: str          # path under the repository root
+    old: str
+    new: str
+    safety: bool = True  # changes what the shield guarantees (not only efficiency)
+
+
+MUTANTS = (
+    # shield.py
+    Mutant("euler-margin-removed", "v2x_mass/shield.py",
+           "margin = discretisation_margin(ego.speed)", "margin = 0.0"),
+    Mutant("gap-ignores-front-length", "v2x_mass/shield.py",
+           "            - half_extent_x(f.heading, f.length, f.width))", "            )"),
+    Mutant("gap-ignores-ego-length", "v2x_mass/shield.py",
+           "    return (xf - xr - half_extent_x(rear_heading, rear_length, rear_width)",
+           "    return (xf - xr"),
+    Mutant("braking-bound-sign", "v2x_mass/shield.py",
+           "2.0 * BRAKE_MPS2 * a - (BRAKE_MPS2 * TAU_S) ** 2)",
+           "2.0 * BRAKE_MPS2 * a + (BRAKE_MPS2 * TAU_S) ** 2)"),
+    Mutant("barrier-without-standstill-gap", "v2x_mass/shield.py",
+           "    a = gap_next - d0 - margin\n", "    a = gap_next - margin\n"),
+    Mutant("no-brake-row", "v2x_mass/shield.py",
+           '        rows.append(Row(1.0, ub - nominal_next_speed, f.id, "brake", f.optional))',
+           "        pass"),
+    Mutant("cbf-row-sign", "v2x_mass/shield.py",
+           "rhs = ETA * h + (f.g * f.next_speed", "rhs = ETA * h - (f.g * f.next_speed"),
+    Mutant("infeasible-keeps-nominal", "v2x_mass/shield.py",
+           "    return lo, max(eps, 0.0)", "    return 0.0, max(eps, 0.0)"),
+    Mutant("worst-case-brakes-gently", "v2x_mass/shield.py",
+           "return max(0.0, speed - BRAKE_MPS2 * DT_S)", "return max(0.0, speed - A_MAX_MPS2 * DT_S)"),
+    Mutant("mandatory-rows-dropped", "v2x_mass/shield.py",
+           "rows = [r for r in rows if not r.optional or r.rhs / r.coef >= lo]",
+           "rows = [r for r in rows if r.rhs / r.coef >= lo]"),
+    Mutant("no-rear-check", "v2x_mass/shield.py",
+           '        if h < 0.0:\n            return False, "adjacent-rear"', "        pass"),
+    Mutant("no-adjacent-front-check", "v2x_mass/shield.py",
+           '        if h < 0.0:\n            return False, "adjacent-front"', "        pass"),
+    # vehicle.py
+    Mutant("announces-nominal-speed", "v2x_mass/vehicle.py",
+           "accel, next_speed = r.accel, r.next_speed",
+           "accel, next_speed = r.accel, r.nominal_next_speed"),
+    Mutant("hss-front-keeps-speed", "v2x_mass/vehicle.py",
+           "else shield.worst_case_next_speed(o.speed)", "else o.speed"),
+    Mutant("no-age-of-information", "v2x_mass/vehicle.py",
+           "        if o.age_ticks:\n            o = predict_worst_front(o, o.age_ticks)\n", ""),
+    Mutant("aged-rear-not-accelerating", "v2x_mass/vehicle.py",
+           "        v += A_MAX_MPS2 * DT_S\n", "        pass\n"),
+    Mutant("no-aged-lateral-reach", "v2x_mass/vehicle.py",
+           "reach = AGED_LATERAL_SHARE * o.speed * o.age_ticks * DT_S", "reach = 0.0"),
+    Mutant("obstacle-row-dropped", "v2x_mass/vehicle.py",
+           'out[OBSTACLE_ID] = (ob, "obstacle", False, shield.OBSTACLE_PASS_GAP_M)', "pass"),
+    Mutant("lane-changes-never-aborted", "v2x_mass/vehicle.py",
+           "if not ok:     # abort", "if False:"),
+    Mutant("no-virtual-front", "v2x_mass/vehicle.py",
+           "        if links.leader is None:   # unknown", "        if False:   # unknown"),
+    Mutant("stale-parent-messages-used", "v2x_mass/vehicle.py",
+           "        elif msg.tick == self.tick:", "        else:"),
+    Mutant("overlap-window-narrowed", "v2x_mass/vehicle.py",
+           "+ LATERAL_MARGIN_M + reach", "- LATERAL_MARGIN_M + reach"),
+    # topology.py
+    Mutant("nearest-ahead-is-farthest", "v2x_mass/topology.py",
+           "if best is None or ahead(best, o):", "if best is None or ahead(o, best):"),
+    Mutant("cut-in-not-a-parent", "v2x_mass/topology.py",
+           "        chosen = [oal.id]\n", "        pass\n"),
+    Mutant("lane-change-never-seen", "v2x_mass/topology.py",
+           "    return node.target_lane is not None and node.target_lane not in",
+           "    return False and node.target_lane not in"),
+    Mutant("tie-order-flipped", "v2x_mass/topology.py",
+           "(a.x == b.x and a.id < b.id)", "(a.x == b.x and a.id > b.id)", safety=False),
+    # channel.py
+    Mutant("drops-ignored", "v2x_mass/channel.py",
+           "if loss > 0.0 and uniform(*words, 1) < loss:", "if loss > 0.0 and uniform(*words, 1) > 1.0:"),
+    Mutant("latency-ignored", "v2x_mass/channel.py",
+           "        return msg.send_time + lat\n", "        return msg.send_time\n"),
+    Mutant("deadline-ignored", "v2x_mass/channel.py",
+           "        if arrival > self.deadline(tick) + 1e-12:", "        if False:"),
+    Mutant("crash-ignored", "v2x_mass/channel.py",
+           "if crash is not None and tick >= crash:", "if False:"),
+    Mutant("stale-tick-admitted", "v2x_mass/channel.py",
+           "        if msg.tick != tick:\n", "        if False:\n"),
+    Mutant("bursts-ignored", "v2x_mass/channel.py",
+           "bad = (u >= rr) if bad else (u < p)", "bad = False"),
+)
+
+
+class MutantError(RuntimeError):
+    """A mutant's source text is not in its module (the code moved on: update the mutant)."""
+
+
+def _copy_tree(dst: Path) -> None:
+    for d in ("v2x_mass", "simulator", "tools", "tests"):
+        shutil.copytree(ROOT / d, dst / d, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "pyproject.toml", dst / "pyproject.toml")
+
+
+def run_one(m: Mutant, tests=FAST_TESTS, timeout_s: float = 900.0) -> dict:
+    """Apply one mutant to a copy of the tree and run the tests there."""
+    with tempfile.TemporaryDirectory(prefix="v2x-mutant-") as tmp:
+        tmp = Path(tmp)
+        _copy_tree(tmp)
+        path = tmp / m.module
+        src = path.read_text()
+        if src.count(m.old) != 1:
+            raise MutantError(f"mutant {m.name}: its text occurs {src.count(m.old)} times in "
+                              f"{m.module} (expected once)")
+        path.write_text(src.replace(m.old, m.new))
+        env = dict(os.environ, PYTHONPATH=str(tmp), PYTHONDONTWRITEBYTECODE="1")
+        t0 = time.time()
+        try:
+            present = [t for t in tests if (tmp / t).exists()]
+            p = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider",
+                                *present], cwd=tmp, env=env, capture_output=True, text=True,
+                               timeout=timeout_s)
+            rc, tail = p.returncode, p.stdout.strip().splitlines()[-1:] or [""]
+        except subprocess.TimeoutExpired:
+            rc, tail = -1, ["timeout"]
+        failed = [ln.split(" ")[1] for ln in p.stdout.splitlines()
+                  if ln.startswith("FAILED ")] if rc > 0 else []
+        return {"mutant": m.name, "module": m.module, "safety": m.safety, "killed": rc != 0,
+                "killed_by": failed[0] if failed else None, "seconds": round(time.time() - t0, 1),
+                "summary": tail[0]}
+
+
+def bench_mutants(names: list[str] | None = None, on_result=None) -> dict:
+    """Run every mutant (or those named); the killed share overall, per module, safety core."""
+    chosen = [m for m in MUTANTS if names is None or m.name in names]
+    if names is not None and len(chosen) != len(set(names)):
+        unknown = set(names) - {m.name for m in MUTANTS}
+        raise MutantError(f"unknown mutants: {', '.join(sorted(unknown))}")
+    results = []
+    for m in chosen:
+        r = run_one(m)
+        results.append(r)
+        if on_result is not None:
+            on_result(r)
+
+    def share(rs):
+        return round(100.0 * sum(r["killed"] for r in rs) / len(rs), 1) if rs else None
+    modules = sorted({r["module"] for r in results})
+    core = [r for r in results if r["module"] in ("v2x_mass/shield.py", "v2x_mass/vehicle.py")]
+    return {"mutants": len(results), "killed": sum(r["killed"] for r in results),
+            "killed_percent": share(results), "safety_core_killed_percent": share(core),
+            "by_module": {mod: share([r for r in results if r["module"] == mod])
+                          for mod in modules},
+            "survivors": [r["mutant"] for r in results if not r["killed"]],
+            "tests": list(FAST_TESTS), "results": results}
