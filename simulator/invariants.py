@@ -110,6 +110,7 @@ class InvariantMonitor:
         self.gap_violations = 0          # (tick, ego, front) with gap < tau v + d0
         self.unexplained_violations: int | None = None   # None: shield reports not seen
         self.announce_mismatches: int | None = None      # None: announcements not seen
+        self.max_announce_error_mps = 0.0
         self.first_violation: dict | None = None
 
     def after_tick(self, explained: set[int] | None = None,
@@ -135,9 +136,10 @@ class InvariantMonitor:
         elif explained is not None and self.unexplained_violations is None:
             self.unexplained_violations = 0
         if announced is not None:
+            err = [abs(float(w.speed[i]) - u) for i, u in announced.items() if not w.crashed[i]]
             self.announce_mismatches = (self.announce_mismatches or 0) + sum(
-                1 for i, u in announced.items()
-                if not w.crashed[i] and abs(float(w.speed[i]) - u) > 1e-9)
+                1 for e in err if e > 1e-9)
+            self.max_announce_error_mps = max([self.max_announce_error_mps, *err])
 
     def summary(self) -> dict:
         finite = (lambda v: v if math.isfinite(v) else None)   # noqa: E731

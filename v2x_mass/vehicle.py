@@ -100,6 +100,7 @@ class VehicleCore:
         self.inputs: dict[int, SafeInput] = {}
         self.gparams: dict[int, GParam] = {}
         self.plan: Plan | None = None
+        self.held_speed: float | None = None    # a scripted driver's target speed [m/s]
         self.diagnostics = Diagnostics()
         self.last_call: tuple | None = None    # (ego, nominal accel, fronts, SafeResult)
 
@@ -159,10 +160,17 @@ class VehicleCore:
         self.targets = control.apply_meta_action(self.targets, int(action), own.x, own.y,
                                                  own.speed)
 
+    def hold_target_speed(self, speed_mps: float | None) -> None:
+        """A scripted driver's target speed, kept over the policy's until released with None
+        (falsification and tests: 0 m/s brakes at up to 12.5 m/s^2; the shield still applies)."""
+        self.held_speed = None if speed_mps is None else float(speed_mps)
+
     # -- computation -------------------------------------------------------------------------
     def prepare(self) -> tuple[int, ...]:
         """Nominal command, lane-change permission, fronts and parents. Returns the parents."""
         own, t = self.own, self.targets
+        if self.held_speed is not None:
+            t = control.Targets(t.lane, self.held_speed)
         self.known = self._knowledge()
         t = control.Targets(control.follow_road(t.lane, own.x), t.speed)
         a, steer = control.nominal_command(t, own.x, own.y, own.heading, own.speed)
