@@ -199,10 +199,27 @@ class Search:
         from scipy.optimize import differential_evolution
 
         per_gen = self.popsize * DIMENSIONS
-        maxiter = max(1, self.budget // per_gen - 1)
+        maxiter = max(1, math.ceil(self.budget / per_gen))
         differential_evolution(_evaluate, [(0.0, 1.0)] * DIMENSIONS, seed=self.seed,
                                popsize=self.popsize, maxiter=maxiter, tol=0.0, polish=False,
                                init="latinhypercube", updating="deferred", workers=self._map)
         worst = decode(self.best[1], self.shield, self.traffic, self.ticks)
         return {"shield": self.shield, "scenarios": self.evaluated, "resumed": self.resumed,
                 "worst_robustness": self.best[0], "worst": asdict(worst)}
+
+
+def record_scenario(sc: Scenario, path: str | Path) -> dict:
+    """Run a scenario once more, recording every V2V message to MCAP (`replay --verify` re-runs
+    it from the recording's metadata)."""
+    from tools.record import Recorder
+    from v2x_mass import messages as m
+
+    rec = Recorder(path, {"run": "falsify", "seeds": json.dumps([sc.seed]), "shield": sc.shield,
+                          "policy": "random", "faults": sc.faults, "scenario": sc.to_json()})
+    try:
+        rec.on_sample("v2x/falsify/world/control", m.encode(m.EpisodeStart(
+            run="falsify", episode=0, seed=sc.seed, cavs=[], shield=sc.shield, faults=sc.faults,
+            sensing_range=180.0, policy="random")))
+        return run_scenario(sc, lambda key, data: rec.on_sample(f"v2x/falsify/{key}", data))
+    finally:
+        rec.close()

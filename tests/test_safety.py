@@ -8,12 +8,21 @@ from v2x_mass.policy import RandomPolicy
 N_EPISODES = 200
 
 
+def _assert_invariants(ms):
+    """The proven invariants at every tick of every episode, not only the outcome."""
+    assert sum(m.barrier_violations for m in ms) == 0
+    assert sum(m.gap_violations for m in ms) == 0 and min(m.min_barrier_m for m in ms) >= 0.0
+    assert sum(m.announce_mismatches for m in ms) == 0
+
+
 @pytest.mark.parametrize("shield", ["hss", "mass"])
 def test_random_policy_never_breaks_the_promise(shield):
     ms = [run_episode(10_000 + s, EpisodeConfig(shield=shield), RandomPolicy())
           for s in range(N_EPISODES)]
     assert sum(m.collisions for m in ms) == 0
     assert min(m.min_headway_tick_s for m in ms) >= 0.5
+    _assert_invariants(ms)
+    _assert_invariants(ms)
     assert all(m.ticks == 300 for m in ms)
     assert all(7 <= m.n_cavs <= 11 for m in ms)
 
@@ -22,6 +31,7 @@ def test_without_shield_the_same_metric_fails():
     ms = [run_episode(10_000 + s, EpisodeConfig(shield="none"), RandomPolicy()) for s in range(30)]
     assert sum(m.collisions for m in ms) > 0
     assert min(m.min_headway_tick_s for m in ms) < 0.5
+    assert sum(m.barrier_violations for m in ms) > 0       # the observer sees it
 
 
 def test_promise_holds_under_channel_faults_with_sensing():
@@ -32,3 +42,4 @@ def test_promise_holds_under_channel_faults_with_sensing():
           for s in range(100)]
     assert sum(m.collisions for m in ms) == 0
     assert min(m.min_headway_tick_s for m in ms) >= 0.5
+    _assert_invariants(ms)

@@ -119,6 +119,19 @@ def _copy_tree(dst: Path) -> None:
     shutil.copy(ROOT / "pyproject.toml", dst / "pyproject.toml")
 
 
+def run_in_copy(name: str, argv: list[str], timeout_s: float = 600.0) -> subprocess.CompletedProcess:
+    """Run `argv` (cwd: the copy) in a copy of the tree with mutant `name` applied."""
+    (m,) = [m for m in MUTANTS if m.name == name]
+    with tempfile.TemporaryDirectory(prefix="v2x-mutant-") as tmp:
+        tmp = Path(tmp)
+        _copy_tree(tmp)
+        path = tmp / m.module
+        path.write_text(path.read_text().replace(m.old, m.new))
+        env = dict(os.environ, PYTHONPATH=str(tmp), PYTHONDONTWRITEBYTECODE="1")
+        return subprocess.run(argv, cwd=tmp, env=env, capture_output=True, text=True,
+                              timeout=timeout_s)
+
+
 def run_one(m: Mutant, tests=FAST_TESTS, timeout_s: float = 900.0) -> dict:
     """Apply one mutant to a copy of the tree and run the tests there."""
     with tempfile.TemporaryDirectory(prefix="v2x-mutant-") as tmp:

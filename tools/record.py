@@ -169,6 +169,15 @@ def resimulate(meta: dict) -> dict[tuple[int, str, int, int], bytes]:
     import copy
 
     run = meta["run"]
+    if "scenario" in run:          # a falsifier's scenario (simulator.falsify)
+        from simulator import falsify
+        out = {}
+
+        def tap_scenario(key, data):
+            msg = m.decode(data)
+            out[(0, key, msg.tick, msg.seq)] = data
+        falsify.run_scenario(falsify.Scenario.from_json(run["scenario"]), tap_scenario)
+        return out
     config = EpisodeConfig(traffic=run.get("traffic", "dense"), shield=run["shield"],
                            faults=channel.parse(run.get("faults", "")),
                            sensing_range=float(run.get("sensing_range", 180.0)))

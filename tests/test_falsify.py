@@ -1,0 +1,70 @@
+"""`v2x-mass falsify`: no counterexample for either shield within a CI budget; a planted bug is
+found; the worst case replays bit for bit; a rerun resumes."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tools import mutants
+
+CLI = [sys.executable, "-m", "tools.cli"]
+BUDGET = ["--budget", "92", "--ticks", "60"]
+
+
+@pytest.fixture(scope="module")
+def searched(tmp_path_factory):
+    out = tmp_path_factory.mktemp("falsify")
+    p = subprocess.run([*CLI, "falsify", *BUDGET, "--out", str(out), "--json"],
+                       capture_output=True, text=True, timeout=600)
+    return out, p
+
+
+def test_no_counterexample_for_either_shield(searched):
+    out, p = searched
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
+    assert doc["counterexample"] is False
+    for sh in ("hss", "mass"):
+        r = doc["shields"][sh]
+        assert r["scenarios"] >= 92 and r["worst_robustness"] >= 0.0
+        assert r["worst_min_barrier_m"] == pytest.approx(r["worst_robustness"])
+
+
+def test_worst_case_replays_bit_for_bit_and_reruns(searched):
+    out, _ = searched
+    v = subprocess.run([*CLI, "replay", str(out / "worst-mass.mcap"), "--verify", "--json"],
+                       capture_output=True, text=True, timeout=300)
+    assert v.returncode == 0 and json.loads(v.stdout)["identical"] is True
+    r = subprocess.run([*CLI, "falsify", "--scenario", str(out / "worst-mass.json"), "--json"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and json.loads(r.stdout)["robustness"] >= 0.0
+
+
+def test_a_rerun_resumes_from_the_evaluations(searched):
+    out, p = searched
+    first = json.loads(p.stdout)["shields"]["hss"]
+    again = subprocess.run([*CLI, "falsify", "--shield", "hss", *BUDGET, "--out", str(out),
+                            "--json"], capture_output=True, text=True, timeout=600)
+    r = json.loads(again.stdout)["shields"]["hss"]
+    assert r["resumed"] >= first["scenarios"] - 1
+    assert r["worst"] == first["worst"] and r["worst_robustness"] == first["worst_robustness"]
+
+
+def test_the_falsifier_finds_a_planted_bug(tmp_path):
+    """A CAV announcing its nominal next speed instead of its safe one (followers would trust a
+    lie): the falsifier finds the broken premise and exits 3."""
+    p = mutants.run_in_copy("announces-nominal-speed",
+                            [*CLI, "falsify", "--shield", "mass", *BUDGET, "--out",
+                             str(tmp_path), "--json"])
+    assert p.returncode == 3, p.stderr
+    assert json.loads(p.stdout)["shields"]["mass"]["worst_robustness"] < 0
+
+
+def test_bad_scenario_file_is_one_line_and_exit_2(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"shield": "mass", "nonsense": 1}')
+    p = subprocess.run([*CLI, "falsify", "--scenario", str(bad)], capture_output=True, text=True)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+    assert "not a scenario" in p.stderr
