@@ -121,3 +121,84 @@ def test_observer_sees_a_broken_barrier():
     assert mon.barrier_violations == 1 and mon.gap_violations == 1
     assert mon.min_barrier_m == pytest.approx(15.0 - 17.7)
     assert mon.first_violation["ego"] == 0 and mon.first_violation["front"] == 1
+
+
+def _fronts(core):
+    return {f.id: f for f in core.last_call[2]}
+
+
+def _hss(own, seen=(), states=(), tick=15):
+    core = VehicleCore(2, "hss")
+    for st in states:
+        core.on_message(st)
+    core.sense(tick, own, list(seen))
+    return core
+
+
+def _state(vid, tick, x, y, speed, lane, target=None):
+    return State(sender=vid, tick=tick, seq=1, send_time=tick * DT_S, x=x, y=y, heading=0.0,
+                 speed=speed, course=0.0, lane=lane, hl_action=1,
+                 target_lane=lane if target is None else target)
+
+
+def test_an_aged_adjacent_rear_is_predicted_accelerating_over_its_age():
+    from v2x_mass.vehicle import predict_worst_rear
+    o = Observed(3, 300.0, 4.0, 0.0, 20.0, 0.0, 5, age_ticks=4)
+    p = predict_worst_rear(o, 4)
+    x, v = 300.0, 20.0
+    for _ in range(4):
+        x += v * DT_S
+        v += A_MAX_MPS2 * DT_S
+    assert p.x == pytest.approx(x) and p.speed == pytest.approx(v) and p.age_ticks == 0
+
+
+def test_an_aged_neighbour_may_have_drifted_into_the_lane():
+    """A vehicle on the merge lane known from a State 10 ticks old may since have moved up to
+    v sin(pi/4) per second sideways: it is a front; a fresh one is not."""
+    own = Observed(2, 330.0, 0.0, 0.0, 20.0, 0.0, 1)
+    old = _hss(own, states=[_state(1, 5, 345.0, 4.0, 20.0, 5)], tick=15)
+    old.prepare()
+    old.resolve()
+    assert 1 in _fronts(old) and _fronts(old)[1].role == "overlap"
+    fresh = _hss(own, seen=[Observed(1, 345.0, 4.0, 0.0, 20.0, 0.0, 5)])
+    fresh.prepare()
+    fresh.resolve()
+    assert 1 not in _fronts(fresh)
+
+
+def test_a_vehicle_half_across_the_lane_line_is_a_front():
+    # 2.2 m to the side (closest to the merge lane's centre): footprints 2 m wide plus 0.5 m
+    own = Observed(2, 330.0, 0.0, 0.0, 20.0, 0.0, 1)
+    core = _hss(own, seen=[Observed(1, 350.0, 2.2, 0.0, 20.0, 0.0, 5)])
+    core.prepare()
+    core.resolve()
+    assert _fronts(core)[1].role == "overlap"
+
+
+def test_unknown_traffic_beyond_the_perception_edge_is_a_stopped_front():
+    from v2x_mass.vehicle import PERCEPTION_M, VIRTUAL_ID
+    core = _hss(Observed(2, 100.0, 0.0, 0.0, 30.0, 0.0, 0))
+    core.prepare()
+    core.resolve()
+    f = _fronts(core)[VIRTUAL_ID]
+    assert f.x == pytest.approx(100.0 + PERCEPTION_M + 1.0) and f.speed == 0.0
+    assert f.next_speed == 0.0 and not f.optional
+
+
+def test_the_obstacle_is_a_mandatory_front_during_a_lane_change():
+    from v2x_mass import control
+    ob = Observed(-1, 420.0, 4.0, 0.0, 0.0, 0.0, 5, length=2.0, width=2.0, is_cav=False)
+    core = VehicleCore(2, "hss")
+    core.sense(15, Observed(2, 400.0, 4.0, 0.0, 10.0, 0.0, 5), [ob])
+    core.decide(control.LANE_LEFT)
+    core.prepare()
+    core.resolve()
+    rows = [(f.role, f.standstill_gap, f.optional) for f in core.last_call[2] if f.id == -1]
+    assert ("obstacle", shield.OBSTACLE_PASS_GAP_M, False) in rows
+    stay = VehicleCore(3, "hss")
+    stay.sense(15, Observed(3, 400.0, 4.0, 0.0, 10.0, 0.0, 5), [ob])
+    stay.prepare()
+    stay.resolve()
+    rows = {(f.role, f.standstill_gap, f.optional) for f in stay.last_call[2] if f.id == -1}
+    assert rows == {("obstacle", shield.OBSTACLE_PASS_GAP_M, False),
+                    ("obstacle-stop", shield.OBSTACLE_STOP_GAP_M, True)}

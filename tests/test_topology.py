@@ -55,3 +55,11 @@ def test_no_input_makes_a_cycle(raw, ties):
         for p in parents:
             assert pos[p] < pos[child]
     assert 0 <= g.depth <= len(nodes)
+
+
+def test_the_leader_is_the_nearest_vehicle_ahead():
+    ego = Node(0, 300.0, 1, 1)
+    far, near = Node(1, 380.0, 1, 1), Node(2, 330.0, 1, 1)
+    far_adj, near_adj = Node(3, 390.0, 5, 5), Node(4, 310.0, 5, 5)
+    p = topology.parents_of(ego, [far, near, far_adj, near_adj])
+    assert (p.leader, p.adjacent_leader) == (2, 4)
