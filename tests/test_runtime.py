@@ -50,6 +50,28 @@ def test_run_equals_simulate_over_20_seeds(faults):
         assert rt["channel"]["lost"] > 0 and rt["channel"]["late"] > 0
 
 
+def test_agents_per_process_layout_gives_the_same_digests():
+    args = ["--episodes", "4", "--seed", "60", "--shield", "hss", "--policy", "random",
+            "--faults", FAULTS]
+    dist = _json(["run", "--agents-per-process", "4"] + args)
+    local = _json(["simulate"] + args)
+    assert [e["digest"] for e in dist["episodes"]] == [e["digest"] for e in local["episodes"]]
+    most = max(e["n_cavs"] for e in dist["episodes"])     # the layout hosts the most CAVs
+    assert dist["runtime"]["processes"] == math.ceil(most / 4)
+
+
+def test_realtime_mode_gives_the_same_digest_when_nothing_is_late():
+    """Wall-clock 15 Hz with wall deadlines: with every agent in one process nothing is late
+    on this machine, and the run is then the same as in virtual time."""
+    args = ["--seed", "5", "--shield", "mass", "--policy", "random"]
+    dist = _json(["run", "--mode", "realtime", "--processes", "1"] + args)
+    rt = dist["runtime"]
+    assert rt["mode"] == "realtime" and rt["late_commands"] == 0, rt
+    assert rt["dead_vehicle_ticks"] == 0 and rt["channel"].get("late", 0) == 0, rt
+    local = _json(["simulate"] + args)
+    assert dist["episodes"][0]["digest"] == local["episodes"][0]["digest"]
+
+
 def test_one_process_per_cav_and_nothing_left_behind():
     before = {c.pid for c in psutil.Process().children(recursive=True)}
     dist = _json(["run", "--seed", "7"])                     # defaults: the best bundled policy
