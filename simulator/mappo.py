@@ -292,6 +292,13 @@ def train(config: TrainConfig, out: Path, progress=None) -> Path:
     (out / "config.json").write_text(json.dumps(asdict(config), indent=2))
     metrics = out / "metrics.csv"
     evals = out / "eval.csv"
+    # a kill between writing a row and saving the checkpoint redoes that update on resume: keep
+    # only the rows the checkpoint accounts for
+    _rewrite(metrics, tr.state.history)
+    if evals.exists():
+        with evals.open(newline="") as f:
+            kept = [r for r in csv.DictReader(f) if int(r["episodes"]) <= tr.state.episodes]
+        _rewrite(evals, kept)
     t0 = time.perf_counter()
     while tr.state.episodes < config.episodes:
         row = tr.update()
@@ -318,6 +325,19 @@ def train(config: TrainConfig, out: Path, progress=None) -> Path:
             progress(tr.state.episodes, row)
     plot_run(out)
     return out / "actor-best.npz"
+
+
+def _rewrite(path: Path, rows: list[dict]) -> None:
+    """Replace a CSV file atomically with `rows` (removed when there are none)."""
+    if not rows:
+        path.unlink(missing_ok=True)
+        return
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(path)
 
 
 def _append(path: Path, row: dict) -> None:

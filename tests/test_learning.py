@@ -33,23 +33,37 @@ def test_few_episode_training_end_to_end(tmp_path):
     assert doc["actions"] == "greedy" and doc["summary"]["collisions"] == 0
 
 
-def test_resumed_run_equals_uninterrupted(tmp_path):
+def test_a_run_killed_mid_way_resumes_to_the_same_result(tmp_path):
+    """SIGKILL a training process after its first checkpoint; the same command continues it and
+    ends with the weights and the per-update rows of an uninterrupted run."""
+    import os
+    import signal
+    import time
     cfg = TrainConfig(controller="marl-mass", seed=3, **SMALL)
     train(cfg, tmp_path / "straight")
-    part = TrainConfig(controller="marl-mass", seed=3, **{**SMALL, "episodes": 4})
-    train(part, tmp_path / "resumed")
-    # the same run folder, continued with the full length: the config must match...
-    with pytest.raises(CheckpointError, match="another config"):
-        Trainer(cfg, tmp_path / "resumed")
-    # ...so resume by rewriting only the length, as `train` does for an extended run
-    d = load_checkpoint(tmp_path / "resumed" / "checkpoint.pt")
-    assert d["state"]["episodes"] == 4
-    import torch
-    d["config"]["episodes"] = cfg.episodes
-    torch.save(d, tmp_path / "resumed" / "checkpoint.pt")
-    train(cfg, tmp_path / "resumed")
-    a, b = _weights(tmp_path / "straight" / "actor-last.npz"), _weights(tmp_path / "resumed" / "actor-last.npz")
+    killed = tmp_path / "killed"
+    code = (f"from simulator.mappo import TrainConfig, train; "
+            f"train(TrainConfig(controller='marl-mass', seed=3, **{SMALL!r}), {str(killed)!r})")
+    p = subprocess.Popen([sys.executable, "-c", code])
+    deadline = time.time() + 240
+    while not (killed / "checkpoint.pt").exists() and p.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    done = load_checkpoint(killed / "checkpoint.pt")["state"]["episodes"]
+    assert 0 < done < cfg.episodes, "the kill did not land mid-way"
+    train(cfg, killed)
+    a, b = _weights(tmp_path / "straight" / "actor-last.npz"), _weights(killed / "actor-last.npz")
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+    def rows(d):     # every column but the wall time
+        lines = (d / "metrics.csv").read_text().strip().splitlines()
+        return [",".join(c for k, c in zip(lines[0].split(","), ln.split(",")) if k != "wall_s")
+                for ln in lines]
+    assert rows(killed) == rows(tmp_path / "straight")
+    # the config is part of the run: another one in the same folder is refused
+    with pytest.raises(CheckpointError, match="another config"):
+        Trainer(TrainConfig(controller="marl-mass", seed=4, **SMALL), killed)
 
 
 def test_bad_checkpoints_name_the_file(tmp_path):
