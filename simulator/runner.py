@@ -83,17 +83,15 @@ class Episode:
         return self.world.sense_all(self.config.sensing_range)
 
     def end_tick(self, commands: dict[int, tuple[float, float]],
-                 announced: dict[int, float] | None = None) -> None:
+                 announced: dict[int, float] | None = None,
+                 explained: set[int] | None = None) -> None:
         """Integrate the CAVs' commands, record metrics, detect the episode's end.
 
-        `announced`: each CAV's announced next speed (in-process only; the invariants then also
-        check that the world applied it, and which barrier exceptions the shield reported)."""
+        `announced`: each shielded CAV's announced next speed, `explained`: the CAVs whose shield
+        reported slack or a fallback (the invariants check the world applied the announcements
+        and count the barrier exceptions the shields did not report)."""
         w = self.world
         w.step(commands)
-        explained = None
-        if announced is not None:
-            explained = {i for i, c in self.cores.items()
-                         if c.diagnostics.slack > 1e-9 or c.diagnostics.fallback is not None}
         self.metrics.after_tick(w.tick % TICKS_PER_DECISION == 0, explained, announced)
         if w.any_cav_crashed or w.tick >= TICKS_PER_EPISODE:
             self.done = True
@@ -136,7 +134,12 @@ class Episode:
             published[i] = (si, gp)
             commands[i] = cmd
             announced[i] = si.next_speed
-        self.end_tick(commands, announced if self.config.shield in ("hss", "mass") else None)
+        if self.config.shield in ("hss", "mass"):
+            explained = {i for i, c in cores.items()
+                         if c.diagnostics.slack > 1e-9 or c.diagnostics.fallback is not None}
+            self.end_tick(commands, announced, explained)
+        else:
+            self.end_tick(commands)
 
     def finish(self) -> EpisodeMetrics:
         return self.metrics.finish()

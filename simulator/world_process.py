@@ -195,7 +195,7 @@ class WorldServer:
                 self.late_commands += sum(1 for i in live if (tick, i) not in self.commands)
             else:
                 self.transport_faults += 1
-            commands = {}
+            commands, announced, explained = {}, {}, set()
             for i in w.cav_ids:
                 c = self.commands.pop((tick, i), None)
                 if c is None:
@@ -203,7 +203,14 @@ class WorldServer:
                     commands[i] = dead_vehicle_command(w, i)
                 else:
                     commands[i] = (c.accel, c.steering)
-            ep.end_tick(commands)
+                    if c.next_speed is not None:
+                        announced[i] = c.next_speed
+                    if c.fallback is not None or c.slack > 1e-9:
+                        explained.add(i)
+            if self.config.shield in ("hss", "mass"):
+                ep.end_tick(commands, announced, explained)
+            else:
+                ep.end_tick(commands)
             if self.realtime:
                 next_start = t0 + DT_S
                 if time.time() > next_start:

@@ -320,17 +320,28 @@ def _print_table(doc: dict, title: str) -> None:
 
     t = Table(title=title)
     for col in ("seed", "CAVs", "ramp", "collisions", "min headway s", "min headway/tick s",
-                "speed m/s", "merge %", "ticks"):
+                "min barrier m", "speed m/s", "merge %", "ticks"):
         t.add_column(col, justify="right")
+
+    def barrier(v):
+        return "-" if v is None else f"{v:.2f}"
     for e in doc["episodes"]:
         t.add_row(str(e["seed"]), str(e["n_cavs"]), str(e["n_ramp_cavs"]), str(e["collisions"]),
                   f"{e['min_headway_s']:.3f}", f"{e['min_headway_tick_s']:.3f}",
-                  f"{e['mean_speed_mps']:.2f}", f"{e['merge_percent']:.1f}", str(e["ticks"]))
+                  barrier(e["min_barrier_m"]), f"{e['mean_speed_mps']:.2f}",
+                  f"{e['merge_percent']:.1f}", str(e["ticks"]))
     s = doc["summary"]
     t.add_row("all", "", "", str(s["collisions"]), f"{s['min_headway_s']:.3f}",
-              f"{s['min_headway_tick_s']:.3f}", f"{s['mean_speed_mps']:.2f}",
-              f"{s['merge_percent']:.1f}", "", style="bold")
-    Console().print(t)
+              f"{s['min_headway_tick_s']:.3f}", barrier(s["min_barrier_m"]),
+              f"{s['mean_speed_mps']:.2f}", f"{s['merge_percent']:.1f}", "", style="bold")
+    # piped: wide enough that no header is cut (rich assumes 80 columns off a terminal)
+    Console(width=None if sys.stdout.isatty() else 160).print(t)
+    if s.get("episodes"):
+        print("invariants: braking barrier broken on "
+              f"{s['barrier_violations']} (tick, CAV, front) pairs, gap below tau v + d0 on "
+              f"{s['gap_violations']}, announced speed not applied "
+              f"{'(not observed)' if s['announce_mismatches'] is None else s['announce_mismatches']}"
+              f" times")
 
 
 def cmd_bench(args) -> int:

@@ -404,6 +404,8 @@ class AgentProcess:
             if d.fallback:
                 self._fallbacks[d.fallback] += 1
             self._send_command(m.Command(sender=vid, tick=tick, accel=accel, steering=steer,
-                                         fallback=d.fallback, slack=d.slack), sense)
+                                         fallback=d.fallback, slack=d.slack,
+                                         next_speed=si.next_speed if core.shield != "none"
+                                         else None), sense)
             tick += 1
         self._channel_counts.update(inbox.counts)

@@ -197,6 +197,7 @@ class Command(_World, tag="command"):
     steering: float
     fallback: Union[str, None] = None
     slack: float = 0.0
+    next_speed: Union[float, None] = None   # the announced next speed [m/s] (None: no shield)
 
 
 class CommandBatch(_World, tag="command_batch"):
