@@ -13,7 +13,7 @@ its footprint laterally), plus the obstacle when e overlaps it laterally:
   gap_k - tau v_e,k - d0 over the run [m]; it is < 0 iff the barrier is broken.
 * **gap**: the bumper gap now is >= tau * v_e + d0 (implied by the barrier; checked on its own).
 
-d0 is the standstill gap (5.2 m) for vehicles and the obstacle's pass gap (1 m, the smallest gap
+d0 is the standstill gap (5.2 m) for vehicles and the obstacle's pass gap (2 m, the smallest gap
 the shield ever allows it) for the obstacle. A CAV whose shield reported slack or a fallback on
 the tick before is an "explained" exception (the shield said it could not meet every row).
 """

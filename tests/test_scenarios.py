@@ -23,8 +23,8 @@ def _run(ep, actions_fn, decisions, forced=None):
     if forced:
         end = ep.end_tick
 
-        def misbehave(commands, announced=None):
-            end({i: (forced.get(i, c[0]), c[1]) for i, c in commands.items()}, announced)
+        def misbehave(commands, *reports):
+            end({i: (forced.get(i, c[0]), c[1]) for i, c in commands.items()}, *reports)
         ep.end_tick = misbehave
     for k in range(decisions):
         ep.step_decision(actions_fn(k), on_tick=lambda e: mins.append(headways(e.world).min()))

@@ -68,12 +68,17 @@ BUFFER_M = TAU_S * A_MAX_MPS2 * DT_S
 STANDSTILL_GAP_M = LENGTH_M + BUFFER_M      # d0 for vehicles: the reference's d_safe at v = 0
 # The obstacle at the merge lane's end: a CAV that is not changing lane stops 10 m short of it,
 # room enough to steer out later (reaching 2.5 m lateral offset takes ~8 m of travel with the
-# lane controller); while a permitted lane change is under way the gap may shrink to 1 m. The 1 m
+# lane controller); while a permitted lane change is under way the gap may shrink to 2 m. The 2 m
 # barrier is the safety row, always present; the 10 m one is an optional row: after an abort
 # (target back to the ramp within 10 m of it) no input can meet it, and it is dropped instead of
 # making the barrier infeasible.
 OBSTACLE_STOP_GAP_M = 10.0
-OBSTACLE_PASS_GAP_M = 1.0
+# The pass gap is what the promise's headway needs: the metric measures the obstacle from the
+# CAV's centre less one vehicle length, (d - 5 m) / max(vx, 1 m/s), while the bumper gap is
+# d - 3.5 m (half the CAV, half the 2 m obstacle); headway >= tau then needs a bumper gap
+# >= tau max(vx, 1) + 1.5 m, which gap >= tau v + 2 m implies. (1 m let the metric go to -0.16 s
+# with no collision.)
+OBSTACLE_PASS_GAP_M = 2.0
 SLACK_WEIGHT = 1e9
 TOL = 1e-9
 STAGE2_SCALE = 1e4    # stage 2's objective scale: an absolute gap TOL then means ~3e-7 m/s
