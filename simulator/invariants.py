@@ -53,7 +53,8 @@ def braking_run_margin(gap_m, ego_speed, front_speed, front_share, d0_m) -> np.n
     vf = np.array(front_speed, dtype=float)
     share = np.array(front_share, dtype=float)
     worst = gap - TAU_S * ve - d0_m
-    for _ in range(RUN_TICKS):
+    top = float(np.max(np.maximum(ve, vf), initial=0.0))
+    for _ in range(min(RUN_TICKS, int(math.ceil(top / BRAKE_STEP_MPS)) + 1)):
         gap = gap + (vf * share - ve) * DT_S
         ve = np.maximum(ve - BRAKE_STEP_MPS, 0.0)
         vf = np.maximum(vf - BRAKE_STEP_MPS, 0.0)
@@ -63,7 +64,10 @@ def braking_run_margin(gap_m, ego_speed, front_speed, front_share, d0_m) -> np.n
 
 def pair_margins(world) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(ego ids, front ids (-1 the obstacle), barrier margins [m], gap margins [m]) of every
-    ego/front pair the invariant covers at the world's current state."""
+    ego/front pair the invariant covers at the world's current state. The braking run is
+    simulated for the pairs that could hold the minimum or break the barrier; for the others
+    (whose lower bound exceeds both) the barrier margin reported is its upper bound, the gap
+    margin now."""
     ids = np.array([i for i in world.cav_ids if not world.crashed[i]], dtype=np.int64)
     x, y, h, v, lane = world.x, world.y, world.heading, world.speed, world.lane
     course = h + np.arctan(0.5 * np.tan(world.steering))
@@ -95,8 +99,15 @@ def pair_margins(world) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
         wv = np.concatenate([wv, np.zeros(len(k))])
         ws = np.concatenate([ws, np.zeros(len(k))])
         d0 = np.concatenate([d0, np.full(len(k), OBSTACLE_PASS_GAP_M)])
-    barrier = braking_run_margin(gap, ev, wv, ws, d0)
-    return ego_ids, front_ids, barrier, gap - TAU_S * ev - d0
+    now = gap - TAU_S * ev - d0                # the run's first term: an upper bound
+    # a lower bound: the front never moves back, the ego travels at most its stopping distance
+    n = np.ceil(ev / BRAKE_STEP_MPS)
+    low = now - DT_S * (n * ev - BRAKE_STEP_MPS * n * (n - 1) / 2)
+    barrier = now.copy()
+    run = low <= max(float(now.min(initial=0.0)), 0.0)     # only these can be the minimum or < 0
+    if run.any():
+        barrier[run] = braking_run_margin(gap[run], ev[run], wv[run], ws[run], d0[run])
+    return ego_ids, front_ids, barrier, now
 
 
 class InvariantMonitor:
