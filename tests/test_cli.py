@@ -82,3 +82,41 @@ def test_video_is_rendered(tmp_path):
     assert len(frames) >= 100
     f = np.asarray(frames[50])
     assert f.std() > 5           # not a black frame
+
+
+def test_timeouts_must_be_positive():
+    for cmd in (["run", "--timeout", "0"], ["run", "--timeout", "-1"],
+                ["spawn", "--run", "r", "--connect", "tcp/127.0.0.1:1", "--vehicles", "0",
+                 "--timeout", "0"]):
+        p = run(*cmd)
+        assert p.returncode == 2 and "positive number of seconds" in p.stderr
+        assert len(p.stderr.strip().splitlines()) == 1
+
+
+def test_keys_create_refuses_to_overwrite_an_authority(tmp_path):
+    args = ("keys", "create", "--out", str(tmp_path / "k"), "--run", "r", "--vehicles", "0-1")
+    assert run(*args).returncode == 0
+    before = (tmp_path / "k" / "authority.key").read_bytes()
+    p = run(*args)
+    assert p.returncode == 2 and "already holds an authority key" in p.stderr
+    assert (tmp_path / "k" / "authority.key").read_bytes() == before
+    assert run(*args, "--force").returncode == 0
+    assert (tmp_path / "k" / "authority.key").read_bytes() != before
+
+
+def test_run_problems_are_said_in_words():
+    from tools.cli import runtime_problems
+    assert runtime_problems({"fallbacks": {}, "rejected": {}}) == "run problems: none"
+    line = runtime_problems({"fallbacks": {"infeasible:cbf": 3}, "late_commands": 35,
+                             "dead_vehicle_ticks": 35, "rejected": {"garbage": 2}})
+    assert "35 commands past the tick deadline" in line and "35 vehicle-ticks" in line
+    assert "3 ticks (only the paper CBF rows)" in line and "garbage 2" in line
+
+
+def test_table_of_a_short_training_run(tmp_path):
+    from simulator.mappo import TrainConfig, train
+    train(TrainConfig(controller="marl-mass", episodes=2, episodes_per_update=2, eval_every=2,
+                      eval_episodes=1, epochs=1), tmp_path / "marl-mass-s0")
+    p = run("table", "--runs", str(tmp_path), "--episodes", "1", "--workers", "1")
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "learning-over-seeds.png").is_file()

@@ -8,7 +8,12 @@ from simulator.rewards import REWARDS, local_reward
 
 
 def test_parallel_api():
-    parallel_api_test(simulator.make_env(traffic="dense", shield="mass", seed=0), num_cycles=150)
+    import warnings
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        parallel_api_test(simulator.make_env(traffic="dense", shield="mass", seed=0),
+                          num_cycles=150)
+    assert not [w for w in seen if "possible_agents" in str(w.message)]
 
 
 def test_episode_info_and_spaces():

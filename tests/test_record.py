@@ -111,6 +111,11 @@ def test_export_json_and_headway_events(tmp_path):
     with out.open("rb") as fh:
         _, ch, msg = next(make_reader(fh).iter_messages())
     assert ch.message_encoding == "json" and json.loads(msg.data)["kind"]
+    # the JSON copy reads back: the same events, and it still verifies bit for bit
+    again = json.loads(_run(["inspect", str(out), "--json"]).stdout)
+    assert again["events"] == doc["events"]
+    v = _run(["replay", str(out), "--verify", "--json"])
+    assert v.returncode == 0 and json.loads(v.stdout)["identical"]
 
 
 def test_recorder_killed_mid_run_leaves_a_readable_file(tmp_path):

@@ -27,6 +27,17 @@ def _positive(text: str) -> int:
     return v
 
 
+def _seconds(text: str) -> float:
+    """A positive number of seconds."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not v > 0 or v != v or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text}")
+    return v
+
+
 def _add_world_args(p: argparse.ArgumentParser, policy: str = "random") -> None:
     p.add_argument("--traffic", default="dense",
                    help="light | moderate | dense (7-11 CAVs, the paper's setting); default dense")
@@ -70,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     group = run.add_mutually_exclusive_group()
     group.add_argument("--processes", type=_positive, help="agent processes (default: one per CAV)")
     group.add_argument("--agents-per-process", type=_positive, metavar="K")
-    run.add_argument("--timeout", type=float, default=10.0, help="seconds before a missing "
+    run.add_argument("--timeout", type=_seconds, default=10.0, help="seconds before a missing "
                      "message is a transport fault (default 10)")
     run.add_argument("--json", action="store_true")
     run.add_argument("--record", metavar="FILE.mcap", help="record every message of the run (MCAP)")
@@ -117,7 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
                     help="e.g. tcp/127.0.0.1:7447 (repeatable)")
     sp.add_argument("--vehicles", required=True, help="vehicle ids, e.g. 0,1,2 or 0-5")
-    sp.add_argument("--timeout", type=float, default=10.0)
+    sp.add_argument("--timeout", type=_seconds, default=10.0,
+                    help="seconds before a missing message is a transport fault (default 10)")
     sp.add_argument("--keys", default=None, metavar="DIR",
                     help="key folder from `v2x-mass keys create` (signed V2V); default unsigned")
 
@@ -128,7 +140,10 @@ def build_parser() -> argparse.ArgumentParser:
     kc.add_argument("--out", required=True)
     kc.add_argument("--run", required=True)
     kc.add_argument("--vehicles", required=True, help="e.g. 0-10")
-    kc.add_argument("--validity", type=float, default=24 * 3600.0, help="seconds (default 1 day)")
+    kc.add_argument("--validity", type=_seconds, default=24 * 3600.0,
+                    help="certificate validity in seconds (default 86400, one day)")
+    kc.add_argument("--force", action="store_true",
+                    help="replace an existing authority key in --out (default: refuse)")
     ki = ksub.add_parser("inspect", help="what key or certificate files hold")
     ki.add_argument("files", nargs="+")
     ki.add_argument("--json", action="store_true")
@@ -142,7 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
     wd.add_argument("--vehicles", required=True, help="vehicle ids the agents host, e.g. 0-10")
     wd.add_argument("--episodes", type=_positive, default=1)
     wd.add_argument("--seed", type=int, default=0)
-    wd.add_argument("--timeout", type=float, default=10.0)
+    wd.add_argument("--timeout", type=_seconds, default=10.0,
+                    help="seconds before a missing message is a transport fault (default 10)")
     wd.add_argument("--json", action="store_true")
 
     rt = sub.add_parser("router", help="a Zenoh router for one host of a multi-host run",
@@ -337,6 +353,9 @@ def _print_table(doc: dict, title: str) -> None:
     # piped: wide enough that no header is cut (rich assumes 80 columns off a terminal)
     Console(width=None if sys.stdout.isatty() else 160).print(t)
     if s.get("episodes"):
+        kept = s["collisions"] == 0 and s["min_headway_tick_s"] >= 0.5
+        print(f"promise kept (0 collisions, headway >= 0.5 s at every tick): "
+              f"{'yes' if kept else 'NO'}")
         print("invariants: braking barrier broken on "
               f"{s['barrier_violations']} (tick, CAV, front) pairs, gap below tau v + d0 on "
               f"{s['gap_violations']}, announced speed not applied "
@@ -496,6 +515,26 @@ def cmd_run(args) -> int:
     return 0
 
 
+def runtime_problems(rt: dict) -> str:
+    """One line: what a distributed run had to work around, in words (or that nothing was)."""
+    parts = []
+    fb = rt.get("fallbacks", {})
+    if fb:
+        parts.append("strongest braking because no input met every row: " + ", ".join(
+            f"{n} ticks ({'the barrier' if k == 'infeasible:barrier' else 'only the paper CBF rows' if k == 'infeasible:cbf' else k})"
+            for k, n in sorted(fb.items())))
+    for key, what in (("late_commands", "commands past the tick deadline (the vehicle braked)"),
+                      ("dead_vehicle_ticks", "vehicle-ticks without a command (braked in lane)"),
+                      ("transport_faults", "ticks the world waited past --timeout"),
+                      ("overruns", "real-time ticks that started late")):
+        if rt.get(key):
+            parts.append(f"{rt[key]} {what}")
+    if rt.get("rejected"):
+        parts.append("rejected messages " + ", ".join(f"{k} {n}" for k, n in
+                                                      sorted(rt["rejected"].items())))
+    return "run problems: " + ("; ".join(parts) if parts else "none")
+
+
 def _emit(doc: dict, args, title: str) -> None:
     if args.json:
         print(json.dumps(doc))
@@ -505,9 +544,8 @@ def _emit(doc: dict, args, title: str) -> None:
     if rt:
         print(f"tick resolution latency: p50 {rt['tick_latency_p50_ms']:.2f} ms, "
               f"p99 {rt['tick_latency_p99_ms']:.2f} ms (commands in at the world: p99 "
-              f"{rt['command_latency_p99_ms']:.2f} ms); fallbacks {rt['fallbacks']}; "
-              f"rejected {rt['rejected']}; transport faults {rt['transport_faults']}; "
-              f"security {rt.get('security', 'off')}")
+              f"{rt['command_latency_p99_ms']:.2f} ms); security {rt.get('security', 'off')}")
+        print(runtime_problems(rt))
 
 
 def cmd_spawn(args) -> int:
@@ -532,6 +570,9 @@ def cmd_keys(args) -> int:
 
     from v2x_mass import security
     if args.keys_command == "create":
+        if (Path(args.out) / "authority.key").exists() and not args.force:
+            raise CliError(f"{args.out} already holds an authority key; certificates issued by "
+                           "it would stop verifying. Use another --out, or --force to replace it")
         security.write_keys(Path(args.out), args.run, _vehicles(args.vehicles), args.validity)
         print(f"wrote the authority key and {len(_vehicles(args.vehicles))} vehicle keys and "
               f"certificates to {args.out}")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Union
 
 import msgspec
 
@@ -101,6 +102,20 @@ class Recorder:
         self._fh.close()
 
 
+_JSON_TYPE = Union[m.V2VMessage, m.WorldMessage]
+
+
+def _as_msgpack(channel, data: bytes) -> bytes:
+    """A sample as the wire's msgpack: `export` copies are JSON-encoded (Foxglove reads JSON),
+    so that inspect, diff and replay --verify read both encodings."""
+    if channel.message_encoding != "json":
+        return data
+    try:
+        return m.encode(msgspec.json.decode(data, type=_JSON_TYPE))
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return data          # left as it is: classified undecodable like any bad sample
+
+
 def read(path: str | Path):
     """(metadata, [(key, kind, log_ns, bytes)], complete). A truncated or corrupt file is read
     up to its last complete chunk (complete=False); a file that is not MCAP raises."""
@@ -122,7 +137,8 @@ def read(path: str | Path):
             for rec in r.iter_metadata():
                 meta[rec.name] = dict(rec.metadata)
             for _schema, ch, msg in r.iter_messages(log_time_order=True):
-                out.append((ch.topic, ch.metadata.get("kind", ""), msg.log_time, msg.data))
+                out.append((ch.topic, ch.metadata.get("kind", ""), msg.log_time,
+                            _as_msgpack(ch, msg.data)))
         complete = True
     except (McapError, EOFError, ValueError, Exception):   # noqa: BLE001 - fall back to streaming
         meta, out, channels = {}, [], {}
@@ -136,7 +152,8 @@ def read(path: str | Path):
                         channels[rec.id] = rec
                     elif isinstance(rec, Message) and rec.channel_id in channels:
                         ch = channels[rec.channel_id]
-                        out.append((ch.topic, ch.metadata.get("kind", ""), rec.log_time, rec.data))
+                        out.append((ch.topic, ch.metadata.get("kind", ""), rec.log_time,
+                                    _as_msgpack(ch, rec.data)))
         except Exception:   # noqa: BLE001 - the truncated tail
             pass
         out.sort(key=lambda r: r[2])

@@ -113,7 +113,7 @@ def plot_over_seeds(runs: Path) -> list[Path]:
             for name, c in curves.items():
                 x = c["episodes"][0]
                 y = c[key]
-                k = 5                                  # smooth over 5 updates
+                k = max(1, min(5, y.shape[1]))         # smooth over 5 updates (fewer: fewer)
                 ker = np.ones(k) / k
                 mean = np.convolve(y.mean(axis=0), ker, mode="valid")
                 std = np.convolve(y.std(axis=0), ker, mode="valid")
