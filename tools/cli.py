@@ -13,8 +13,9 @@ class CliError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, no usage dump
-        raise CliError(f"{self.prog}: {message}")
+    def error(self, message):  # one line, no usage dump; main prefixes "v2x-mass: error:"
+        command = self.prog.removeprefix("v2x-mass").strip()
+        raise CliError(f"{command}: {message}" if command else message)
 
 
 def _positive(text: str) -> int:
@@ -57,11 +58,17 @@ def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="v2x-mass", description=(
         "Cooperative, provably safe CAV lane changes on a congested on-ramp merge (MARL-MASS). "
         "Simulate episodes in-process, benchmark the world and the shields."))
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        ver = version("v2x-mass")
+    except PackageNotFoundError:
+        ver = "unknown (not installed)"
+    ap.add_argument("--version", action="version", version=f"v2x-mass {ver}")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     sim = sub.add_parser("simulate", help="run episodes in one process and print their metrics",
                          description="Run episodes in-process; episode i uses seed S+i.")
-    _add_world_args(sim)
+    _add_world_args(sim, policy="best")
     sim.add_argument("--episodes", type=_positive, default=1, help="number of episodes (default 1)")
     sim.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
     sim.add_argument("--json", action="store_true", help="one JSON document on stdout")
@@ -267,7 +274,48 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--only", nargs="+", metavar="NAME",
                     help="run only these mutants (default: all; names in tools/mutants.py)")
     bm.add_argument("--json", action="store_true", help="one JSON document on stdout")
+    _document(ap)
     return ap
+
+
+# help for flags that many commands share, by destination; "(default X)" is added from the parser
+_COMMON_HELP = {
+    "episodes": "number of episodes",
+    "seed": "seed of the first episode (episode i uses seed + i)",
+    "json": "one JSON document on stdout instead of the table",
+    "run": "run id (the world's; every key of the run starts v2x/<run>/)",
+    "listen": "Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    "connect": "Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    "workers": "worker processes",
+    "out": "output folder",
+    "agents_per_process": "host K agents per process (instead of --processes)",
+    "verify": "re-simulate the recording's runs and compare every V2V message bit for bit",
+    "t_from": "replay from this tick of each episode",
+    "t_to": "replay up to this tick of each episode",
+    "shield": "none | hss | mass | cs",
+    "policy": "idle | random | rule | best | a controller name | PATH.npz",
+    "vehicles": "vehicle ids, e.g. 0,1,2 or 0-5",
+}
+
+
+def _document(parser: argparse.ArgumentParser) -> None:
+    """Give every flag of every command a help text that states its default."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                _document(sub)
+            continue
+        if not action.option_strings or action.help == argparse.SUPPRESS or \
+                action.dest == "help":
+            continue
+        if action.help is None:
+            action.help = _COMMON_HELP.get(action.dest, action.dest.replace("_", " "))
+        d = action.default
+        unset = d is None or d is False or d is argparse.SUPPRESS or d == []
+        if "default" not in action.help and not unset:
+            action.help += " (default: empty)" if d == "" else f" (default {d})"
+        elif action.required and "required" not in action.help:
+            action.help += " (required)"
 
 
 def _progress(total: int, label: str, enabled: bool):
@@ -306,8 +354,15 @@ def cmd_simulate(args) -> int:
     if args.json:
         print(json.dumps(doc))
     else:
-        _print_table(doc, f"shield={args.shield} policy={args.policy} traffic={args.traffic}")
+        _print_table(doc, f"simulate {_what(args)}")
     return 0
+
+
+def _what(args) -> str:
+    """The title of a result table: what was run."""
+    return (f"shield={args.shield} policy={args.policy} traffic={args.traffic} "
+            f"faults={args.faults or 'none'} sensing={args.sensing_range:g} m "
+            f"seeds={args.seed}..{args.seed + args.episodes - 1}")
 
 
 def _config(args):
@@ -352,6 +407,10 @@ def _print_table(doc: dict, title: str) -> None:
               f"{s['mean_speed_mps']:.2f}", f"{s['merge_percent']:.1f}", "", style="bold")
     # piped: wide enough that no header is cut (rich assumes 80 columns off a terminal)
     Console(width=None if sys.stdout.isatty() else 160).print(t)
+    print("legend: ramp = CAVs that started on the ramp; merge % = of those, the share that "
+          "left the ramp lanes; min headway s = at decisions (the paper's metric), /tick = at "
+          "every tick (the promise); min barrier m = smallest braking-barrier margin on ground "
+          "truth (< 0: broken); all = minima, sums and means over the episodes")
     if s.get("episodes"):
         kept = s["collisions"] == 0 and s["min_headway_tick_s"] >= 0.5
         print(f"promise kept (0 collisions, headway >= 0.5 s at every tick): "
@@ -510,7 +569,7 @@ def cmd_run(args) -> int:
         if keys:
             shutil.rmtree(keys, ignore_errors=True)
     doc["runtime"]["processes"] = len(groups)
-    _emit(doc, args, f"run shield={args.shield} policy={args.policy} agents={len(vehicles)} "
+    _emit(doc, args, f"run {_what(args)} mode={args.mode} agents={len(vehicles)} "
                      f"processes={len(groups)}")
     return 0
 

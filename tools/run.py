@@ -91,6 +91,13 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
 
 
 def _reap(procs) -> None:
+    """Wait for the agent processes (they stop at the world's Shutdown); when the world stops on
+    an error or an interrupt, end them first (they run in their own sessions: a terminal's
+    Ctrl-C reaches the world only, which says "interrupted" once)."""
+    if sys.exc_info()[0] is not None:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
     deadline = time.monotonic() + 10.0
     for p in procs:
         try:
@@ -107,7 +114,7 @@ def spawn_agents(run_id: str, connect: str, groups: list[list[int]], timeout_s: 
     return [subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "spawn", "--run", run_id, "--connect", connect,
          "--vehicles", ",".join(map(str, g)), "--timeout", str(timeout_s)] + extra,
-        env=env, stdin=subprocess.DEVNULL) for g in groups]
+        env=env, stdin=subprocess.DEVNULL, start_new_session=True) for g in groups]
 
 
 async def agents_main(run_id: str, vehicles: list[int], listen: list[str], connect: list[str],
