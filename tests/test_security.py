@@ -104,8 +104,11 @@ def test_bad_key_material_is_one_line_exit_2(tmp_path):
     keys = tmp_path / "k"
     assert _run(["keys", "create", "--out", str(keys), "--run", "r", "--vehicles", "0-1"]).returncode == 0
     expired = tmp_path / "old"
-    assert _run(["keys", "create", "--out", str(expired), "--run", "r", "--vehicles", "0",
-                 "--validity", "-30"]).returncode == 0
+    from v2x_mass import security     # the CLI refuses a validity <= 0: issue expired ones here
+    security.write_keys(expired, "r", [0], validity_s=-30.0)
+    p = _run(["keys", "create", "--out", str(tmp_path / "x"), "--run", "r", "--vehicles", "0",
+              "--validity", "-30"])
+    assert p.returncode == 2 and "positive number of seconds" in p.stderr
     (tmp_path / "corrupt").mkdir()
     for f in ("authority.pub", "vehicle-0.key", "vehicle-0.cert"):
         (tmp_path / "corrupt" / f).write_bytes((keys / f).read_bytes()[:20])

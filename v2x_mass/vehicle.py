@@ -74,6 +74,24 @@ class Diagnostics:
     cooperative: dict = field(default_factory=dict)
     fallback: str | None = None
     lane_change: str | None = None
+    yields: tuple = ()                  # ids of the fronts yielded to (MASS, optional rows)
+
+    def counts(self) -> dict[str, int]:
+        """This tick's shield counters: yield rows present and binding, cooperative and
+        worst-case fronts, lane-change permissions by outcome, fallbacks by reason."""
+        out = {}
+        if self.yields:
+            out["yield_rows"] = len(self.yields)
+            out["yield_binding"] = len({i for i, _ in self.active if i in self.yields})
+        coop = sum(1 for v in self.cooperative.values() if v)
+        if self.cooperative:
+            out["cooperative_fronts"] = coop
+            out["worst_case_fronts"] = len(self.cooperative) - coop
+        if self.lane_change is not None:
+            out[f"lane_change:{self.lane_change}"] = 1
+        if self.fallback is not None:
+            out[f"fallback:{self.fallback}"] = 1
+        return out
 
 
 class VehicleCore:
@@ -210,7 +228,8 @@ class VehicleCore:
             self.last_call = (ego, p.accel, fronts, r)
             accel, next_speed = r.accel, r.next_speed
             self.diagnostics = Diagnostics(r.slack, r.feasible, r.active, r.cooperative,
-                                           r.fallback, p.lane_change)
+                                           r.fallback, p.lane_change,
+                                           tuple(f.id for f in fronts if f.role == "yield"))
         t = self.tick * DT_S
         used = [self.arrival[j] for j in p.parents
                 if j in self.arrival and j in self.inputs and j in self.gparams]
