@@ -116,7 +116,9 @@ def test_ramp_cav_stops_at_the_obstacle_and_restarts_when_a_gap_opens():
     ep = _episode([(5, 340.0, 20.0)] + platoon, "mass")
     stopped_at = None
     for k in range(100):
-        ramp_action = control.IDLE if k < 25 else control.LANE_LEFT
+        # idle until it stands (MASS neighbours yield to a request: asking earlier merges
+        # before it ever stops), then ask to merge
+        ramp_action = control.IDLE if stopped_at is None else control.LANE_LEFT
         ep.step_decision({0: ramp_action, **{i: control.FASTER for i in range(1, 7)}})
         assert ep.world.collisions == 0
         _assert_invariants(ep)

@@ -3,6 +3,7 @@
 import pytest
 
 from v2x_mass import shield
+from v2x_mass.messages import State
 from v2x_mass.vehicle import Observed, VehicleCore
 
 
@@ -52,3 +53,39 @@ def test_bad_input_unknown_lane_and_nan():
         core.sense(0, _obs(2, float("nan")), [])
     with pytest.raises(ValueError, match="unknown shield"):
         VehicleCore(1, "magic")
+
+
+def test_a_lane_change_request_survives_an_abort():
+    """A merger whose permission is refused keeps announcing the lane its policy requests, so
+    that MASS neighbours can yield to it (they trigger on the request, not the post-abort
+    target)."""
+    from v2x_mass import control
+    merger = VehicleCore(2, "mass")
+    blocker = _obs(1, 352.0, lane=1, speed=25.0)            # alongside: the permission fails
+    merger.sense(5, _obs(2, 350.0, lane=5, speed=25.0, y=4.0), [blocker])
+    merger.decide(control.LANE_LEFT)
+    merger.prepare()
+    merger.resolve()
+    assert merger.diagnostics.lane_change not in (None, "ok")   # aborted
+    st = merger.sense(6, _obs(2, 351.7, lane=5, speed=25.0, y=4.0), [blocker])
+    assert st.target_lane == 1 and merger.targets.lane == 5
+    merger.decide(control.IDLE)                               # the policy stops asking
+    assert merger.sense(7, _obs(2, 353.4, lane=5, speed=25.0, y=4.0), [blocker]).target_lane == 5
+
+
+def test_yield_rows_are_cbf_only_with_the_derived_buffer():
+    from v2x_mass.dynamics import A_MAX_MPS2, DT_S
+    rear = VehicleCore(1, "mass")
+    rear.on_message(State(sender=2, tick=4, seq=1, send_time=4 * DT_S, x=340.0, y=4.0,
+                          heading=0.0, speed=25.0, course=0.0, lane=5, hl_action=0,
+                          target_lane=1))
+    rear.sense(5, _obs(1, 320.0, lane=1, speed=25.0), [_obs(2, 341.7, lane=5, speed=25.0, y=4.0)])
+    rear.prepare()
+    rear.resolve()
+    (y,) = [f for f in rear.last_call[2] if f.role == "yield"]
+    assert y.optional and not y.barrier
+    expected = (shield.discretisation_margin(25.0) + 0.5 * A_MAX_MPS2 * DT_S + shield.YIELD_SLACK_M)
+    assert y.standstill_gap == pytest.approx(shield.STANDSTILL_GAP_M + expected)
+    rows = [r for r in shield.build_rows(rear.last_call[0], 25.0, [y])]
+    assert [r.kind for r in rows] == ["cbf"]
+    assert rear.diagnostics.counts()["yield_rows"] == 1

@@ -219,6 +219,23 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also run the first K cells through real agents and check their digests")
     fl.add_argument("--json", action="store_true")
 
+    cp = sub.add_parser("compare", help="two shields on the same seeds: paired differences",
+                        description="Run shield A and shield B on the same seeds (same scene, "
+                        "policy stream and faults) in-process; report each side's speed, merging, "
+                        "safety figures and shield counters, and the paired differences B - A "
+                        "with their standard errors.")
+    cp.add_argument("--a", default="hss", help="the baseline shield (default hss)")
+    cp.add_argument("--b", default="mass", help="the compared shield (default mass)")
+    cp.add_argument("--policy", default="rule",
+                    help="idle | random | rule | best | a controller name | PATH.npz")
+    cp.add_argument("--episodes", type=_positive, default=100)
+    cp.add_argument("--seed", type=int, default=9100)
+    cp.add_argument("--faults", default="", metavar="SPEC", help="V2V fault spec")
+    cp.add_argument("--sensing-range", type=float, default=180.0, metavar="M",
+                    help="onboard sensor range in m; 0 = V2V-only awareness")
+    cp.add_argument("--workers", type=_positive, default=2)
+    cp.add_argument("--json", action="store_true")
+
     fz = sub.add_parser("falsify", help="search for counterexamples to the promise (exit 3: found)",
                         description="Differential evolution over adversarial scenarios within the "
                         "promise's assumptions (hard-braking fronts, cut-ins, random lane-change "
@@ -452,6 +469,34 @@ def cmd_bench(args) -> int:
     else:
         for k, v in result.items():
             print(f"{k:>28}: {v}")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from tools.compare import compare
+
+    for sh in (args.a, args.b):
+        if sh not in ("none", "hss", "mass"):
+            raise CliError(f"compare takes the shields none, hss and mass, got {sh!r}")
+    _check_policy(args.policy)
+    args.traffic, args.mixed, args.shield = "dense", False, args.a
+    config = _config(args)            # validates --faults and --sensing-range
+    seeds = [args.seed + k for k in range(args.episodes)]
+    with _progress(2 * len(seeds), "compare", sys.stderr.isatty()) as prog:
+        task = prog.add_task("compare", total=2 * len(seeds))
+        doc = compare(args.a, args.b, args.policy, seeds, config.faults.text,
+                      config.sensing_range, workers=args.workers,
+                      progress=lambda: prog.advance(task))
+    if args.json:
+        print(json.dumps(doc))
+        return 0
+    for sh, r in doc["shields"].items():
+        print(f"{sh:>5}: speed {r['mean_speed_mps']:.2f} m/s, merging {r['merge_percent']:.1f} %, "
+              f"collisions {r['collisions']}, min headway/tick {r['min_headway_tick_s']:.3f} s, "
+              f"min barrier {r['min_barrier_m']:.2f} m; counters {r['counters']}")
+    for k, d in doc["paired_b_minus_a"].items():
+        se = "" if d["se"] is None else f" ± {d['se']:.3f}"
+        print(f"{args.b} - {args.a} {k}: {d['mean']:+.3f}{se} (paired over {len(seeds)} seeds)")
     return 0
 
 
@@ -899,6 +944,8 @@ def main(argv=None) -> int:
             return cmd_faults(args)
         if args.command == "falsify":
             return cmd_falsify(args)
+        if args.command == "compare":
+            return cmd_compare(args)
         if args.command == "router":
             import asyncio
             from tools import run as rt

@@ -80,6 +80,7 @@ OBSTACLE_STOP_GAP_M = 10.0
 # with no collision.)
 OBSTACLE_PASS_GAP_M = 2.0
 SLACK_WEIGHT = 1e9
+YIELD_SLACK_M = 0.1                         # a yield row's equilibrium, strictly inside [m]
 TOL = 1e-9
 STAGE2_SCALE = 1e4    # stage 2's objective scale: an absolute gap TOL then means ~3e-7 m/s
 MIN_COEF = 1e-3 * DT_S
@@ -117,6 +118,7 @@ class Front:
     cooperative: bool = False  # next_speed and g come from its own messages (MASS)
     optional: bool = False     # a yield row (cooperation), dropped when infeasible
     role: str = "leader"
+    barrier: bool = True       # also a braking-barrier row (False: the CBF row only, a yield)
 
 
 @dataclass(slots=True)
@@ -163,6 +165,23 @@ def braking_barrier(gap_next: float, u: float, w_front: float, d0: float, margin
             - max(0.0, u - w - tb) * (u + w - tb) / (2.0 * BRAKE_MPS2))
 
 
+def yield_buffer(rear_speed: float, merger_speed: float) -> float:
+    """Extra standstill gap [m] of a MASS yield row, so that its equilibrium admits the merger.
+
+    A yielding rear settles where its CBF row binds: bumper gap = tau v_r + d0 + buffer. The
+    merger's permission needs the rear's braking barrier to hold with the rear accelerating for
+    one tick (+a_max dt, i.e. tau a_max dt more headway) while the merger brakes at the maximum,
+    after both move one tick (the gap shrinks by (v_r - v_m) dt), with the Euler margin m(v_r).
+    Within tau b of closing speed (always, here) that is
+        gap >= d0 + m(v_r) + tau (v_r + a_max dt) + (v_r - v_m) dt,
+    so the buffer must exceed m(v_r) + tau a_max dt + max(0, v_r - v_m) dt (1.10 m at 25/25 m/s;
+    without it the equilibrium leaves the permission short and merging deadlocks). A further
+    0.1 m keeps it strictly inside.
+    The reference's unexplained 2.0134 m plays this role for its own (looser) permission."""
+    return (discretisation_margin(rear_speed) + TAU_S * A_MAX_MPS2 * DT_S
+            + max(0.0, rear_speed - merger_speed) * DT_S + YIELD_SLACK_M)
+
+
 def discretisation_margin(speed: float) -> float:
     """Explicit-Euler excess of a discrete braking run from speed <= speed + a_max dt [m]."""
     return (speed + A_MAX_MPS2 * DT_S) * DT_S / 2.0 + BRAKE_MPS2 * DT_S * DT_S
@@ -201,6 +220,8 @@ def build_rows(ego: Ego, nominal_next_speed: float, fronts: Sequence[Front]) -> 
         h = f.x - ego.x - TAU_S * vx - c
         rhs = ETA * h + (f.g * f.next_speed - ego.g * nominal_next_speed) * DT_S
         rows.append(Row(coef, rhs, f.id, "cbf", f.optional))
+        if not f.barrier:
+            continue
         gap = next_gap(ego.x, ego.heading, ego.speed, ego.g, ego.length, ego.width, f)
         ub = braking_bound(gap, f.g * f.next_speed, f.standstill_gap, margin)
         rows.append(Row(1.0, ub - nominal_next_speed, f.id, "brake", f.optional))

@@ -119,6 +119,7 @@ class VehicleCore:
         self.gparams: dict[int, GParam] = {}
         self.plan: Plan | None = None
         self.held_speed: float | None = None    # a scripted driver's target speed [m/s]
+        self.requested_lane: int | None = None  # the policy's lane-change request, if any
         self.diagnostics = Diagnostics()
         self.last_call: tuple | None = None    # (ego, nominal accel, fronts, SafeResult)
 
@@ -143,7 +144,7 @@ class VehicleCore:
         self.plan = None
         return State(sender=self.id, tick=tick, seq=self._next_seq(), send_time=tick * DT_S,
                      x=own.x, y=own.y, heading=own.heading, speed=own.speed, course=own.course,
-                     lane=own.lane, hl_action=self.hl_action, target_lane=self.targets.lane)
+                     lane=own.lane, hl_action=self.hl_action, target_lane=self._announced_lane())
 
     def on_message(self, msg, arrival: float | None = None) -> None:
         """A validated V2V message from another CAV, usable now (`arrival`: virtual time)."""
@@ -177,6 +178,17 @@ class VehicleCore:
         self.hl_action = int(action)
         self.targets = control.apply_meta_action(self.targets, int(action), own.x, own.y,
                                                  own.speed)
+        lane_request = action in (control.LANE_LEFT, control.LANE_RIGHT)
+        self.requested_lane = self.targets.lane if lane_request else None
+
+    def _announced_lane(self) -> int:
+        """The lane announced in State: the lane the policy requests while it asks for a lane
+        change (kept through an abort of the permission, so that MASS neighbours can yield to the
+        request), else the target lane."""
+        own, req = self.own, self.requested_lane
+        if req is not None and req in roadmap.DOWNSTREAM[own.lane]:
+            self.requested_lane = req = None           # arrived
+        return self.targets.lane if req is None else req
 
     def hold_target_speed(self, speed_mps: float | None) -> None:
         """A scripted driver's target speed, kept over the policy's until released with None
@@ -300,7 +312,8 @@ class VehicleCore:
                 out[o.id] = (o, "target-front", False, shield.STANDSTILL_GAP_M)
             elif (self.shield == "mass" and o.lane in roadmap.ADJACENT[own.lane]
                   and topology.merging_into(n, own.lane)):
-                out[o.id] = (o, "yield", True, shield.STANDSTILL_GAP_M)
+                out[o.id] = (o, "yield", True,
+                             shield.STANDSTILL_GAP_M + shield.yield_buffer(own.speed, o.speed))
         ob = self.known.get(OBSTACLE_ID)
         if ob is not None and ob.x > own.x and (
                 own.lane in (4, 5) or abs(ob.y - own.y) < hy_e + ob.width / 2 + LATERAL_MARGIN_M):
@@ -319,7 +332,7 @@ class VehicleCore:
         si, gp = self.inputs.get(o.id), self.gparams.get(o.id)
         if o.id in parents and si is not None and gp is not None:
             return shield.Front(o.id, o.x, o.y, o.heading, o.speed, gp.g, si.next_speed, gap,
-                                o.length, o.width, True, optional, role)
+                                o.length, o.width, True, optional, role, role != "yield")
         nxt = 0.0 if o.id in (OBSTACLE_ID, VIRTUAL_ID) else shield.worst_case_next_speed(o.speed)
         return shield.Front(o.id, o.x, o.y, o.heading, o.speed, math.cos(o.course), nxt, gap,
-                            o.length, o.width, False, optional, role)
+                            o.length, o.width, False, optional, role, role != "yield")
