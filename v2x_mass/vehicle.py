@@ -30,6 +30,7 @@ LATERAL_MARGIN_M = 0.5        # a vehicle this close laterally (beyond footprint
 AGED_LATERAL_SHARE = math.sin(math.pi / 4)   # the lane controller's heading-command limit
 OBSTACLE_ID = -1
 VIRTUAL_ID = -3
+INTENT_MAX_AGE_TICKS = 3             # one decision: a request is renewed at every decision
 OBSTACLE_STOP_KEY = "obstacle-stop"   # the obstacle's second (optional) row in a front list
 
 
@@ -172,6 +173,15 @@ class VehicleCore:
                                       age_ticks=self.tick - st.tick)
         return known
 
+    def _fresh_intent(self, vid: int) -> int | None:
+        """A neighbour's announced lane, if its State is at most one decision old (an older
+        intent is unknown: a lost State must not keep its followers yielding to a request that
+        may have ended)."""
+        st = self.last_state.get(vid)
+        if st is None or self.tick - st.tick > INTENT_MAX_AGE_TICKS:
+            return None
+        return self.intent.get(vid)
+
     def decide(self, action: int) -> None:
         """A meta-action from the policy (decision ticks only)."""
         own = self.own
@@ -217,7 +227,7 @@ class VehicleCore:
         if self.shield == "none":
             self.plan = Plan(a, steer, g, [], (), lane_change)
             return ()
-        nodes = {o.id: self._node(o, self.intent.get(o.id)) for o in self.known.values()
+        nodes = {o.id: self._node(o, self._fresh_intent(o.id)) for o in self.known.values()
                  if o.id >= 0}
         links = topology.parents_of(me, list(nodes.values()))
         parents = links.parents if self.shield == "mass" else ()
