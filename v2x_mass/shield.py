@@ -27,16 +27,20 @@ Each vehicle j ahead of the ego that the ego must stay behind (a "front") contri
    (HSS) or it applies the safe input it announced (MASS).
    H >= 0 implies bumper gap >= tau v + d0, i.e. a time headway >= tau = 0.5 s.
 
-Rows with `optional=True` (MASS yielding to a vehicle that merges into the ego's lane) are
-dropped when even the strongest braking cannot satisfy them: yielding is cooperation, not safety.
+Rows with `optional=True` (MASS yielding to a vehicle that requests a lane change into the
+ego's lane; the obstacle's 10 m stop gap) are dropped when even the strongest braking cannot
+satisfy them: yielding is cooperation, not safety. A yield front is the CBF row only
+(`barrier=False`), with a standstill gap widened by `yield_buffer`; the braking barrier stays on
+every real front.
 
 Reference bugs (spec §9) fixed, not copied:
 * standstill trap: the reference clamps vx >= 1 m/s in the nominal input, so a CAV below
   0.6 m/s can never restart; here v_nom = v + a_nom dt, unclamped, and a stopped CAV restarts.
 * unshielded first ticks: the reference skips the shield while its history has < 2 entries; here
   the shield runs from tick 0 (it needs no history: fronts are read at the current tick).
-* corner-test override (HEAD): not used; MASS yields to an adjacent leader that announces (State
-  `target_lane`) a lane change into the ego's lane - the paper-time rule.
+* corner-test override (HEAD): not used; MASS yields to an adjacent leader that requests (State
+  `target_lane`: the policy's request, kept through an aborted permission, as the reference's
+  trigger on the requested action) a lane change into the ego's lane.
 * magic numbers: ADJ_BUFFER 2.0134 dropped (no derivation exists); buffer without the 0.1; the
   181 m virtual vehicles become one stopped virtual front at the perception edge (180 m + 1 m);
   the obstacle stop gap is derived from the steering room needed to leave the merge lane.
