@@ -45,16 +45,10 @@ def _assert_invariants(ep):
 @pytest.mark.parametrize("shield", ["hss", "mass"])
 def test_leader_brakes_at_the_maximum(shield):
     ep = _episode([(0, 100.0, 25.0), (0, 125.0, 25.0), (0, 150.0, 25.0)], shield)
-    # the leader (id 2) brakes to standstill with SLOWER, then its target is forced to 0 m/s
+    # the leader (id 2) brakes to standstill: a scripted driver holds its target at 0 m/s
     def acts(k):
         return {0: control.FASTER, 1: control.FASTER, 2: control.SLOWER}
-    core = ep.cores[2]
-    orig = core.prepare
-
-    def brake_hard():
-        core.targets = control.Targets(core.targets.lane, 0.0)
-        return orig()
-    core.prepare = brake_hard
+    ep.cores[2].hold_target_speed(0.0)
     h = _run(ep, acts, 60)
     assert ep.world.collisions == 0 and h >= 0.5
     assert ep.world.speed[2] < 1.0
@@ -67,13 +61,7 @@ def test_leader_brakes_at_the_maximum(shield):
 def test_closing_fast_on_a_braking_front_keeps_the_barrier(shield):
     # 30 m/s behind a 12 m/s front that brakes to standstill: closing faster than tau b
     ep = _episode([(0, 100.0, 30.0), (0, 175.0, 12.0)], shield)
-    core = ep.cores[1]
-    orig = core.prepare
-
-    def brake_hard():
-        core.targets = control.Targets(core.targets.lane, 0.0)
-        return orig()
-    core.prepare = brake_hard
+    ep.cores[1].hold_target_speed(0.0)
     _run(ep, lambda k: {0: control.FASTER, 1: control.SLOWER}, 40)
     assert ep.world.collisions == 0
     _assert_invariants(ep)
