@@ -41,7 +41,8 @@ Reference bugs (spec §9) fixed, not copied:
 * corner-test override (HEAD): not used; MASS yields to an adjacent leader that requests (State
   `target_lane`: the policy's request, kept through an aborted permission, as the reference's
   trigger on the requested action) a lane change into the ego's lane.
-* magic numbers: ADJ_BUFFER 2.0134 dropped (no derivation exists); buffer without the 0.1; the
+* magic numbers: ADJ_BUFFER 2.0134 (no derivation given) replaced by the derived `yield_buffer`;
+  buffer without the 0.1; the
   181 m virtual vehicles become one stopped virtual front at the perception edge (180 m + 1 m);
   the obstacle stop gap is derived from the steering room needed to leave the merge lane.
 
