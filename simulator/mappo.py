@@ -119,6 +119,7 @@ class Trainer:
                                     lr=config.lr, eps=1e-5)
         self.state = RunState()
         self.ckpt = self.out / "checkpoint.pt"
+        self.extended_from: int | None = None   # the episodes the run was started with, if longer
         if self.ckpt.exists():
             self.load(self.ckpt)
 
@@ -132,9 +133,16 @@ class Trainer:
 
     def load(self, path: Path) -> None:
         d = load_checkpoint(path)
-        if d["config"] != asdict(self.config):
-            diff = sorted(k for k in d["config"] if d["config"][k] != asdict(self.config).get(k))
-            raise CheckpointError(f"{path}: written with another config (differs in {diff})")
+        mine = asdict(self.config)
+        diff = sorted(k for k in d["config"] if d["config"][k] != mine.get(k))
+        done = d["state"]["episodes"]
+        if diff == ["episodes"] and self.config.episodes >= done:
+            self.extended_from = d["config"]["episodes"]     # a longer run: continue it
+        elif diff:
+            hint = (f"; it has trained {done} episodes, so --episodes must be >= {done}"
+                    if diff == ["episodes"] else "; use another --out for another config")
+            raise CheckpointError(f"{path}: written with another config (differs in {diff})"
+                                  + hint)
         self.actor.load_state_dict(d["actor"])
         self.critic.load_state_dict(d["critic"])
         self.opt.load_state_dict(d["opt"])
@@ -285,9 +293,12 @@ def evaluate_actor(actor_path: Path, shield: str, episodes: int, seed: int, gree
     return [run_episode(seed + k, EpisodeConfig(shield=shield), pol) for k in range(episodes)]
 
 
-def train(config: TrainConfig, out: Path, progress=None) -> Path:
-    """Train (or resume) a run; returns the path of the exported best actor."""
+def train(config: TrainConfig, out: Path, progress=None, on_start=None) -> Path:
+    """Train (or resume, or extend to more episodes) a run; returns the path of the exported
+    best actor. `on_start(trainer)` is called once the checkpoint, if any, is loaded."""
     tr = Trainer(config, out)
+    if on_start is not None:
+        on_start(tr)
     out = tr.out
     (out / "config.json").write_text(json.dumps(asdict(config), indent=2))
     metrics = out / "metrics.csv"

@@ -66,6 +66,19 @@ def test_a_run_killed_mid_way_resumes_to_the_same_result(tmp_path):
         Trainer(TrainConfig(controller="marl-mass", seed=4, **SMALL), killed)
 
 
+def test_asking_for_more_episodes_extends_the_run(tmp_path):
+    """The same command with a larger --episodes continues the run to the new length (the
+    same weights as a run started with it); fewer than already trained is refused, saying why."""
+    cfg = dict(SMALL, episodes=4)
+    train(TrainConfig(controller="marl-hss", seed=2, **cfg), tmp_path / "r")
+    train(TrainConfig(controller="marl-hss", seed=2, **SMALL), tmp_path / "r")     # extended
+    train(TrainConfig(controller="marl-hss", seed=2, **SMALL), tmp_path / "straight")
+    a, b = _weights(tmp_path / "r" / "actor-last.npz"), _weights(tmp_path / "straight" / "actor-last.npz")
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    with pytest.raises(CheckpointError, match="must be >= 8"):
+        Trainer(TrainConfig(controller="marl-hss", seed=2, **cfg), tmp_path / "r")
+
+
 def test_bad_checkpoints_name_the_file(tmp_path):
     bad = tmp_path / "checkpoint.pt"
     bad.write_bytes(b"\\x00garbage")

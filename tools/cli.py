@@ -724,9 +724,22 @@ def cmd_train(args) -> int:
                 f"r {row['reward']:.1f} v {row['speed']:.1f} m/s merge {row['merge']:.0f}% "
                 f"coll {row['collisions']}"))
         t0 = time.perf_counter()
-        best = train(config, out, hook)
-    result = {"out": str(out), "best_actor": str(best), "wall_s": time.perf_counter() - t0}
-    print(json.dumps(result) if args.json else f"trained {args.controller} -> {best}")
+        started = {}
+
+        def on_start(tr):
+            started["from"] = tr.state.episodes
+            if tr.state.episodes and not args.json:
+                how = (f", extending it from {tr.extended_from} to {args.episodes} episodes"
+                       if tr.extended_from is not None else "")
+                print(f"resuming {out} at episode {tr.state.episodes}{how}", file=sys.stderr)
+        best = train(config, out, hook, on_start)
+    files = [str(out / f) for f in ("checkpoint.pt", "actor-best.npz", "actor-last.npz",
+                                    "metrics.csv", "eval.csv", "learning.png", "headway.png")
+             if (out / f).exists()]
+    result = {"out": str(out), "best_actor": str(best), "wall_s": time.perf_counter() - t0,
+              "resumed_at_episode": started.get("from", 0), "files": files}
+    print(json.dumps(result) if args.json else
+          f"trained {args.controller} -> {best}\nwrote {', '.join(files)}")
     return 0
 
 
