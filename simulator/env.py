@@ -2,8 +2,8 @@
 
 Agents "cav_<id>" (the episode's CAVs). `possible_agents` lists the most a traffic density can
 spawn until the first `reset`, then the CAVs of the current episode (7-11 in dense traffic), so
-that every possible agent ends each episode terminated or truncated. Actions Discrete(5) meta-actions; observations Box(30) (spec §4.1). Rewards are the
-neighbour-averaged rewards of `simulator.rewards`. One `step` = one decision = 3 ticks through
+that every possible agent ends each episode terminated or truncated. Actions Discrete(5)
+meta-actions; observations Box(30) (spec §4.1). Rewards are the neighbour-averaged rewards of `simulator.rewards`. One `step` = one decision = 3 ticks through
 the in-process runner (so shields run exactly as in `v2x-mass simulate`). At episode end every
 agent's info holds `"episode"`: the episode metrics with the JSON keys of `simulate`.
 """

@@ -110,6 +110,11 @@ def pair_margins(world) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     return ego_ids, front_ids, barrier, now
 
 
+def reported_exception(slack: float, fallback: str | None) -> bool:
+    """Whether a shield call said it could not meet every row (slack, or a fallback)."""
+    return slack > 1e-9 or fallback is not None
+
+
 class InvariantMonitor:
     """Accumulates one episode's invariant metrics, tick by tick (after the world moved)."""
 
@@ -142,9 +147,9 @@ class InvariantMonitor:
                                         "front": int(fronts[k]),
                                         "barrier_m": float(barrier[k])}
             if explained is not None:
-                un = sum(1 for e in egos[bad].tolist() if e not in explained)
-                self.unexplained_violations = (self.unexplained_violations or 0) + un
-        elif explained is not None and self.unexplained_violations is None:
+                self.unexplained_violations = (self.unexplained_violations or 0) + sum(
+                    1 for e in egos[bad].tolist() if e not in explained)
+        if explained is not None and self.unexplained_violations is None:
             self.unexplained_violations = 0
         if announced is not None:
             err = [abs(float(w.speed[i]) - u) for i, u in announced.items() if not w.crashed[i]]

@@ -120,6 +120,12 @@ def summarise(episodes: list[EpisodeMetrics]) -> dict:
     }
 
 
+def standard_error(values) -> float:
+    """Standard error of the mean (0 for fewer than two values)."""
+    v = np.asarray(values, dtype=float)
+    return float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
+
+
 def _min_known(values) -> float | None:
     known = [v for v in values if v is not None]
     return min(known) if known else None

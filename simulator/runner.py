@@ -18,6 +18,7 @@ from v2x_mass.messages import encode
 from v2x_mass.vehicle import VehicleCore
 
 from . import observation
+from .invariants import reported_exception
 from .metrics import EpisodeMetrics, MetricsRecorder
 from .world import World
 
@@ -89,7 +90,9 @@ class Episode:
 
         `announced`: each shielded CAV's announced next speed, `explained`: the CAVs whose shield
         reported slack or a fallback (the invariants check the world applied the announcements
-        and count the barrier exceptions the shields did not report)."""
+        and count the barrier exceptions the shields did not report; ignored without a shield)."""
+        if self.config.shield not in ("hss", "mass"):
+            announced = explained = None
         w = self.world
         w.step(commands)
         self.metrics.after_tick(w.tick % TICKS_PER_DECISION == 0, explained, announced)
@@ -134,12 +137,9 @@ class Episode:
             published[i] = (si, gp)
             commands[i] = cmd
             announced[i] = si.next_speed
-        if self.config.shield in ("hss", "mass"):
-            explained = {i for i, c in cores.items()
-                         if c.diagnostics.slack > 1e-9 or c.diagnostics.fallback is not None}
-            self.end_tick(commands, announced, explained)
-        else:
-            self.end_tick(commands)
+        explained = {i for i, c in cores.items()
+                     if reported_exception(c.diagnostics.slack, c.diagnostics.fallback)}
+        self.end_tick(commands, announced, explained)
 
     def finish(self) -> EpisodeMetrics:
         return self.metrics.finish()

@@ -29,6 +29,7 @@ from v2x_mass import messages as m
 from v2x_mass.dynamics import A_MIN_MPS2, DT_S, TICKS_PER_DECISION
 from v2x_mass.agent import Mailbox
 
+from .invariants import reported_exception
 from .runner import Episode, EpisodeConfig
 
 
@@ -205,12 +206,9 @@ class WorldServer:
                     commands[i] = (c.accel, c.steering)
                     if c.next_speed is not None:
                         announced[i] = c.next_speed
-                    if c.fallback is not None or c.slack > 1e-9:
+                    if reported_exception(c.slack, c.fallback):
                         explained.add(i)
-            if self.config.shield in ("hss", "mass"):
-                ep.end_tick(commands, announced, explained)
-            else:
-                ep.end_tick(commands)
+            ep.end_tick(commands, announced, explained)
             if self.realtime:
                 next_start = t0 + DT_S
                 if time.time() > next_start:

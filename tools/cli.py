@@ -623,10 +623,10 @@ def runtime_problems(rt: dict) -> str:
     """One line: what a distributed run had to work around, in words (or that nothing was)."""
     parts = []
     fb = rt.get("fallbacks", {})
+    labels = {"infeasible:barrier": "the barrier", "infeasible:cbf": "only the paper CBF rows"}
     if fb:
         parts.append("strongest braking because no input met every row: " + ", ".join(
-            f"{n} ticks ({'the barrier' if k == 'infeasible:barrier' else 'only the paper CBF rows' if k == 'infeasible:cbf' else k})"
-            for k, n in sorted(fb.items())))
+            f"{n} ticks ({labels.get(k, k)})" for k, n in sorted(fb.items())))
     for key, what in (("late_commands", "commands past the tick deadline (the vehicle braked)"),
                       ("dead_vehicle_ticks", "vehicle-ticks without a command (braked in lane)"),
                       ("transport_faults", "ticks the world waited past --timeout"),

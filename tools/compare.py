@@ -7,7 +7,6 @@ and shield counters. In-process; episodes are spread over worker processes.
 
 from __future__ import annotations
 
-import math
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -34,9 +33,10 @@ def _episode(args) -> dict:
 
 
 def _paired(a: list[float], b: list[float]) -> dict:
+    from simulator.metrics import standard_error
+
     d = np.asarray(b, dtype=float) - np.asarray(a, dtype=float)
-    se = float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else None
-    return {"mean": float(d.mean()), "se": se}
+    return {"mean": float(d.mean()), "se": standard_error(d) if len(d) > 1 else None}
 
 
 def compare(a: str, b: str, policy: str, seeds: list[int], faults: str = "",

@@ -15,11 +15,12 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
-import math
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
+
+from simulator.metrics import standard_error
 
 SPECIAL = ("sensing", "traffic")
 
@@ -89,9 +90,7 @@ def run_cell(job) -> dict:
     ms = [run_episode(seed + k, config, policy, hook) for k in range(episodes)]
 
     def mean_se(xs):
-        xs = np.asarray(xs, float)
-        se = float(xs.std(ddof=1) / math.sqrt(len(xs))) if len(xs) > 1 else 0.0
-        return float(xs.mean()), se
+        return float(np.mean(xs)), standard_error(xs)
     speed, speed_se = mean_se([m.mean_speed_mps for m in ms])
     merge, merge_se = mean_se([m.merge_percent for m in ms])
     return {**cell["axes"], "faults": cell["faults"], "episodes": episodes,

@@ -186,28 +186,25 @@ def resimulate(meta: dict) -> dict[tuple[int, str, int, int], bytes]:
     import copy
 
     run = meta["run"]
+    out = {}
+
+    def collect(episode: int):
+        def tap(key, data):
+            msg = m.decode(data)
+            out[(episode, key, msg.tick, msg.seq)] = data
+        return tap
     if "scenario" in run:          # a falsifier's scenario (simulator.falsify)
         from simulator import falsify
-        out = {}
-
-        def tap_scenario(key, data):
-            msg = m.decode(data)
-            out[(0, key, msg.tick, msg.seq)] = data
-        falsify.run_scenario(falsify.Scenario.from_json(run["scenario"]), tap_scenario)
+        falsify.run_scenario(falsify.Scenario.from_json(run["scenario"]), collect(0))
         return out
     config = EpisodeConfig(traffic=run.get("traffic", "dense"), shield=run["shield"],
                            faults=channel.parse(run.get("faults", "")),
                            sensing_range=float(run.get("sensing_range", 180.0)))
     seeds = json.loads(run["seeds"])
     base = make_policy(run["policy"])
-    out = {}
     for e, seed in enumerate(seeds):
         ep = Episode(seed, config)
-
-        def tap(key, data, e=e):
-            msg = m.decode(data)
-            out[(e, key, msg.tick, msg.seq)] = data
-        ep.tap = tap
+        ep.tap = collect(e)
         pols = {}
         for i in ep.world.cav_ids:
             pols[i] = copy.copy(base)

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import math
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from simulator import controllers
+from simulator.metrics import standard_error
 
 
 def _evaluate(job):
@@ -63,7 +63,7 @@ def build_table(actors, episodes: int = 100, workers: int = 2) -> dict:
         for k in ("min_headway_s", "mean_speed_mps", "merge_percent"):
             v = np.array([r[k] for r in per_seed.values()])
             row[k] = float(v.mean())
-            row[k + "_se"] = float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else 0.0
+            row[k + "_se"] = standard_error(v)
         row["collisions"] = int(sum(r["collisions"] for r in per_seed.values()))
         rows[name] = row
     return {"episodes_per_seed": episodes, "rows": list(rows.values())}
