@@ -3,7 +3,10 @@
 Agents "cav_<id>" (the episode's CAVs). `possible_agents` lists the most a traffic density can
 spawn until the first `reset`, then the CAVs of the current episode (7-11 in dense traffic), so
 that every possible agent ends each episode terminated or truncated. Actions Discrete(5)
-meta-actions; observations Box(30) (spec §4.1). Rewards are the neighbour-averaged rewards of `simulator.rewards`. One `step` = one decision = 3 ticks through
+meta-actions; observations Box(30) (spec §4.1), each CAV's from its own knowledge
+(`v2x_mass.observation`: what it sensed within `sensing_range` m, plus what it heard over the
+channel `faults`, in the fault grammar of `v2x_mass.channel`). Rewards are the
+neighbour-averaged rewards of `simulator.rewards`. One `step` = one decision = 3 ticks through
 the in-process runner (so shields run exactly as in `v2x-mass simulate`). At episode end every
 agent's info holds `"episode"`: the episode metrics with the JSON keys of `simulate`.
 """
@@ -16,9 +19,11 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from v2x_mass import channel as chan
 from v2x_mass.control import N_ACTIONS
+from v2x_mass.observation import OBS_SIZE, PERCEPTION_M
 
-from . import observation, rewards
+from . import rewards
 from .runner import Episode, EpisodeConfig, ConfigError
 from .scenario import TRAFFIC
 
@@ -29,12 +34,21 @@ class MergeParallelEnv(ParallelEnv):
     metadata = {"name": "v2x_mass_merge_v0", "render_modes": ["rgb_array"]}
 
     def __init__(self, traffic: str = "dense", shield: str = "none", reward: str = "default",
-                 seed: int = 0, mixed: bool = False, render_mode: str | None = None):
+                 seed: int = 0, mixed: bool = False, render_mode: str | None = None,
+                 sensing_range: float = PERCEPTION_M, faults: str | chan.FaultSpec = ""):
         if traffic not in TRAFFIC:
             raise ConfigError(f"unknown traffic {traffic!r}")
         if reward not in rewards.REWARDS:
             raise ConfigError(f"unknown reward {reward!r}; choose one of {', '.join(rewards.REWARDS)}")
-        self.config = EpisodeConfig(traffic=traffic, shield=shield, mixed=mixed)
+        if not sensing_range >= 0:
+            raise ConfigError(f"sensing_range must be >= 0 m, got {sensing_range}")
+        if isinstance(faults, str):
+            try:
+                faults = chan.parse(faults)
+            except chan.FaultSpecError as e:
+                raise ConfigError(f"bad faults: {e}") from None
+        self.config = EpisodeConfig(traffic=traffic, shield=shield, mixed=mixed, faults=faults,
+                                    sensing_range=float(sensing_range))
         Episode(seed, self.config)  # validates the shield name early
         self.weights = rewards.REWARDS[reward]
         self.next_seed = seed
@@ -46,7 +60,7 @@ class MergeParallelEnv(ParallelEnv):
 
     @functools.lru_cache(maxsize=None)
     def observation_space(self, agent):
-        return spaces.Box(-np.inf, np.inf, shape=(observation.OBS_SIZE,), dtype=np.float32)
+        return spaces.Box(-np.inf, np.inf, shape=(OBS_SIZE,), dtype=np.float32)
 
     @functools.lru_cache(maxsize=None)
     def action_space(self, agent):

@@ -33,6 +33,7 @@ import numpy as np
 
 from v2x_mass import channel, control
 from v2x_mass.dynamics import TICKS_PER_DECISION, TICKS_PER_EPISODE
+from v2x_mass.observation import PERCEPTION_M
 from v2x_mass.policy import RandomPolicy
 
 from .runner import Episode, EpisodeConfig
@@ -219,7 +220,7 @@ def record_scenario(sc: Scenario, path: str | Path) -> dict:
     try:
         rec.on_sample("v2x/falsify/world/control", m.encode(m.EpisodeStart(
             run="falsify", episode=0, seed=sc.seed, cavs=[], shield=sc.shield, faults=sc.faults,
-            sensing_range=180.0, policy="random")))
+            sensing_range=PERCEPTION_M, policy="random")))
         return run_scenario(sc, lambda key, data: rec.on_sample(f"v2x/falsify/{key}", data))
     finally:
         rec.close()

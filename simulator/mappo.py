@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from v2x_mass.observation import PERCEPTION_M
+
 from . import controllers
 
 OBS = 30
@@ -50,6 +52,8 @@ class TrainConfig:
     reward_scale: float = 20.0          # rewards / 20 (reference)
     eval_every: int = 200               # episodes (paper)
     eval_episodes: int = 20
+    faults: str = ""                    # V2V fault spec of training and its evaluations
+    sensing_range: float = PERCEPTION_M  # onboard sensor range [m]; 0: V2V-only awareness
 
     @property
     def shield(self) -> str:
@@ -154,7 +158,8 @@ class Trainer:
 
         torch = self.torch
         c = self.config
-        env = make_env(traffic="dense", shield=c.shield, reward=c.reward, seed=env_seed)
+        env = make_env(traffic="dense", shield=c.shield, reward=c.reward, seed=env_seed,
+                       sensing_range=c.sensing_range, faults=c.faults)
         obs, _ = env.reset()
         buf = {"obs": [], "cobs": [], "act": [], "logp": [], "rew": [], "val": [], "done": []}
         info = None
@@ -284,13 +289,17 @@ def load_checkpoint(path: Path) -> dict:
     return d
 
 
-def evaluate_actor(actor_path: Path, shield: str, episodes: int, seed: int, greedy: bool = True):
-    """Per-episode metrics of an exported actor on `episodes` dense episodes from `seed`."""
+def evaluate_actor(actor_path: Path, shield: str, episodes: int, seed: int, greedy: bool = True,
+                   faults: str = "", sensing_range: float = PERCEPTION_M):
+    """Per-episode metrics of an exported actor on `episodes` dense episodes from `seed`, under
+    the V2V fault spec `faults` with onboard sensing of `sensing_range` m."""
+    from v2x_mass import channel as chan
     from v2x_mass.policy import load_actor
     from .runner import EpisodeConfig, run_episode
 
     pol = load_actor(actor_path, greedy=greedy)
-    return [run_episode(seed + k, EpisodeConfig(shield=shield), pol) for k in range(episodes)]
+    config = EpisodeConfig(shield=shield, faults=chan.parse(faults), sensing_range=sensing_range)
+    return [run_episode(seed + k, config, pol) for k in range(episodes)]
 
 
 def train(config: TrainConfig, out: Path, progress=None, on_start=None) -> Path:
@@ -320,7 +329,8 @@ def train(config: TrainConfig, out: Path, progress=None, on_start=None) -> Path:
                 or tr.state.episodes >= config.episodes:
             export_actor(tr.actor, out / "actor-last.npz")
             ms = evaluate_actor(out / "actor-last.npz", config.shield, config.eval_episodes,
-                                seed=10_000_000 + config.seed * 1000, greedy=True)
+                                seed=10_000_000 + config.seed * 1000, greedy=True,
+                                faults=config.faults, sensing_range=config.sensing_range)
             ev = {"episodes": tr.state.episodes,
                   "speed": float(np.mean([m.mean_speed_mps for m in ms])),
                   "merge": float(np.mean([m.merge_percent for m in ms])),

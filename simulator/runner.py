@@ -1,8 +1,9 @@
 """The in-process runner: one loop drives the world and every vehicle core, tick by tick.
 
-Each tick: sense -> every CAV publishes State -> (decision ticks) the policy picks meta-actions
--> cores prepare and resolve in topological order (front to rear), each receiving its parents'
-SafeInput/GParam of this tick through an in-memory bus with a perfect channel -> the world
+Each tick: sense -> every CAV publishes State, received through the channel (`FaultSpec`: loss,
+latency, deadline in virtual time) -> (decision ticks) each CAV's policy picks a meta-action from
+its core's own observation -> cores prepare and resolve in topological order (front to rear),
+each receiving its parents' SafeInput/GParam of this tick through the channel -> the world
 integrates the commands. An episode is 100 decisions = 300 ticks (the reference simulates only
 one tick of its last decision; we simulate all three) and ends early when a CAV crashes.
 """
@@ -12,12 +13,14 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass
 
+import numpy as np
+
 from v2x_mass import channel as chan
 from v2x_mass.dynamics import DT_S, TICKS_PER_DECISION, TICKS_PER_EPISODE
 from v2x_mass.messages import encode
+from v2x_mass.observation import PERCEPTION_M
 from v2x_mass.vehicle import VehicleCore
 
-from . import observation
 from .invariants import reported_exception
 from .metrics import EpisodeMetrics, MetricsRecorder
 from .world import World
@@ -35,7 +38,7 @@ class EpisodeConfig:
     shield: str = "mass"
     mixed: bool = False
     faults: chan.FaultSpec = chan.FaultSpec()
-    sensing_range: float = 180.0          # 0: V2V-only awareness
+    sensing_range: float = PERCEPTION_M   # onboard sensor range [m]; 0: V2V-only awareness
 
 
 class Episode:
@@ -59,14 +62,18 @@ class Episode:
             from .supervisor import PrioritySupervisor
             self.supervisor = PrioritySupervisor()
         self.done = False
+        self._sensed_tick = -1   # the tick whose sensing and States the cores have
         self.tap = None          # optional (key tail, wire bytes) hook for every V2V message
 
     @property
     def tick(self) -> int:
         return self.world.tick
 
-    def observations(self):
-        return observation.observe(self.world)
+    def observations(self) -> np.ndarray:
+        """(n_cavs, 30) policy observations of the current tick in `world.cav_ids` order, each
+        from its own core's knowledge (sensing and States of this tick are taken first)."""
+        self._sense_tick()
+        return np.stack([self.cores[i].observation() for i in self.world.cav_ids])
 
     def step_decision(self, actions: dict[int, int], on_tick=None) -> None:
         """Apply one meta-action per CAV and simulate the decision's ticks."""
@@ -99,9 +106,13 @@ class Episode:
         if w.any_cav_crashed or w.tick >= TICKS_PER_EPISODE:
             self.done = True
 
-    def _tick(self, actions: dict[int, int] | None) -> None:
+    def _sense_tick(self) -> None:
+        """Sensing, State publication and State reception of the current tick (once)."""
         w = self.world
         tick = w.tick
+        if self._sensed_tick == tick:
+            return
+        self._sensed_tick = tick
         sensed = self.begin_tick()
         cores, inboxes = self.cores, self.inboxes
         states = [cores[i].sense(tick, w.observed(i), sensed[i]) for i in w.cav_ids]
@@ -115,6 +126,11 @@ class Episode:
                     box.receive_state(st)
             for arrival, st in box.states_due(tick):
                 cores[r].on_message(st, arrival)
+
+    def _tick(self, actions: dict[int, int] | None) -> None:
+        self._sense_tick()
+        w, cores, inboxes = self.world, self.cores, self.inboxes
+        tick = w.tick
         if actions is not None:
             for i, a in actions.items():
                 cores[i].decide(a)

@@ -19,11 +19,12 @@ import numpy as np
 from v2x_mass import control, roadmap
 from v2x_mass.dynamics import DT_S, LENGTH_M, WIDTH_M, bicycle_step, slip_angle
 from v2x_mass.geometry import rectangles_overlap
-from v2x_mass.vehicle import Observed
+from v2x_mass.messages import Observed
+from v2x_mass.observation import PERCEPTION_M
+from v2x_mass.vehicle import OBSTACLE_ID
 
 from . import hdv, scenario
 
-SENSOR_RANGE_M = 180.0
 _COLLISION_PRECHECK_M = math.hypot(LENGTH_M, WIDTH_M)   # two footprints' half diagonals
 
 
@@ -33,9 +34,6 @@ class Obstacle:
     y: float = roadmap.OBSTACLE_Y_M
     length: float = roadmap.OBSTACLE_SIZE_M
     width: float = roadmap.OBSTACLE_SIZE_M
-
-
-OBSTACLE_ID = -1
 
 
 class World:
@@ -153,7 +151,7 @@ class World:
                         lane=roadmap.MERGE_LANE, length=ob.length, width=ob.width,
                         is_cav=False, age_ticks=0)
 
-    def sense_all(self, sensor_range: float = SENSOR_RANGE_M) -> dict[int, list[Observed]]:
+    def sense_all(self, sensor_range: float = PERCEPTION_M) -> dict[int, list[Observed]]:
         """For each CAV, the exact states of the vehicles within range, plus the obstacle (a fixed
         part of the road map, known at any range)."""
         obs = [self.observed(i) for i in range(self.n)]

@@ -1,7 +1,7 @@
 """The world as a process: the highway-env world behind a per-tick barrier over a bus.
 
-Per tick it publishes every live CAV's sensing (own state, sensed vehicles, the policy
-observation on decision ticks, the list of live CAVs) in one `SenseBatch`, waits until every
+Per tick it publishes every live CAV's sensing (own state, sensed vehicles, the list of live
+CAVs) in one `SenseBatch` (no observation: each CAV computes its own from what it knows), waits until every
 live CAV's `Command` of the tick has arrived (in one `CommandBatch` per agent process), and
 integrates. The same `Episode` code as the in-process runner does the sensing, stepping and
 metrics, so both modes give the same digest.
@@ -26,7 +26,7 @@ import numpy as np
 
 from v2x_mass import control
 from v2x_mass import messages as m
-from v2x_mass.dynamics import A_MIN_MPS2, DT_S, TICKS_PER_DECISION
+from v2x_mass.dynamics import A_MIN_MPS2, DT_S
 from v2x_mass.agent import Mailbox
 
 from .invariants import reported_exception
@@ -140,7 +140,6 @@ class WorldServer:
         """The encoded SenseBatch of the world's current tick, and the live CAVs in it."""
         w = ep.world
         sensed = ep.begin_tick()
-        obs = ep.observations() if w.tick % TICKS_PER_DECISION == 0 else None
         live = [i for i in w.cav_ids if i not in self.gone]
         table: list = []
         index: dict[int, int] = {}
@@ -152,11 +151,10 @@ class WorldServer:
                 table.append(o)
             return k
         senses = []
-        for k, i in enumerate(w.cav_ids):
+        for i in w.cav_ids:
             if i in self.gone:
                 continue
-            o = None if obs is None else obs[k].astype(np.float64).tolist()
-            senses.append(m.Sensed(i, at(w.observed(i)), [at(s) for s in sensed[i]], o))
+            senses.append(m.Sensed(i, at(w.observed(i)), [at(s) for s in sensed[i]]))
         return m.encode(m.SenseBatch(tick=w.tick, vehicles=table, senses=senses, live=live,
                                      deadline_unix=deadline,
                                      tick_start_unix=t0 if self.realtime else 0.0)), live

@@ -45,3 +45,56 @@ def test_reward_against_hand_computed_values():
     assert abs(local_reward(c, 20.0, 400.0, 5, 60.0, False)
                - (4 * 0.5 + 8 * -np.exp(-0.4) + 1 * -np.log(6.0))) < 1e-12
     assert local_reward(d, 0.0, 0.0, 0, 60.0, True) == -200.0
+
+
+def test_v2v_only_awareness_with_every_state_lost_sees_only_itself():
+    """No sensing and every State dropped: each CAV's observation holds itself and nothing
+    else (rows 1-4 all zero), at every step, while the ego row follows its own motion."""
+    env = simulator.make_env(traffic="dense", shield="mass", sensing_range=0,
+                             faults="state:drop=1", seed=7)
+    obs, _ = env.reset()
+    steps, moved = 0, False
+    first = {a: o[1] for a, o in obs.items()}
+    while env.agents:
+        for a, o in obs.items():
+            rows = o.reshape(5, 6)
+            assert rows[0, 0] == 1.0, (a, steps)
+            assert not rows[1:].any(), (a, steps, rows)
+            moved |= o[1] != first[a]
+        obs, *_ = env.step({a: 3 for a in env.agents})
+        steps += 1
+    assert steps >= 10 and moved
+
+
+def test_sensing_and_faults_reach_the_policy_inputs():
+    """The same scene under V2V-only awareness with half the States lost: the policy inputs
+    differ from those with sensing on, and a vehicle heard of only by an old State appears
+    aged by the shield's worst-case prediction."""
+    from v2x_mass import observation
+    from v2x_mass.vehicle import predict_worst_front, predict_worst_rear
+    on = simulator.make_env(traffic="dense", shield="mass", seed=11)
+    off = simulator.make_env(traffic="dense", shield="mass", sensing_range=0, faults="drop=0.5",
+                             seed=11)
+    o_on, _ = on.reset()
+    o_off, _ = off.reset()
+    differs = aged = 0
+    for _ in range(30):
+        ep = off.episode
+        for i in ep.world.cav_ids:
+            core = ep.cores[i]
+            known = core._knowledge()
+            old = [o for o in known.values() if o.age_ticks]
+            if old:
+                aged += 1
+                pred = [(predict_worst_front if o.x > core.own.x else predict_worst_rear)(
+                    o, o.age_ticks) for o in known.values() if o.age_ticks]
+                fresh = [o for o in known.values() if not o.age_ticks]
+                assert np.array_equal(o_off[f"cav_{i}"],
+                                      observation.observe(core.own, fresh + pred))
+            differs += not np.array_equal(o_on[f"cav_{i}"], o_off[f"cav_{i}"])
+        acts = {a: 1 for a in on.agents}
+        if not on.agents or not off.agents:
+            break
+        o_on, *_ = on.step(acts)
+        o_off, *_ = off.step({a: 1 for a in off.agents})
+    assert differs > 0 and aged > 0

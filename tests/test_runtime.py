@@ -36,18 +36,39 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("faults", ["", FAULTS])
-def test_run_equals_simulate_over_20_seeds(faults):
-    args = ["--episodes", "20", "--seed", "100", "--shield", "mass", "--policy", "random",
-            "--faults", faults]
-    dist = _json(["run", "--processes", "3"] + args)
-    local = _json(["simulate"] + args)
-    assert [e["digest"] for e in dist["episodes"]] == [e["digest"] for e in local["episodes"]]
-    assert dist["summary"] == local["summary"]
+# (faults, sensing range): a perfect channel with sensing on, and V2V-only awareness under loss
+# (the policy then sees only what its CAV heard)
+AWARENESS = [("", "180"), (FAULTS, "0")]
+SEEDS_20 = ["--episodes", "20", "--seed", "100", "--shield", "mass", "--policy", "marl-mass"]
+
+
+@pytest.fixture(scope="module")
+def simulated_20():
+    """simulate's digests of the 20 seeds, per awareness setting."""
+    return {(f, r): [e["digest"] for e in _json(["simulate"] + SEEDS_20 + ["--faults", f,
+                                                 "--sensing-range", r])["episodes"]]
+            for f, r in AWARENESS}
+
+
+@pytest.mark.parametrize("faults,sensing", AWARENESS)
+def test_run_in_one_process_equals_simulate_over_20_seeds(faults, sensing, simulated_20):
+    dist = _json(["run", "--processes", "1"] + SEEDS_20 + ["--faults", faults,
+                                                           "--sensing-range", sensing])
+    assert [e["digest"] for e in dist["episodes"]] == simulated_20[(faults, sensing)]
     rt = dist["runtime"]
     assert rt["transport_faults"] == 0 and rt["dead_vehicle_ticks"] == 0
     if faults:
         assert rt["channel"]["lost"] > 0 and rt["channel"]["late"] > 0
+
+
+@pytest.mark.parametrize("faults,sensing", AWARENESS)
+def test_one_process_per_cav_equals_simulate(faults, sensing, simulated_20):
+    """The first 3 of the 20 seeds (one process per CAV is ~10x slower per tick on 2 cores;
+    the 20-seed figure is in the issue's closing note)."""
+    dist = _json(["run", "--agents-per-process", "1"] + SEEDS_20[2:] + [
+        "--episodes", "3", "--faults", faults, "--sensing-range", sensing])
+    assert [e["digest"] for e in dist["episodes"]] == simulated_20[(faults, sensing)][:3]
+    assert dist["runtime"]["processes"] == max(e["n_cavs"] for e in dist["episodes"])
 
 
 def test_agents_per_process_layout_gives_the_same_digests():
@@ -158,38 +179,31 @@ def test_fuzzed_messages_are_rejected_and_change_nothing():
     assert doc["episodes"][0]["digest"] == reference
 
 
-def test_trained_policy_gives_the_same_digest_in_agent_processes():
-    args = ["--episodes", "3", "--seed", "40", "--shield", "mass", "--policy", "marl-mass"]
-    dist = _json(["run", "--processes", "2"] + args)
-    local = _json(["simulate"] + args)
-    assert [e["digest"] for e in dist["episodes"]] == [e["digest"] for e in local["episodes"]]
-
-
-def test_asyncio_shell_over_the_in_memory_bus_equals_simulate():
+def test_asyncio_shell_over_the_in_memory_bus_equals_simulate(simulated_20):
     """The same world server and agents, one event loop, the in-memory bus behind the same
-    interface: same digests as the in-process runner, with and without faults."""
-    from simulator.runner import EpisodeConfig, run_episode
+    interface: same digests as the in-process runner on the 20 seeds, in both awareness
+    settings."""
+    from simulator.runner import EpisodeConfig
     from simulator.world_process import WorldServer
     from v2x_mass import channel
     from v2x_mass.agent import AgentProcess
-    from v2x_mass.policy import make_policy
     from v2x_mass.transport import InMemoryBus
 
-    for faults in ("", FAULTS):
-        config = EpisodeConfig(shield="mass", faults=channel.parse(faults))
+    for faults, sensing in AWARENESS:
+        config = EpisodeConfig(shield="mass", faults=channel.parse(faults),
+                               sensing_range=float(sensing))
 
         async def main():
             bus = InMemoryBus()
-            server = WorldServer(bus, "mem", config, "random", 10.0)
+            server = WorldServer(bus, "mem", config, "marl-mass", 10.0)
             agents = AgentProcess(bus, "mem", list(range(11)), 10.0)
             serving = asyncio.ensure_future(agents.serve())
-            digests = [(await server.episode(k, 40 + k)).digest for k in range(3)]
+            digests = [(await server.episode(k, 100 + k)).digest for k in range(20)]
             server.shutdown()
             await serving
-            return digests, server.runtime_summary([0, 1, 2])
+            return digests, server.runtime_summary(list(range(20)))
 
         digests, summary = asyncio.run(main())
-        local = [run_episode(40 + k, config, make_policy("random")).digest for k in range(3)]
-        assert digests == local
+        assert digests == simulated_20[(faults, sensing)]
         assert summary["transport_faults"] == 0 and summary["dead_vehicle_ticks"] == 0
         assert (summary["channel"].get("lost", 0) > 0) == bool(faults)

@@ -70,6 +70,8 @@ def test_a_lane_change_request_survives_an_abort():
     st = merger.sense(6, _obs(2, 351.7, lane=5, speed=25.0, y=4.0), [blocker])
     assert st.target_lane == 1 and merger.targets.lane == 5
     merger.decide(control.IDLE)                               # the policy stops asking
+    merger.prepare()
+    merger.resolve()
     assert merger.sense(7, _obs(2, 353.4, lane=5, speed=25.0, y=4.0), [blocker]).target_lane == 5
 
 
@@ -89,3 +91,37 @@ def test_yield_rows_are_cbf_only_with_the_derived_buffer():
     rows = [r for r in shield.build_rows(rear.last_call[0], 25.0, [y])]
     assert [r.kind for r in rows] == ["cbf"]
     assert rear.diagnostics.counts()["yield_rows"] == 1
+
+
+def test_driving_the_core_out_of_order_is_a_protocol_error():
+    from v2x_mass import control
+    from v2x_mass.vehicle import Phase, ProtocolError
+    core = VehicleCore(1, "mass")
+    with pytest.raises(ProtocolError, match=r"'prepare' in phase 'idle'") as e:
+        core.prepare()
+    assert e.value.event == "prepare" and e.value.phase is Phase.IDLE
+    with pytest.raises(ProtocolError, match="'observation' in phase 'idle'"):
+        core.observation()
+    core.sense(0, _obs(1, 100.0), [])
+    with pytest.raises(ProtocolError, match="'resolve' in phase 'sensed'"):
+        core.resolve()
+    with pytest.raises(ProtocolError, match="'sense' in phase 'sensed'"):
+        core.sense(1, _obs(1, 101.0), [])
+    assert core.observation().shape == (30,)
+    core.decide(control.FASTER)
+    core.prepare()
+    with pytest.raises(ProtocolError, match="'decide' in phase 'prepared'"):
+        core.decide(control.IDLE)
+    core.resolve()
+    with pytest.raises(ProtocolError, match="'prepare' in phase 'resolved'"):
+        core.prepare()
+    core.sense(1, _obs(1, 101.0), [])      # the next tick
+    assert core.phase is Phase.SENSED
+
+
+def test_a_bad_sensing_leaves_the_phase_unchanged():
+    from v2x_mass.vehicle import Phase
+    core = VehicleCore(1, "mass")
+    with pytest.raises(shield.ShieldInputError):
+        core.sense(0, _obs(1, float("nan")), [])
+    assert core.phase is Phase.IDLE

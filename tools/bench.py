@@ -6,6 +6,8 @@ import time
 
 import numpy as np
 
+from v2x_mass.observation import PERCEPTION_M
+
 
 def bench_sim(config, policy_name: str, episodes: int) -> dict:
     """Decision steps per second of the in-process runner (dense, one process)."""
@@ -229,7 +231,7 @@ def _make_seek_recording(p, episodes: int) -> None:
         ep = Episode(e, EpisodeConfig(shield="mass"))
         rec.on_sample("v2x/bench/world/control", m.encode(m.EpisodeStart(
             run="bench", episode=e, seed=e, cavs=list(ep.world.cav_ids), shield="mass",
-            faults="", sensing_range=180.0, policy="random")))
+            faults="", sensing_range=PERCEPTION_M, policy="random")))
         ep.tap = lambda key, data: rec.on_sample(f"v2x/bench/{key}", data)
         pols = {i: RandomPolicy() for i in ep.world.cav_ids}
         for i, pol in pols.items():

@@ -7,6 +7,8 @@ import json
 import sys
 import time
 
+from v2x_mass.observation import PERCEPTION_M
+
 
 class CliError(Exception):
     """A user-facing error: printed as one line, exit code 2."""
@@ -47,11 +49,31 @@ def _add_world_args(p: argparse.ArgumentParser, policy: str = "random") -> None:
                    help="idle | random | rule | best (the best bundled) | a controller name "
                         f"(marl-mass, ...) | PATH.npz (a trained actor); default {policy}")
     p.add_argument("--mixed", action="store_true", help="keep HDVs (IDM) instead of all-CAV traffic")
+    _add_awareness_args(p)
+
+
+def _add_awareness_args(p: argparse.ArgumentParser) -> None:
+    """What a CAV can know: its sensors' range and the V2V channel (shield and policy alike)."""
     p.add_argument("--faults", default="", metavar="SPEC",
                    help="V2V fault spec, e.g. 'drop=0.2,latency=10ms,jitter=5ms' or 'ge=0.05:0.5' "
                         "(grammar: python -c 'import v2x_mass.channel as c; help(c)')")
-    p.add_argument("--sensing-range", type=float, default=180.0, metavar="M",
-                   help="onboard sensor range in m (default 180); 0 = V2V-only awareness")
+    p.add_argument("--sensing-range", type=float, default=PERCEPTION_M, metavar="M",
+                   help=f"onboard sensor range in m (default {PERCEPTION_M:g}); 0 = V2V-only "
+                        "awareness (the policy's observation and the shield both see only what "
+                        "the CAV sensed or heard)")
+
+
+def _awareness(args):
+    """(FaultSpec, sensing range [m]) from --faults and --sensing-range, validated."""
+    from v2x_mass import channel
+    try:
+        faults = channel.parse(getattr(args, "faults", ""))
+    except channel.FaultSpecError as e:
+        raise CliError(f"bad --faults: {e}") from None
+    rng = getattr(args, "sensing_range", PERCEPTION_M)
+    if not rng >= 0:
+        raise CliError(f"--sensing-range must be >= 0, got {rng}")
+    return faults, rng
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -182,6 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--episodes", type=_positive, default=1200)
     tr.add_argument("--out", default=None, help="run folder (default runs/<controller>-s<seed>)")
+    _add_awareness_args(tr)
     tr.add_argument("--json", action="store_true")
 
     ev = sub.add_parser("evaluate", help="evaluate a trained policy (same JSON as simulate)",
@@ -192,6 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=_positive, default=100)
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--sample", action="store_true", help="sample actions instead of argmax")
+    _add_awareness_args(ev)
     ev.add_argument("--json", action="store_true")
 
     tb = sub.add_parser("table", help="the paper's Table from trained runs",
@@ -201,6 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--runs", default=None, help="folder of runs (default: the bundled policies)")
     tb.add_argument("--episodes", type=_positive, default=100)
     tb.add_argument("--workers", type=_positive, default=2)
+    _add_awareness_args(tb)
     tb.add_argument("--json", action="store_true")
 
     fl = sub.add_parser("faults", help="communication-fault sweeps (in-process, parallel, resumable)",
@@ -230,9 +255,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="idle | random | rule | best | a controller name | PATH.npz")
     cp.add_argument("--episodes", type=_positive, default=100)
     cp.add_argument("--seed", type=int, default=9100)
-    cp.add_argument("--faults", default="", metavar="SPEC", help="V2V fault spec")
-    cp.add_argument("--sensing-range", type=float, default=180.0, metavar="M",
-                    help="onboard sensor range in m; 0 = V2V-only awareness")
+    _add_awareness_args(cp)
     cp.add_argument("--workers", type=_positive, default=2)
     cp.add_argument("--json", action="store_true")
 
@@ -390,14 +413,7 @@ def _config(args):
         raise CliError(f"unknown traffic {args.traffic!r}; choose one of {', '.join(TRAFFIC)}")
     if args.shield not in SHIELDS:
         raise CliError(f"unknown shield {args.shield!r}; choose one of {', '.join(SHIELDS)}")
-    from v2x_mass import channel
-    try:
-        faults = channel.parse(getattr(args, "faults", ""))
-    except channel.FaultSpecError as e:
-        raise CliError(f"bad --faults: {e}") from None
-    rng = getattr(args, "sensing_range", 180.0)
-    if not rng >= 0:
-        raise CliError(f"--sensing-range must be >= 0, got {rng}")
+    faults, rng = _awareness(args)
     return EpisodeConfig(traffic=args.traffic, shield=args.shield, mixed=args.mixed,
                          faults=faults, sensing_range=rng)
 
@@ -714,7 +730,9 @@ def cmd_train(args) -> int:
     except ValueError as e:
         raise CliError(str(e)) from None
     out = Path(args.out or f"runs/{args.controller}-s{args.seed}")
-    config = TrainConfig(controller=args.controller, seed=args.seed, episodes=args.episodes)
+    faults, rng = _awareness(args)
+    config = TrainConfig(controller=args.controller, seed=args.seed, episodes=args.episodes,
+                         faults=faults.text, sensing_range=rng)
     show = sys.stderr.isatty()
     with _progress(args.episodes, f"train {args.controller}", show) as prog:
         task = prog.add_task("train", total=args.episodes)
@@ -764,13 +782,17 @@ def cmd_evaluate(args) -> int:
         path = bundled_path(args.controller, 0)
     if path.is_dir():
         path = path / "actor-best.npz"
-    ms = evaluate_actor(path, shield, args.episodes, args.seed, greedy=not args.sample)
+    faults, rng = _awareness(args)
+    ms = evaluate_actor(path, shield, args.episodes, args.seed, greedy=not args.sample,
+                        faults=faults.text, sensing_range=rng)
     doc = {"episodes": [m.to_dict() for m in ms], "summary": summarise(ms),
-           "actions": "sampled" if args.sample else "greedy", "actor": str(path), "shield": shield}
+           "actions": "sampled" if args.sample else "greedy", "actor": str(path), "shield": shield,
+           "faults": faults.text, "sensing_range_m": rng}
     if args.json:
         print(json.dumps(doc))
     else:
-        _print_table(doc, f"evaluate {path} shield={shield} actions={doc['actions']}")
+        _print_table(doc, f"evaluate {path} shield={shield} actions={doc['actions']} "
+                          f"faults={faults.text or 'none'} sensing={rng:g} m")
     return 0
 
 
@@ -792,7 +814,8 @@ def cmd_table(args) -> int:
                 actors.append((name, int(seed), p))
     if not actors:
         raise CliError(f"no trained policies found in {args.runs or BUNDLED_DIR}")
-    doc = table.build_table(actors, args.episodes, args.workers)
+    faults, rng = _awareness(args)
+    doc = table.build_table(actors, args.episodes, args.workers, faults.text, rng)
     print(json.dumps(doc) if args.json else table.markdown(doc))
     return 0
 
@@ -830,7 +853,7 @@ def cmd_faults(args) -> int:
         from simulator.runner import EpisodeConfig
         config = EpisodeConfig(traffic=r.get("traffic", "dense"), shield=shield,
                                faults=channel.parse(r["faults"]),
-                               sensing_range=float(r.get("sensing", 180.0)))
+                               sensing_range=float(r.get("sensing", PERCEPTION_M)))
         seeds = [args.seed + k for k in range(args.episodes)]
         vehicles = list(range(rt.max_cavs(config, seeds)))
         port, run_id = rt.free_port(), os.urandom(4).hex()

@@ -11,6 +11,8 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from v2x_mass.observation import PERCEPTION_M
+
 
 def _episode(args) -> dict:
     from simulator.runner import EpisodeConfig, run_episode
@@ -40,7 +42,7 @@ def _paired(a: list[float], b: list[float]) -> dict:
 
 
 def compare(a: str, b: str, policy: str, seeds: list[int], faults: str = "",
-            sensing_range: float = 180.0, traffic: str = "dense", workers: int = 2,
+            sensing_range: float = PERCEPTION_M, traffic: str = "dense", workers: int = 2,
             progress=None) -> dict:
     """Run shields `a` and `b` on every seed; the paired differences b - a."""
     jobs = [(sh, policy, s, faults, sensing_range, traffic) for s in seeds for sh in (a, b)]

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from simulator.metrics import standard_error
+from v2x_mass.observation import PERCEPTION_M
 
 SPECIAL = ("sensing", "traffic")
 
@@ -57,7 +58,7 @@ def cells_of(axes) -> list[dict]:
         if "sensing" in cell:
             float(cell["sensing"])
         cells.append({"axes": cell, "faults": spec,
-                      "sensing": float(cell.get("sensing", 180.0)),
+                      "sensing": float(cell.get("sensing", PERCEPTION_M)),
                       "traffic": cell.get("traffic", "dense")})
     return cells
 

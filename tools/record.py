@@ -19,6 +19,7 @@ import msgspec
 
 from v2x_mass import messages as m
 from v2x_mass.dynamics import DT_S
+from v2x_mass.observation import PERCEPTION_M
 from v2x_mass.security import inner_payload
 
 CHUNK_BYTES = 256 * 1024
@@ -199,7 +200,7 @@ def resimulate(meta: dict) -> dict[tuple[int, str, int, int], bytes]:
         return out
     config = EpisodeConfig(traffic=run.get("traffic", "dense"), shield=run["shield"],
                            faults=channel.parse(run.get("faults", "")),
-                           sensing_range=float(run.get("sensing_range", 180.0)))
+                           sensing_range=float(run.get("sensing_range", PERCEPTION_M)))
     seeds = json.loads(run["seeds"])
     base = make_policy(run["policy"])
     for e, seed in enumerate(seeds):

@@ -9,6 +9,7 @@ import numpy as np
 
 from simulator import controllers
 from simulator.metrics import standard_error
+from v2x_mass.observation import PERCEPTION_M
 
 
 def _evaluate(job):
@@ -17,12 +18,16 @@ def _evaluate(job):
     import json
 
     from simulator.mappo import evaluate_actor
-    name, seed, path, episodes = job
-    digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+    name, seed, path, episodes, faults, sensing_range = job
+    h = hashlib.sha256(Path(path).read_bytes())
+    if faults or sensing_range != PERCEPTION_M:      # the default setting keeps its old key
+        h.update(f"{faults}|{sensing_range!r}".encode())
+    digest = h.hexdigest()[:16]
     cache = Path(path).with_name(f"{Path(path).stem}.eval-{episodes}-{digest}.json")
     if cache.is_file():
         return name, seed, json.loads(cache.read_text())
-    ms = evaluate_actor(Path(path), controllers.get(name).shield, episodes, seed=0)
+    ms = evaluate_actor(Path(path), controllers.get(name).shield, episodes, seed=0,
+                        faults=faults, sensing_range=sensing_range)
     result = {
         "min_headway_s": min(m.min_headway_s for m in ms),
         "mean_speed_mps": float(np.mean([m.mean_speed_mps for m in ms])),
@@ -48,8 +53,11 @@ def find_actors(runs: Path) -> list[tuple[str, int, Path]]:
     return out
 
 
-def build_table(actors, episodes: int = 100, workers: int = 2) -> dict:
-    jobs = [(n, s, str(p), episodes) for n, s, p in actors]
+def build_table(actors, episodes: int = 100, workers: int = 2, faults: str = "",
+                sensing_range: float = PERCEPTION_M) -> dict:
+    """Every actor evaluated on `episodes` dense episodes (seeds 0..) under the V2V fault spec
+    `faults` with onboard sensing of `sensing_range` m."""
+    jobs = [(n, s, str(p), episodes, faults, sensing_range) for n, s, p in actors]
     with ProcessPoolExecutor(max_workers=workers) as pool:
         results = list(pool.map(_evaluate, jobs))
     rows = {}
@@ -66,7 +74,8 @@ def build_table(actors, episodes: int = 100, workers: int = 2) -> dict:
             row[k + "_se"] = standard_error(v)
         row["collisions"] = int(sum(r["collisions"] for r in per_seed.values()))
         rows[name] = row
-    return {"episodes_per_seed": episodes, "rows": list(rows.values())}
+    return {"episodes_per_seed": episodes, "faults": faults, "sensing_range_m": sensing_range,
+            "rows": list(rows.values())}
 
 
 def markdown(doc: dict) -> str:

@@ -5,7 +5,7 @@ Lockstep protocol, per tick and vehicle (DESIGN §3):
    publish `State`;
 2. wait until every expected CAV's State of this tick has physically arrived (or its agent is
    dead); the receiver-side channel (`Inbox`) decides which ones are usable;
-3. on decision ticks the policy picks a meta-action from the world's observation;
+3. on decision ticks the policy picks a meta-action from the core's own observation;
 4. `core.prepare` -> parents; wait for each live parent's SafeInput and GParam of this tick;
    the channel admits them or not (lost / late by virtual time);
 5. `core.resolve` -> publish SafeInput, GParam; the Command for the world goes out in one
@@ -26,11 +26,10 @@ import logging
 import time
 from collections import Counter
 
-import numpy as np
 
 from . import channel as chan
 from . import messages as m
-from .dynamics import DT_S
+from .dynamics import DT_S, TICKS_PER_DECISION
 from .policy import make_policy
 from .security import TICK_WINDOW
 from .vehicle import VehicleCore
@@ -377,8 +376,8 @@ class AgentProcess:
                         inbox.receive_state(st)
                 for arrival, st in inbox.states_due(tick):
                     core.on_message(st, arrival)
-            if sense.obs is not None:
-                core.decide(policy.act(np.asarray(sense.obs, dtype=np.float32)))
+            if tick % TICKS_PER_DECISION == 0:
+                core.decide(policy.act(core.observation()))
             parents = core.prepare()
             wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
             if parents and not await mail.wait_messages(

@@ -14,7 +14,7 @@ import msgspec
 
 from .dynamics import LENGTH_M, WIDTH_M
 
-SCHEMA_VERSION = 2      # 2: SenseBatch with one vehicle table, CommandBatch
+SCHEMA_VERSION = 3      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only
 
 
 class _V2V(msgspec.Struct, tag_field="kind", frozen=True, kw_only=True):
@@ -152,12 +152,12 @@ class Sensed(msgspec.Struct, array_like=True, frozen=True):
     vehicle: int
     own: int
     seen: list[int]
-    obs: Union[list[float], None] = None      # policy observation on decision ticks
 
 
 class SenseBatch(_World, tag="sense_batch"):
     """Every live CAV's sensing of one tick in one sample (one publication per tick). Each
-    sensed vehicle travels once (a dense tick: 12 states instead of ~120)."""
+    sensed vehicle travels once (a dense tick: 12 states instead of ~120). Sensing only: a CAV
+    computes its policy's observation from its own knowledge (`v2x_mass.observation`)."""
 
     tick: int
     vehicles: list[Observed]
@@ -174,7 +174,6 @@ class Sense(msgspec.Struct, frozen=True):
     vehicle: int
     own: Observed
     seen: list[Observed]
-    obs: Union[list[float], None]
     live: list[int]
     deadline_unix: float
     tick_start_unix: float
@@ -183,7 +182,7 @@ class Sense(msgspec.Struct, frozen=True):
 def senses_of(batch: SenseBatch, vehicles) -> list[Sense]:
     """The Senses of the given CAVs in a (validated) batch."""
     table = batch.vehicles
-    return [Sense(batch.tick, s.vehicle, table[s.own], [table[k] for k in s.seen], s.obs,
+    return [Sense(batch.tick, s.vehicle, table[s.own], [table[k] for k in s.seen],
                   batch.live, batch.deadline_unix, batch.tick_start_unix)
             for s in batch.senses if s.vehicle in vehicles]
 

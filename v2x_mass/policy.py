@@ -14,8 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from .control import FASTER, IDLE, LANE_LEFT, N_ACTIONS
+from .observation import OBS_SIZE, ego_position_m
+from .roadmap import LANE_WIDTH_M, MERGE_END_M, MERGE_START_M
 
-OBS_SIZE = 30
 FORMAT = "v2x-mass-actor-1"
 
 
@@ -59,8 +60,8 @@ class RulePolicy:
         pass
 
     def act(self, obs: np.ndarray) -> int:
-        x_m, y_m = float(obs[1]) * 150.0, float(obs[2]) * 12.0
-        if 320.0 <= x_m < 420.0 and y_m > 2.0:
+        x_m, y_m = ego_position_m(obs)
+        if MERGE_START_M <= x_m < MERGE_END_M and y_m > LANE_WIDTH_M / 2:
             return LANE_LEFT
         return FASTER
 

@@ -89,10 +89,6 @@ ADJACENT: tuple[frozenset[int], ...] = (
     frozenset({5}), frozenset({5}), frozenset(), frozenset(), frozenset({1}), frozenset({1}),
 )
 
-# The path a lane belongs to (0 main, 1 ramp); lane 2 is the main road after the merge.
-PATH_OF_LANE = (0, 0, 0, 1, 1, 1)
-
-
 def side_lane(lane: int, direction: int) -> int | None:
     """The lane one id to the left (direction -1) or right (+1) on the same road, if any."""
     return _SIDE.get((lane, direction))

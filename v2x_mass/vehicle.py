@@ -1,11 +1,13 @@
 """The sans-IO vehicle core: one CAV's knowledge, decisions and safe input, fed with events.
 
-Per tick (DESIGN §3): `sense` (own exact state and what the sensors see) -> State message to
-publish; `on_message` for other CAVs' State / SafeInput / GParam; `decide` on decision ticks
-(meta-action -> set-points); `prepare` (nominal command, lane-change permission, barrier set,
-parents by Algorithm 1) -> the parents whose SafeInput/GParam of this tick it waits for;
-`resolve` -> the command for the world plus its own SafeInput and GParam. No I/O, no clock: the
-asyncio agent and the in-process runner are shells around it.
+Per tick (DESIGN §3), in phases (`Phase`; an event out of order raises `ProtocolError` naming
+the event and the phase): `sense` (own exact state and what the sensors see) -> the State to
+publish; `on_message` for other CAVs' State / SafeInput / GParam (any phase); on decision ticks
+`observation` (the policy's input, from this core's own knowledge) then `decide` (meta-action ->
+set-points); `prepare` (nominal command, lane-change permission, barrier set, parents by
+Algorithm 1) -> the parents whose SafeInput/GParam of this tick it waits for; `resolve` -> the
+command for the world plus its own SafeInput and GParam. No I/O, no clock: the asyncio agent and
+the in-process runner are shells around it.
 
 A parent whose messages of this tick are missing is worst case for that parent only (it brakes at
 the maximum from its last known state): MASS degrades to HSS for that constraint. A neighbour
@@ -14,8 +16,11 @@ known only from an old message is predicted worst case over the message's age.
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from msgspec.structs import replace
 
@@ -23,15 +28,37 @@ from . import control, roadmap, shield, topology
 from .dynamics import A_MAX_MPS2, DT_S, course_cos
 from .geometry import half_extent_y
 from .messages import GParam, Observed, SafeInput, State
+from .observation import PERCEPTION_M, observe
 
 SHIELDS = ("none", "hss", "mass")
-PERCEPTION_M = 180.0          # the paper's perception / communication distance
 LATERAL_MARGIN_M = 0.5        # a vehicle this close laterally (beyond footprints) is a front
 AGED_LATERAL_SHARE = math.sin(math.pi / 4)   # the lane controller's heading-command limit
 OBSTACLE_ID = -1
 VIRTUAL_ID = -3
 INTENT_MAX_AGE_TICKS = 3             # one decision: a request is renewed at every decision
 OBSTACLE_STOP_KEY = "obstacle-stop"   # the obstacle's second (optional) row in a front list
+
+
+class Phase(enum.Enum):
+    """Where a core is in its tick: what it accepts next."""
+
+    IDLE = "idle"            # before the first tick: sense
+    SENSED = "sensed"        # State sent: observation, decide, prepare
+    PREPARED = "prepared"    # waiting for the parents' messages: resolve
+    RESOLVED = "resolved"    # safe input sent: sense (the next tick)
+
+
+_ALLOWED = {"sense": (Phase.IDLE, Phase.RESOLVED), "observation": (Phase.SENSED,),
+            "decide": (Phase.SENSED,), "prepare": (Phase.SENSED,), "resolve": (Phase.PREPARED,)}
+
+
+class ProtocolError(RuntimeError):
+    """An event the core cannot take in its current phase (a driver bug)."""
+
+    def __init__(self, vid: int, event: str, phase: Phase):
+        super().__init__(f"vehicle {vid}: can't handle event {event!r} in phase {phase.value!r}; "
+                         f"it takes it in {' or '.join(p.value for p in _ALLOWED[event])}")
+        self.event, self.phase = event, phase
 
 
 def predict_worst_front(o: Observed, ticks: int) -> Observed:
@@ -123,16 +150,25 @@ class VehicleCore:
         self.requested_lane: int | None = None  # the policy's lane-change request, if any
         self.diagnostics = Diagnostics()
         self.last_call: tuple | None = None    # (ego, nominal accel, fronts, SafeResult)
+        self.phase = Phase.IDLE
+
+    def _enter(self, event: str, phase: Phase) -> None:
+        if self.phase not in _ALLOWED[event]:
+            raise ProtocolError(self.id, event, self.phase)
+        self.phase = phase
 
     # -- events ------------------------------------------------------------------------------
     def sense(self, tick: int, own: Observed, seen: list[Observed]) -> State:
         """Start of a tick: own exact state and the sensed neighbours. Returns own State."""
+        if self.phase not in _ALLOWED["sense"]:
+            raise ProtocolError(self.id, "sense", self.phase)
         n_lanes, isfinite = roadmap.N_LANES, math.isfinite
         for o in (own, *seen):
             if not 0 <= o.lane < n_lanes and o.id != OBSTACLE_ID:
                 raise shield.ShieldInputError(f"vehicle {o.id} on unknown lane {o.lane}")
             if not isfinite(o.x + o.y + o.speed):      # inf or NaN in any term propagates
                 raise shield.ShieldInputError(f"non-finite state of vehicle {o.id}")
+        self.phase = Phase.SENSED
         self.tick = tick
         self.own = own
         if self.targets is None:
@@ -164,6 +200,18 @@ class VehicleCore:
             t = msg.send_time if arrival is None else arrival
             self.arrival[msg.sender] = max(self.arrival.get(msg.sender, 0.0), t)
 
+    def observation(self) -> np.ndarray:
+        """The policy's (30,) input from this core's knowledge (sensed this tick, plus heard by
+        V2V and aged worst case): call after this tick's States are in, before `decide`."""
+        self._enter("observation", Phase.SENSED)
+        own = self.own
+        aged = []
+        for o in self._knowledge().values():
+            if o.age_ticks:
+                o = (predict_worst_front if o.x > own.x else predict_worst_rear)(o, o.age_ticks)
+            aged.append(o)
+        return observe(own, aged)
+
     def _knowledge(self) -> dict[int, Observed]:
         """Sensed vehicles, plus vehicles known only from (possibly old) State messages."""
         known = dict(self.sensed)
@@ -184,6 +232,7 @@ class VehicleCore:
 
     def decide(self, action: int) -> None:
         """A meta-action from the policy (decision ticks only)."""
+        self._enter("decide", Phase.SENSED)
         own = self.own
         self.hl_action = int(action)
         self.targets = control.apply_meta_action(self.targets, int(action), own.x, own.y,
@@ -208,6 +257,7 @@ class VehicleCore:
     # -- computation -------------------------------------------------------------------------
     def prepare(self) -> tuple[int, ...]:
         """Nominal command, lane-change permission, fronts and parents. Returns the parents."""
+        self._enter("prepare", Phase.PREPARED)
         own, t = self.own, self.targets
         if self.held_speed is not None:
             t = control.Targets(t.lane, self.held_speed)
@@ -237,6 +287,7 @@ class VehicleCore:
 
     def resolve(self) -> tuple[tuple[float, float], SafeInput, GParam]:
         """Safe command for the world, plus own SafeInput and GParam of this tick."""
+        self._enter("resolve", Phase.RESOLVED)
         own, p = self.own, self.plan
         if self.shield == "none":
             accel = p.accel
