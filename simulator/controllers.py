@@ -24,20 +24,18 @@ class Controller:
     paper: dict          # the paper's Table: min headway s, speed m/s, merge %
 
 
-CONTROLLERS = {c.name: c for c in (
-    Controller("marl-mass", "mass", "custom", "MARL-MASS",
-               {"min_headway_s": 0.59, "mean_speed_mps": 24.71, "merge_percent": 83.36}),
-    Controller("marl-mass-wdr", "mass", "default", "MARL-MASS-wDR",
-               {"min_headway_s": 0.59, "mean_speed_mps": 23.23, "merge_percent": 69.26}),
-    Controller("marl-hss-wcr", "hss", "custom", "MARL-HSS-wCR",
-               {"min_headway_s": 0.64, "mean_speed_mps": 23.87, "merge_percent": 69.95}),
-    Controller("marl-hss", "hss", "default", "MARL-HSS",
-               {"min_headway_s": 0.72, "mean_speed_mps": 21.95, "merge_percent": 52.75}),
-    Controller("marl-cs", "cs", "default", "MARL-CS",
-               {"min_headway_s": 0.00, "mean_speed_mps": 25.83, "merge_percent": 89.08}),
-    Controller("unsafe", "none", "default", "Unsafe MARL",
-               {"min_headway_s": 0.00, "mean_speed_mps": 26.26, "merge_percent": 76.91}),
-)}
+_PAPER_KEYS = ("min_headway_s", "mean_speed_mps", "merge_percent")
+#  name, shield, reward, paper row, the paper's Table: min headway [s], speed [m/s], merging [%]
+_TABLE = (
+    ("marl-mass", "mass", "custom", "MARL-MASS", (0.59, 24.71, 83.36)),
+    ("marl-mass-wdr", "mass", "default", "MARL-MASS-wDR", (0.59, 23.23, 69.26)),
+    ("marl-hss-wcr", "hss", "custom", "MARL-HSS-wCR", (0.64, 23.87, 69.95)),
+    ("marl-hss", "hss", "default", "MARL-HSS", (0.72, 21.95, 52.75)),
+    ("marl-cs", "cs", "default", "MARL-CS", (0.00, 25.83, 89.08)),
+    ("unsafe", "none", "default", "Unsafe MARL", (0.00, 26.26, 76.91)),
+)
+CONTROLLERS = {name: Controller(name, shield, reward, row, dict(zip(_PAPER_KEYS, paper)))
+               for name, shield, reward, row, paper in _TABLE}
 
 
 def get(name: str) -> Controller:

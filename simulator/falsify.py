@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from v2x_mass import channel, control
+from v2x_mass import channel, control, keyspace, topology
 from v2x_mass.dynamics import TICKS_PER_DECISION, TICKS_PER_EPISODE
 from v2x_mass.observation import PERCEPTION_M
 from v2x_mass.policy import RandomPolicy
@@ -109,7 +109,7 @@ def run_scenario(sc: Scenario, tap=None) -> dict:
         p.reset(sc.policy_seed, i)
         pols[i] = p
     # ranks count from the front at the start (rank r mod the number of CAVs)
-    by_rank = sorted(w.cav_ids, key=lambda i: (-w.x[i], i))
+    by_rank = topology.topological_order((i, w.x[i]) for i in w.cav_ids)
     brakes = [(by_rank[r % len(by_rank)], t0, t0 + n) for r, t0, n in sc.brakes]
     requests = {}
     for r, d in sc.lane_requests:
@@ -218,9 +218,9 @@ def record_scenario(sc: Scenario, path: str | Path) -> dict:
     rec = Recorder(path, {"run": "falsify", "seeds": json.dumps([sc.seed]), "shield": sc.shield,
                           "policy": "random", "faults": sc.faults, "scenario": sc.to_json()})
     try:
-        rec.on_sample("v2x/falsify/world/control", m.encode(m.EpisodeStart(
+        rec.on_sample(keyspace.world("falsify", "control"), m.encode(m.EpisodeStart(
             run="falsify", episode=0, seed=sc.seed, cavs=[], shield=sc.shield, faults=sc.faults,
             sensing_range=PERCEPTION_M, policy="random")))
-        return run_scenario(sc, lambda key, data: rec.on_sample(f"v2x/falsify/{key}", data))
+        return run_scenario(sc, lambda key, data: rec.on_sample(keyspace.key("falsify", key), data))
     finally:
         rec.close()

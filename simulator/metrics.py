@@ -18,26 +18,39 @@ from v2x_mass.dynamics import LENGTH_M
 from .invariants import InvariantMonitor
 
 HEADWAY_CAP_M = 60.0
+OBSTACLE_WINDOW_M = 2.0          # the obstacle counts when |dy| <= this
 _NEXT = np.array([ln.next for ln in roadmap.LANES])
 
 
-def headways(world) -> np.ndarray:
-    """Time headway [s] of every CAV (in `world.cav_ids` order)."""
-    x, y, lane = world.x, world.y, world.lane
-    ids = np.asarray(world.cav_ids)
+def gaps_ahead_m(x, y, lane, ids, obstacle: tuple[float, float] | None) -> np.ndarray:
+    """Centre-to-centre x distance [m] from each vehicle in `ids` to the nearest vehicle ahead
+    (of all in x, y, lane) on its lane or its next lane (not on the merge lane), capped at 60 m;
+    or to `obstacle` (x, y) [m] if it is nearer ahead within |dy| <= 2 m (None: ignored)."""
+    x, y, lane, ids = np.asarray(x), np.asarray(y), np.asarray(lane), np.asarray(ids)
     xi, li = x[ids][:, None], lane[ids][:, None]
     nxt = np.where(li == roadmap.MERGE_LANE, -1, _NEXT[li])
     dx = x[None, :] - xi
     same = (lane[None, :] == li) | (lane[None, :] == nxt)
-    valid = same & (dx > 0)
-    d = np.where(valid, dx, HEADWAY_CAP_M).min(axis=1)
-    d = np.minimum(d, HEADWAY_CAP_M)
+    d = np.minimum(np.where(same & (dx > 0), dx, HEADWAY_CAP_M).min(axis=1), HEADWAY_CAP_M)
+    if obstacle is not None:
+        dxo = obstacle[0] - x[ids]
+        near = (dxo > 0) & (np.abs(obstacle[1] - y[ids]) <= OBSTACLE_WINDOW_M)
+        d = np.where(near, np.minimum(d, dxo), d)
+    return d
+
+
+def time_headways_s(gaps_m, speed, heading) -> np.ndarray:
+    """Time headway [s] = (gap - L) / max(vx, 1 m/s) for gaps [m], speeds [m/s], headings [rad]."""
+    vx = np.asarray(speed) * np.cos(np.asarray(heading))
+    return (np.asarray(gaps_m) - LENGTH_M) / np.maximum(vx, 1.0)
+
+
+def headways(world) -> np.ndarray:
+    """Time headway [s] of every CAV (in `world.cav_ids` order)."""
+    ids = np.asarray(world.cav_ids)
     ob = world.obstacle
-    dxo = ob.x - x[ids]
-    obst = (dxo > 0) & (np.abs(ob.y - y[ids]) <= 2.0)
-    d = np.where(obst, np.minimum(d, dxo), d)
-    vx = world.speed[ids] * np.cos(world.heading[ids])
-    return (d - LENGTH_M) / np.maximum(vx, 1.0)
+    d = gaps_ahead_m(world.x, world.y, world.lane, ids, (ob.x, ob.y))
+    return time_headways_s(d, world.speed[ids], world.heading[ids])
 
 
 @dataclass

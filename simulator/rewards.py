@@ -22,9 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from v2x_mass import roadmap
+from v2x_mass.shield import TAU_S
 
-HEADWAY_TIME_S = 0.5
-CAP_M = 60.0
+from .metrics import gaps_ahead_m
 
 
 @dataclass(frozen=True)
@@ -48,17 +48,14 @@ def local_reward(w: RewardWeights, speed: float, x: float, lane: int, headway_m:
     """One CAV's own reward."""
     r_s = min(max((speed - 10.0) / 20.0, 0.0), 1.0)
     r_m = -math.exp(-((x - 420.0) ** 2) / 1000.0) if lane == roadmap.MERGE_LANE else 0.0
-    c_h = w.headway_sign * math.log(headway_m / (HEADWAY_TIME_S * speed)) if speed > 0 else 0.0
+    c_h = w.headway_sign * math.log(headway_m / (TAU_S * speed)) if speed > 0 else 0.0
     return -w.collision * float(crashed) + w.speed * r_s + w.merge * r_m + w.headway * min(c_h, 0.0)
 
 
 def headway_distances(world) -> np.ndarray:
-    """The reward's headway distance d [m] of every vehicle."""
-    x, lane = world.x, world.lane
-    nxt = np.array([roadmap.LANES[l].next if l != roadmap.MERGE_LANE else -1 for l in lane])
-    dx = x[None, :] - x[:, None]
-    same = (lane[None, :] == lane[:, None]) | (lane[None, :] == nxt[:, None])
-    return np.minimum(np.where(same & (dx > 0), dx, CAP_M).min(axis=1), CAP_M)
+    """The reward's headway distance d [m] of every vehicle (the metrics' gap, obstacle
+    ignored)."""
+    return gaps_ahead_m(world.x, world.y, world.lane, np.arange(world.n), None)
 
 
 def _neighbours(world, i: int) -> list[int]:

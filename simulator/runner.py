@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from v2x_mass import channel as chan
+from v2x_mass import topology
 from v2x_mass.dynamics import DT_S, TICKS_PER_DECISION, TICKS_PER_EPISODE
 from v2x_mass.messages import encode
 from v2x_mass.observation import PERCEPTION_M
@@ -52,10 +53,10 @@ class Episode:
         self.world = world if world is not None else World(config.traffic, seed, config.mixed)
         core_shield = "none" if config.shield == "cs" else config.shield
         spec = config.faults
-        self.cores = {i: VehicleCore(i, core_shield, compute_s=spec.compute)
-                      for i in self.world.cav_ids}
         self.channel = chan.Channel(spec, seed)
-        self.inboxes = {i: chan.Inbox(self.channel, i, DT_S) for i in self.world.cav_ids}
+        self.cores = {i: VehicleCore(i, core_shield, compute_s=spec.compute,
+                                     inbox=chan.Inbox(self.channel, i, DT_S))
+                      for i in self.world.cav_ids}
         self.metrics = MetricsRecorder(self.world)
         self.supervisor = None
         if config.shield == "cs":
@@ -114,38 +115,32 @@ class Episode:
             return
         self._sensed_tick = tick
         sensed = self.begin_tick()
-        cores, inboxes = self.cores, self.inboxes
+        cores = self.cores
         states = [cores[i].sense(tick, w.observed(i), sensed[i]) for i in w.cav_ids]
         if self.tap is not None:
             for st in states:
                 self.tap(f"{st.sender}/state", encode(st))
         for r in w.cav_ids:
-            box = inboxes[r]
+            core = cores[r]
             for st in states:
                 if st.sender != r:
-                    box.receive_state(st)
-            for arrival, st in box.states_due(tick):
-                cores[r].on_message(st, arrival)
+                    core.hear(st)
+            core.states_in()
 
     def _tick(self, actions: dict[int, int] | None) -> None:
         self._sense_tick()
-        w, cores, inboxes = self.world, self.cores, self.inboxes
-        tick = w.tick
+        w, cores = self.world, self.cores
         if actions is not None:
             for i, a in actions.items():
                 cores[i].decide(a)
-        order = sorted(w.cav_ids, key=lambda i: (-w.x[i], i))
         published: dict[int, tuple] = {}
         commands = {}
         announced = {}
-        for i in order:
+        for i in topology.topological_order((i, w.x[i]) for i in w.cav_ids):
             core = cores[i]
-            box = inboxes[i]
             for p in core.prepare():
                 for msg in published.get(p, ()):
-                    arrival = box.admit(msg, tick)
-                    if arrival is not None:
-                        core.on_message(msg, arrival)
+                    core.hear(msg)
             cmd, si, gp = core.resolve()
             if self.tap is not None:
                 self.tap(f"{i}/safe_input", encode(si))

@@ -1,4 +1,5 @@
-"""The world as a process: the highway-env world behind a per-tick barrier over a bus.
+"""The world as a process: the simulated world (`simulator.world`) behind a per-tick barrier
+over a bus.
 
 Per tick it publishes every live CAV's sensing (own state, sensed vehicles, the list of live
 CAVs) in one `SenseBatch` (no observation: each CAV computes its own from what it knows), waits until every
@@ -25,9 +26,10 @@ from collections import Counter
 import numpy as np
 
 from v2x_mass import control
+from v2x_mass import keyspace
 from v2x_mass import messages as m
 from v2x_mass.dynamics import A_MIN_MPS2, DT_S
-from v2x_mass.agent import Mailbox
+from v2x_mass.mailbox import Mailbox
 
 from .invariants import reported_exception
 from .runner import Episode, EpisodeConfig
@@ -75,15 +77,17 @@ class WorldServer:
         self.realtime = realtime          # wall-clock 15 Hz ticks with wall deadlines
         self.late_commands = 0
         self.overruns = 0
-        bus.subscribe(m.key(run, "world", "command", "*"), self._on_world)
-        bus.subscribe(m.key(run, "world", "ready", "*"), self._on_world)
-        bus.subscribe(m.key(run, "world", "report", "*"), self._on_world)
-        bus.watch_liveliness(m.key(run, "alive", "*"), self._on_alive)
-        self._sense_key = m.key(run, "world", "sense")
-        bus.prepare([self._sense_key, m.key(run, "world", "control")])
+        bus.subscribe(keyspace.world(run, "command", keyspace.ANY), self._on_world)
+        bus.subscribe(keyspace.world(run, "ready", keyspace.ANY), self._on_world)
+        bus.subscribe(keyspace.world(run, "report", keyspace.ANY), self._on_world)
+        bus.watch_liveliness(keyspace.alive(run, keyspace.ANY), self._on_alive)
+        self._sense_key = keyspace.world(run, "sense")
+        bus.prepare([self._sense_key, keyspace.world(run, "control")])
 
     def _on_alive(self, key: str, alive: bool) -> None:
-        vid = int(key.rsplit("/", 1)[1])
+        vid = keyspace.vehicle_of_token(key)
+        if vid is None:
+            return
         (self.alive.add if alive else self.alive.discard)(vid)
         self.mail.on_liveliness(key, alive)
 
@@ -92,7 +96,7 @@ class WorldServer:
             msg = m.decode_world(payload)
         except m.MessageError as e:
             return self.mail.reject(e.reason, key)
-        sender = key.rsplit("/", 1)[1]
+        sender = keyspace.last_chunk(key)
         if getattr(msg, "sender", None) is None or str(msg.sender) != sender:
             return self.mail.reject("sender-mismatch", key)
         if isinstance(msg, m.CommandBatch):
@@ -103,13 +107,13 @@ class WorldServer:
             self.ready.add((msg.episode, msg.sender))
         elif isinstance(msg, m.Report):
             self.reports.setdefault(msg.episode, []).append(msg)
-        self.mail._notify()
+        self.mail.notify()
 
     async def wait_for_agents(self, vehicles: list[int], timeout: float) -> bool:
         return await self.mail.wait(lambda: all(v in self.alive for v in vehicles), timeout)
 
     def _control(self, msg) -> None:
-        self.bus.publish(m.key(self.run, "world", "control"), m.encode(msg))
+        self.bus.publish(keyspace.world(self.run, "control"), m.encode(msg))
 
     async def episode(self, index: int, seed: int):
         ep = Episode(seed, self.config)

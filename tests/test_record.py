@@ -141,3 +141,23 @@ def test_recorder_killed_mid_run_leaves_a_readable_file(tmp_path):
     assert world.wait(timeout=120) == 0 and agents.wait(timeout=60) == 0
     doc = json.loads(_run(["inspect", str(path), "--json"]).stdout)
     assert not doc["complete"] and doc["messages"] > 1000
+
+
+def test_headway_events_count_the_obstacle_as_the_metrics_do():
+    """A CAV 10 m behind the obstacle at 20 m/s has a time headway of (10 - 5) / 20 = 0.25 s in
+    the metrics; the recording's events say the same (they once ignored the obstacle)."""
+    import numpy as np
+
+    from simulator.metrics import gaps_ahead_m, time_headways_s
+    from tools.record import headway_events
+    from v2x_mass import roadmap
+    from v2x_mass.messages import State, encode
+    x, y = roadmap.OBSTACLE_X_M - 10.0, roadmap.OBSTACLE_Y_M
+    st = State(sender=3, tick=7, seq=1, send_time=0.0, x=x, y=y, heading=0.0, speed=20.0,
+               course=0.0, lane=roadmap.MERGE_LANE, hl_action=1, target_lane=roadmap.MERGE_LANE)
+    records = [("k", "episode_start", 0, b""), ("k", "state", 0, encode(st))]
+    (event,) = headway_events(records)
+    metric = time_headways_s(gaps_ahead_m([x], [y], [roadmap.MERGE_LANE], [0],
+                                          (roadmap.OBSTACLE_X_M, roadmap.OBSTACLE_Y_M)), [20.0], [0.0])
+    assert event["vehicle"] == 3 and event["headway_s"] == pytest.approx(0.25) == metric[0]
+    assert np.isclose(metric[0], 0.25)

@@ -13,6 +13,7 @@ import msgspec
 import psutil
 import pytest
 
+from v2x_mass import keyspace
 from v2x_mass import messages as m
 
 CLI = [sys.executable, "-m", "tools.cli"]
@@ -163,10 +164,10 @@ def test_fuzzed_messages_are_rejected_and_change_nothing():
             }
             for _ in range(40):
                 for name, p in payloads.items():
-                    k = m.key(run, 5 if name == "spoofed" else 2, "state")
+                    k = keyspace.key(run, 5 if name == "spoofed" else 2, "state")
                     bus.publish(k, p)
-                    bus.publish(m.key(run, 3, "safe_input"), p)
-                bus.publish(m.key(run, "world", "command", 1), b"\xc1" * 30)
+                    bus.publish(keyspace.key(run, 3, "safe_input"), p)
+                bus.publish(keyspace.world(run, "command", 1), b"\xc1" * 30)
                 await asyncio.sleep(0.1)
         finally:
             bus.close()
@@ -174,7 +175,7 @@ def test_fuzzed_messages_are_rejected_and_change_nothing():
     asyncio.run(fuzz())
     doc = _finish(world, agents)
     rej = doc["runtime"]["rejected"]
-    for reason in ("garbage", "version", "non-finite", "sender-mismatch"):
+    for reason in ("garbage", "version", "range", "sender-mismatch"):
         assert rej.get(reason, 0) > 0, rej
     assert doc["episodes"][0]["digest"] == reference
 

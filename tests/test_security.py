@@ -10,6 +10,7 @@ import time
 import pytest
 
 from v2x_mass import messages as m
+from v2x_mass.keyspace import key as v2x_key
 from v2x_mass import security
 
 CLI = [sys.executable, "-m", "tools.cli"]
@@ -45,7 +46,7 @@ def test_attacks_are_rejected_and_change_nothing(tmp_path):
         from v2x_mass.transport import ZenohBus
         bus = ZenohBus(connect=[ep], mode="client")
         captured = []
-        bus.subscribe(m.key(run, 3, "state"), lambda k, p: captured.append(p))
+        bus.subscribe(v2x_key(run, 3, "state"), lambda k, p: captured.append(p))
         try:
             deadline = time.monotonic() + 60.0
             while len(captured) < 5 and time.monotonic() < deadline:
@@ -63,12 +64,12 @@ def test_attacks_are_rejected_and_change_nothing(tmp_path):
                 env.cert, env.episode, env.payload[:-1] + bytes([env.payload[-1] ^ 1]),
                 env.signature))
             for _ in range(10):
-                bus.publish(m.key(run, 5, "safe_input"), insider.wrap(0, forged))
-                bus.publish(m.key(run, 3, "state"), captured[0])              # replay
-                bus.publish(m.key(run, 3, "state"), tampered)
-                bus.publish(m.key(run, 5, "safe_input"), outsider.wrap(0, forged))
-                bus.publish(m.key(run, 3, "state"), old_run.wrap(0, env.payload))
-                bus.publish(m.key(run, 3, "state"), env.payload)              # unsigned
+                bus.publish(v2x_key(run, 5, "safe_input"), insider.wrap(0, forged))
+                bus.publish(v2x_key(run, 3, "state"), captured[0])              # replay
+                bus.publish(v2x_key(run, 3, "state"), tampered)
+                bus.publish(v2x_key(run, 5, "safe_input"), outsider.wrap(0, forged))
+                bus.publish(v2x_key(run, 3, "state"), old_run.wrap(0, env.payload))
+                bus.publish(v2x_key(run, 3, "state"), env.payload)              # unsigned
                 await asyncio.sleep(0.02)
         finally:
             bus.close()

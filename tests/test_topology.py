@@ -48,13 +48,20 @@ nodes_st = st.lists(st.tuples(st.floats(0, 500), st.sampled_from([0, 1, 2, 3, 4,
 @settings(max_examples=400, deadline=None)
 @given(raw=nodes_st, ties=st.booleans())
 def test_no_input_makes_a_cycle(raw, ties):
+    """In the resolution order every parent comes before its child (so one front-to-rear pass
+    resolves every CAV), and parent chains are at most as long as the fleet."""
     nodes = [Node(i, round(x, 0) if ties else x, lane, tl) for i, (x, lane, tl) in enumerate(raw)]
-    g = topology.build(nodes)     # raises if a parent came after its child
-    pos = {v: k for k, v in enumerate(g.order)}
-    for child, parents in g.parents.items():
+    by_id = {n.id: n for n in nodes}
+    order = topology.topological_order((n.id, n.x) for n in nodes)
+    assert sorted(order) == sorted(by_id)
+    pos = {v: k for k, v in enumerate(order)}
+    depth: dict[int, int] = {}
+    for vid in order:
+        parents = topology.parents_of(by_id[vid], nodes).parents
         for p in parents:
-            assert pos[p] < pos[child]
-    assert 0 <= g.depth <= len(nodes)
+            assert pos[p] < pos[vid]
+        depth[vid] = 1 + max((depth[p] for p in parents), default=0)
+    assert 0 < max(depth.values()) <= len(nodes)
 
 
 def test_the_leader_is_the_nearest_vehicle_ahead():

@@ -1,9 +1,10 @@
 """The sans-IO vehicle core: cooperative vs worst-case parents, bad input."""
 
+import msgspec
 import pytest
 
 from v2x_mass import shield
-from v2x_mass.messages import State
+from v2x_mass.messages import SafeInput, State
 from v2x_mass.vehicle import Observed, VehicleCore
 
 
@@ -102,21 +103,30 @@ def test_driving_the_core_out_of_order_is_a_protocol_error():
     assert e.value.event == "prepare" and e.value.phase is Phase.IDLE
     with pytest.raises(ProtocolError, match="'observation' in phase 'idle'"):
         core.observation()
-    core.sense(0, _obs(1, 100.0), [])
-    with pytest.raises(ProtocolError, match="'resolve' in phase 'sensed'"):
+    state = core.sense(0, _obs(1, 100.0), [])
+    assert core.phase is Phase.HEARING
+    with pytest.raises(ProtocolError, match="'resolve' in phase 'hearing'; it takes it in parents"):
         core.resolve()
-    with pytest.raises(ProtocolError, match="'sense' in phase 'sensed'"):
+    with pytest.raises(ProtocolError, match="'sense' in phase 'hearing'"):
         core.sense(1, _obs(1, 101.0), [])
-    assert core.observation().shape == (30,)
+    si = SafeInput(sender=2, tick=0, seq=1, send_time=0.0, accel=0.0, next_speed=20.0, steering=0.0)
+    with pytest.raises(ProtocolError, match="'hear SafeInput' in phase 'hearing'"):
+        core.hear(si)                       # a parent's input before the parents are known
+    core.hear(msgspec.structs.replace(state, sender=2))
+    core.states_in()
+    with pytest.raises(ProtocolError, match="'hear State' in phase 'deciding'"):
+        core.hear(msgspec.structs.replace(state, sender=3))     # after the States closed
+    assert core.observation().shape == (30,) and core.decision_due
     core.decide(control.FASTER)
     core.prepare()
-    with pytest.raises(ProtocolError, match="'decide' in phase 'prepared'"):
+    with pytest.raises(ProtocolError, match="'decide' in phase 'parents'"):
         core.decide(control.IDLE)
+    core.hear(si)
     core.resolve()
     with pytest.raises(ProtocolError, match="'prepare' in phase 'resolved'"):
         core.prepare()
     core.sense(1, _obs(1, 101.0), [])      # the next tick
-    assert core.phase is Phase.SENSED
+    assert core.phase is Phase.HEARING and not core.decision_due
 
 
 def test_a_bad_sensing_leaves_the_phase_unchanged():

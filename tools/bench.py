@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 
+from v2x_mass import keyspace
 from v2x_mass.observation import PERCEPTION_M
 
 
@@ -107,21 +108,13 @@ def bench_runtime(episodes: int = 3) -> dict:
     signatures are really made and checked), and one process per agent (1 episode), each with
     and without signed messages. Lockstep: episode wall time against the in-process runner, same
     seeds. Also the cost of one signature and one verification."""
-    import asyncio
-    import os
-    import shutil
-    import tempfile
-    from pathlib import Path
-
     from simulator.runner import EpisodeConfig, run_episode
     from simulator.scenario import generate
     from tools import run as rt
-    from v2x_mass import security
     from v2x_mass.policy import RulePolicy
 
     seeds = [s for s in range(2000) if len(generate("dense", s)) == 11][:episodes]
     config = EpisodeConfig(shield="mass")
-    vehicles = list(range(11))
     out = {"agents": 11, "episodes": episodes, "policy": "rule", "ticks_per_episode": 300}
     t0 = time.perf_counter()
     for s in seeds:
@@ -129,36 +122,22 @@ def bench_runtime(episodes: int = 3) -> dict:
     inproc = (time.perf_counter() - t0) / len(seeds)
     out["inprocess_episode_s"] = inproc
 
-    def once(groups, realtime, secure, run_seeds):
-        port = rt.free_port()
-        run_id = os.urandom(4).hex()
-        ep = f"tcp/127.0.0.1:{port}"
-        keys = None
-        if secure:
-            keys = tempfile.mkdtemp(prefix="v2x-mass-bench-")
-            security.write_keys(Path(keys), run_id, vehicles)
-        try:
-            doc = asyncio.run(rt.world_main(
-                config, "rule", run_seeds, run_id, [ep], [], vehicles, 10.0,
-                start_agents=lambda: rt.spawn_agents(run_id, ep, groups, 10.0, keys),
-                realtime=realtime))
-        finally:
-            if keys:
-                shutil.rmtree(keys, ignore_errors=True)
-        return doc["runtime"]
+    def once(processes, realtime, secure, run_seeds):
+        return rt.local_run(config, "rule", run_seeds, processes, secure=secure,
+                            realtime=realtime)["runtime"]
 
     keep = ("tick_latency_p50_ms", "tick_latency_p99_ms", "tick_latency_max_ms",
             "command_latency_p50_ms", "command_latency_p99_ms", "sense_published_p50_ms",
             "late_commands", "overruns", "transport_faults", "security")
-    layouts = (("one_process", [vehicles], seeds), ("two_processes", rt.groups_of(vehicles, 2, None), seeds),
-               ("process_per_agent", [[v] for v in vehicles], seeds[:1]))
-    for label, groups, run_seeds in layouts:
+    layouts = (("one_process", 1, seeds), ("two_processes", 2, seeds),
+               ("process_per_agent", 11, seeds[:1]))
+    for label, processes, run_seeds in layouts:
         for secure in (False, True):
-            r = once(groups, True, secure, run_seeds)
+            r = once(processes, True, secure, run_seeds)
             out[f"realtime_{label}" + ("_secure" if secure else "")] = {
                 "episodes": len(run_seeds), **{k: r[k] for k in keep}}
-    for label, groups, run_seeds in layouts[::2]:
-        r = once(groups, False, False, seeds)
+    for label, processes, _ in layouts[::2]:
+        r = once(processes, False, False, seeds)
         out[f"lockstep_{label}"] = {"episode_s": r["wall_s"] / len(seeds),
                                     "ratio_to_inprocess": r["wall_s"] / len(seeds) / inproc,
                                     "tick_latency_p50_ms": r["tick_latency_p50_ms"],
@@ -229,10 +208,10 @@ def _make_seek_recording(p, episodes: int) -> None:
                        "shield": "mass", "policy": "random"})
     for e in range(episodes):
         ep = Episode(e, EpisodeConfig(shield="mass"))
-        rec.on_sample("v2x/bench/world/control", m.encode(m.EpisodeStart(
+        rec.on_sample(keyspace.world("bench", "control"), m.encode(m.EpisodeStart(
             run="bench", episode=e, seed=e, cavs=list(ep.world.cav_ids), shield="mass",
             faults="", sensing_range=PERCEPTION_M, policy="random")))
-        ep.tap = lambda key, data: rec.on_sample(f"v2x/bench/{key}", data)
+        ep.tap = lambda key, data: rec.on_sample(keyspace.key("bench", key), data)
         pols = {i: RandomPolicy() for i in ep.world.cav_ids}
         for i, pol in pols.items():
             pol.reset(e, i)

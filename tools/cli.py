@@ -588,9 +588,6 @@ def _check_policy(spec: str) -> None:
 
 
 def cmd_run(args) -> int:
-    import asyncio
-    import os
-
     from tools import run as rt
 
     if args.mode not in ("lockstep", "realtime"):
@@ -603,35 +600,15 @@ def cmd_run(args) -> int:
         from v2x_mass.policy import best_bundled
         args.policy = best_bundled()
     seeds = [args.seed + k for k in range(args.episodes)]
-    vehicles = list(range(rt.max_cavs(config, seeds)))
-    groups = rt.groups_of(vehicles, args.processes, args.agents_per_process)
-    port = rt.free_port()
-    run_id = os.urandom(4).hex()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    show = sys.stderr.isatty()
-    import shutil
-    import tempfile
-    keys = None
-    if not args.insecure:
-        from pathlib import Path
-
-        from v2x_mass import security
-        keys = tempfile.mkdtemp(prefix="v2x-mass-keys-")
-        security.write_keys(Path(keys), run_id, vehicles)
-    try:
-        with _progress(len(seeds), "run", show) as prog:
-            task = prog.add_task("run", total=len(seeds))
-            doc = asyncio.run(rt.world_main(
-                config, args.policy, seeds, run_id, [endpoint], [], vehicles, args.timeout,
-                start_agents=lambda: rt.spawn_agents(run_id, endpoint, groups, args.timeout, keys),
-                progress=lambda: prog.advance(task), realtime=args.mode == "realtime",
-                record=args.record))
-    finally:
-        if keys:
-            shutil.rmtree(keys, ignore_errors=True)
-    doc["runtime"]["processes"] = len(groups)
-    _emit(doc, args, f"run {_what(args)} mode={args.mode} agents={len(vehicles)} "
-                     f"processes={len(groups)}")
+    with _progress(len(seeds), "run", sys.stderr.isatty()) as prog:
+        task = prog.add_task("run", total=len(seeds))
+        doc = rt.local_run(config, args.policy, seeds, args.processes, args.agents_per_process,
+                           timeout_s=args.timeout, secure=not args.insecure,
+                           realtime=args.mode == "realtime", record=args.record,
+                           progress=lambda: prog.advance(task))
+    rtm = doc["runtime"]
+    _emit(doc, args, f"run {_what(args)} mode={args.mode} agents={rtm['agents']} "
+                     f"processes={rtm['processes']}")
     return 0
 
 
@@ -821,8 +798,6 @@ def cmd_table(args) -> int:
 
 
 def cmd_faults(args) -> int:
-    import asyncio
-    import os
     from pathlib import Path
 
     from simulator import controllers
@@ -855,12 +830,7 @@ def cmd_faults(args) -> int:
                                faults=channel.parse(r["faults"]),
                                sensing_range=float(r.get("sensing", PERCEPTION_M)))
         seeds = [args.seed + k for k in range(args.episodes)]
-        vehicles = list(range(rt.max_cavs(config, seeds)))
-        port, run_id = rt.free_port(), os.urandom(4).hex()
-        ep = f"tcp/127.0.0.1:{port}"
-        groups = rt.groups_of(vehicles, 2, None)
-        doc = asyncio.run(rt.world_main(config, policy, seeds, run_id, [ep], [], vehicles, 10.0,
-                                        start_agents=lambda: rt.spawn_agents(run_id, ep, groups, 10.0)))
+        doc = rt.local_run(config, policy, seeds, processes=2, secure=False)
         same = [e["digest"] for e in doc["episodes"]] == r["digests"]
         checks.append({"faults": r["faults"], "digests_equal": same})
     if checks:
@@ -934,67 +904,68 @@ def cmd_diff(args) -> int:
     return 0 if first is None else 1
 
 
-def main(argv=None) -> int:
+def cmd_export(args) -> int:
+    from tools import record
+    n = record.export_json(args.file, args.out)
+    print(f"wrote {n} JSON messages to {args.out}")
+    return 0
+
+
+def cmd_router(args) -> int:
+    import asyncio
+
+    from tools import run as rt
+    asyncio.run(rt.router_main(args.listen, args.connect))
+    return 0
+
+
+COMMANDS = {
+    "simulate": cmd_simulate, "bench": cmd_bench, "run": cmd_run, "spawn": cmd_spawn,
+    "world": cmd_world, "train": cmd_train, "evaluate": cmd_evaluate, "table": cmd_table,
+    "keys": cmd_keys, "record": cmd_record, "replay": cmd_replay, "inspect": cmd_inspect,
+    "diff": cmd_diff, "export": cmd_export, "faults": cmd_faults, "falsify": cmd_falsify,
+    "compare": cmd_compare, "router": cmd_router,
+}
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """The errors that bad input (arguments, files, checkpoints, keys) raises: each becomes one
+    line and exit code 2. Anything else is a bug and keeps its traceback."""
+    from simulator.falsify import FalsifyError
+    from simulator.mappo import CheckpointError
     from simulator.runner import ConfigError
     from simulator.scenario import ScenarioError
+    from tools.faults import GridError
+    from tools.record import RecordingError
+    from tools.run import StartError
+    from v2x_mass.channel import FaultSpecError
     from v2x_mass.policy import PolicyError
+    from v2x_mass.security import SecurityError
+    return (CliError, ConfigError, ScenarioError, FaultSpecError, PolicyError, CheckpointError,
+            FalsifyError, GridError, RecordingError, SecurityError, StartError,
+            FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError,
+            NotADirectoryError, ConnectionError)
 
+
+def main(argv=None) -> int:
     ap = build_parser()
     try:
         args = ap.parse_args(argv)
         if args.command is None:
             ap.print_help()
             return 2
-        if args.command == "simulate":
-            return cmd_simulate(args)
-        if args.command == "bench":
-            return cmd_bench(args)
-        if args.command == "run":
-            return cmd_run(args)
-        if args.command == "spawn":
-            return cmd_spawn(args)
-        if args.command == "world":
-            return cmd_world(args)
-        if args.command == "train":
-            return cmd_train(args)
-        if args.command == "evaluate":
-            return cmd_evaluate(args)
-        if args.command == "table":
-            return cmd_table(args)
-        if args.command == "keys":
-            return cmd_keys(args)
-        if args.command == "record":
-            return cmd_record(args)
-        if args.command == "replay":
-            return cmd_replay(args)
-        if args.command == "inspect":
-            return cmd_inspect(args)
-        if args.command == "diff":
-            return cmd_diff(args)
-        if args.command == "export":
-            from tools import record
-            n = record.export_json(args.file, args.out)
-            print(f"wrote {n} JSON messages to {args.out}")
-            return 0
-        if args.command == "faults":
-            return cmd_faults(args)
-        if args.command == "falsify":
-            return cmd_falsify(args)
-        if args.command == "compare":
-            return cmd_compare(args)
-        if args.command == "router":
-            import asyncio
-            from tools import run as rt
-            asyncio.run(rt.router_main(args.listen, args.connect))
-            return 0
-        raise CliError(f"unknown command {args.command}")
-    except (CliError, PolicyError, ConfigError, ScenarioError, RuntimeError, ValueError,
-            OSError) as e:
+        return COMMANDS[args.command](args)
+    except CliError as e:
         print(f"v2x-mass: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("v2x-mass: interrupted", file=sys.stderr)
         return 130
+    except Exception as e:          # noqa: BLE001 - sorted below: user errors vs bugs
+        if not isinstance(e, user_errors()):
+            raise
+        print(f"v2x-mass: error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

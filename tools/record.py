@@ -17,10 +17,12 @@ from typing import Union
 
 import msgspec
 
+from v2x_mass import keyspace
 from v2x_mass import messages as m
 from v2x_mass.dynamics import DT_S
 from v2x_mass.observation import PERCEPTION_M
 from v2x_mass.security import inner_payload
+from v2x_mass.shield import TAU_S
 
 CHUNK_BYTES = 256 * 1024
 KINDS = {"state": m.State, "safe_input": m.SafeInput, "gparam": m.GParam,
@@ -172,10 +174,10 @@ def v2v_messages(records) -> dict[tuple[int, str, int, int], bytes]:
     for key, kind, _, data in records:
         if kind == "episode_start":
             episode += 1
-        if kind in ("state", "safe_input", "gparam"):
+        if kind in m.V2V_KINDS:
             data = inner_payload(data)
             msg = m.decode(data)
-            out[(episode, "/".join(key.split("/")[2:]), msg.tick, msg.seq)] = data
+            out[(episode, keyspace.tail(key), msg.tick, msg.seq)] = data
     return out
 
 
@@ -249,13 +251,13 @@ def verify(path: str | Path) -> dict:
             "identical": mismatch is None and len(rec) == len(sim), "first_mismatch": mismatch}
 
 
-def headway_events(records, tau_s: float = 0.5) -> list[dict]:
-    """Ticks where a CAV's time headway (as the metrics define it, from the recorded States)
-    fell below tau: (x gap - L) / max(vx, 1) to the nearest CAV ahead on its lane or next lane."""
-    import math
+def headway_events(records, tau_s: float = TAU_S) -> list[dict]:
+    """Ticks where a CAV's time headway (`simulator.metrics`, from the recorded States: the CAVs
+    and the obstacle; HDVs are not recorded) fell below tau."""
+    import numpy as np
 
+    from simulator.metrics import gaps_ahead_m, time_headways_s
     from v2x_mass import roadmap
-    from v2x_mass.dynamics import LENGTH_M
 
     out, episode = [], -1
     by_tick: dict[tuple[int, int], list] = {}
@@ -265,14 +267,11 @@ def headway_events(records, tau_s: float = 0.5) -> list[dict]:
         elif kind == "state":
             st = m.decode(inner_payload(data))
             by_tick.setdefault((episode, st.tick), []).append(st)
+    obstacle = (roadmap.OBSTACLE_X_M, roadmap.OBSTACLE_Y_M)
     for (episode, tick), states in sorted(by_tick.items()):
-        for s in states:
-            nxt = -1 if s.lane == roadmap.MERGE_LANE else roadmap.LANES[s.lane].next
-            ahead = [o.x - s.x for o in states
-                     if o.sender != s.sender and o.x > s.x and o.lane in (s.lane, nxt)]
-            if not ahead:
-                continue
-            h = (min(min(ahead), 60.0) - LENGTH_M) / max(s.speed * math.cos(s.heading), 1.0)
+        a = np.array([(s.x, s.y, s.lane, s.speed, s.heading) for s in states])
+        gaps = gaps_ahead_m(a[:, 0], a[:, 1], a[:, 2].astype(int), np.arange(len(states)), obstacle)
+        for s, h in zip(states, time_headways_s(gaps, a[:, 3], a[:, 4]).tolist()):
             if h < tau_s:
                 out.append({"episode": episode, "tick": tick, "vehicle": s.sender,
                             "headway_s": h})
@@ -299,7 +298,7 @@ def export_json(src: str | Path, dst: str | Path) -> int:
             if kind not in KINDS:
                 continue
             data = inner_payload(data)
-            msg = m.decode(data) if kind in ("state", "safe_input", "gparam") else m.decode_world(data)
+            msg = m.decode(data) if kind in m.V2V_KINDS else m.decode_world(data)
             ch = channels.get(key)
             if ch is None:
                 ch = channels[key] = w.register_channel(key, "json", schemas[kind], {"kind": kind})
@@ -319,9 +318,9 @@ def inspect(path: str | Path) -> dict:
     channel_counts = Counter()
     for key, kind, log_ns, data in records:
         kinds[kind] += 1
-        parts = key.split("/")
-        if len(parts) == 4 and parts[2].isdigit():
-            vehicles[parts[2]] += 1
+        v2v = keyspace.v2v_parts(key)
+        if v2v is not None:
+            vehicles[str(v2v[0])] += 1
         if kind == "raw":
             events["raw"] += 1
         elif kind == "command_batch":

@@ -17,6 +17,11 @@ import sys
 import time
 
 from simulator.metrics import summarise
+from v2x_mass import keyspace
+
+
+class StartError(RuntimeError):
+    """The agents of a run did not come up."""
 
 
 def free_port() -> int:
@@ -57,13 +62,13 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
                 "traffic": config.traffic, "policy": policy,
                 "mode": "realtime" if realtime else "lockstep"})
             rec_bus = ZenohBus(connect=listen, mode="client")
-            rec_bus.subscribe(f"v2x/{run_id}/**", recorder.on_sample)
+            rec_bus.subscribe(keyspace.everything(run_id), recorder.on_sample)
         server = WorldServer(bus, run_id, config, policy, timeout_s, realtime)
         if start_agents is not None:
             procs = start_agents()
         if not await server.wait_for_agents(vehicles, 60.0):
             missing = [v for v in vehicles if v not in server.alive]
-            raise RuntimeError(f"agents for vehicles {missing} did not come up within 60 s")
+            raise StartError(f"agents for vehicles {missing} did not come up within 60 s")
         t0 = time.perf_counter()
         episodes = []
         for k, seed in enumerate(seeds):
@@ -88,6 +93,37 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
         if recorder is not None:
             recorder.close()
         bus.close()
+
+
+def local_run(config, policy: str, seeds: list[int], processes: int | None = None,
+              per_process: int | None = None, *, timeout_s: float = 10.0, secure: bool = True,
+              realtime: bool = False, record: str | None = None, progress=None) -> dict:
+    """A distributed run on this host: the world here, the agents in processes of their own
+    (`groups_of`), on a fresh loopback endpoint; with `secure`, V2V signed with fresh keys of
+    this run (removed afterwards). Returns the run document (`runtime.processes` included)."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    vehicles = list(range(max_cavs(config, seeds)))
+    groups = groups_of(vehicles, processes, per_process)
+    run_id = os.urandom(4).hex()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = None
+    if secure:
+        from v2x_mass import security
+        keys = tempfile.mkdtemp(prefix="v2x-mass-keys-")
+        security.write_keys(Path(keys), run_id, vehicles)
+    try:
+        doc = asyncio.run(world_main(
+            config, policy, seeds, run_id, [endpoint], [], vehicles, timeout_s,
+            start_agents=lambda: spawn_agents(run_id, endpoint, groups, timeout_s, keys),
+            progress=progress, realtime=realtime, record=record))
+    finally:
+        if keys:
+            shutil.rmtree(keys, ignore_errors=True)
+    doc["runtime"]["processes"] = len(groups)
+    return doc
 
 
 def _reap(procs) -> None:
@@ -165,7 +201,7 @@ async def record_main(run_id: str, connect: list[str], path: str) -> int:
         recorder.on_sample(key, payload)
         if key.endswith("/world/control") and classify(payload)[0] == "shutdown":
             loop.call_later(1.0, stop.set)     # what is still in flight comes in
-    bus.subscribe(f"v2x/{run_id}/**", on_sample)
+    bus.subscribe(keyspace.everything(run_id), on_sample)
     try:
         await stop.wait()
     finally:
@@ -193,7 +229,7 @@ async def replay_main(records, listen: list[str], connect: list[str], rate: floa
             if tick is not None and ((t_from is not None and tick < t_from)
                                      or (t_to is not None and tick > t_to)):
                 continue
-            if only and only != kind and key.split("/")[2:3] != [only]:
+            if only and only != kind and keyspace.tail(key).split("/")[:1] != [only]:
                 continue
             if t0_log is None:
                 t0_log, t0_wall = log_ns, time.perf_counter()

@@ -34,8 +34,10 @@ import re
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 
-KINDS = ("state", "safe_input", "gparam")
-_KIND_CODE = {"state": 1, "safe_input": 2, "gparam": 3}
+from .messages import V2V_KINDS
+
+KINDS = tuple(V2V_KINDS)          # the per-kind scopes: the messages' struct tags
+_KIND_CODE = {k: i + 1 for i, k in enumerate(KINDS)}   # in the hash: never renumber
 _MASK = (1 << 64) - 1
 
 
@@ -268,15 +270,14 @@ class Channel:
         return value
 
 
-KIND_OF = {"State": "state", "SafeInput": "safe_input", "GParam": "gparam"}
-
-
 class Inbox:
     """One receiver's view of the channel: which physically received messages it may use.
 
-    State messages are kept until their virtual arrival passes a tick's deadline (a late State
-    is used at a later tick, aged). A SafeInput/GParam is usable only for its own tick and only
-    if it arrived by that tick's deadline. Counters: lost, late, used.
+    Virtual time (`receive_state`, `states_due`, `admit`): State messages are kept until their
+    virtual arrival passes a tick's deadline (a late State is used at a later tick, aged). A
+    SafeInput/GParam is usable only for its own tick and only if it arrived by that tick's
+    deadline. Wall time (`admit_realtime`): the channel really delays or withholds what was
+    physically received. Counters: lost, late, used.
     """
 
     def __init__(self, channel: Channel, receiver: int, dt: float):
@@ -290,7 +291,8 @@ class Inbox:
         return tick * self.dt + self.channel.spec.deadline
 
     def _arrival(self, msg) -> float | None:
-        lat = self.channel.decide(msg.sender, self.receiver, KIND_OF[type(msg).__name__], msg.tick)
+        lat = self.channel.decide(msg.sender, self.receiver, type(msg).__struct_config__.tag,
+                                  msg.tick)
         if lat is None:
             self.counts["lost"] += 1
             return None
@@ -322,3 +324,20 @@ class Inbox:
             return None
         self.counts["used"] += 1
         return arrival
+
+    def admit_realtime(self, msg, received_unix: float, tick: int, deadline_unix: float,
+                       tick_start_unix: float) -> tuple[float, float] | None:
+        """Real-time mode: a message physically received at `received_unix` [s] is usable if
+        that time plus the channel's latency is before the tick's wall deadline. Returns (the
+        wall time [s] from which it may be used, its virtual arrival [s]), or None if it is lost
+        or late; the driver waits until the first before handing it to the core."""
+        lat = self.channel.decide(msg.sender, self.receiver, type(msg).__struct_config__.tag, tick)
+        if lat is None:
+            self.counts["lost"] += 1
+            return None
+        at = received_unix + lat
+        if at > deadline_unix:
+            self.counts["late"] += 1
+            return None
+        self.counts["used"] += 1
+        return at, tick * self.dt + max(0.0, at - tick_start_unix)

@@ -1,58 +1,77 @@
 """The wire schema: every message of a run as msgspec Structs (the schema is the code).
 
 V2V messages (State, SafeInput, GParam) carry sender, tick, sequence number and the virtual time
-at which they were sent. They form one tagged union (tag field "kind") with a schema version;
-`decode` validates types, finiteness and ranges and rejects with `MessageError(reason)`.
+at which they were sent. They form one tagged union (tag field "kind", the one name of each
+kind) with a schema version. Every number has a constrained type (`Annotated[..., Meta(...)]`):
+decoding rejects NaN, infinities and out-of-range values, and the bounds are in the JSON schema
+(`msgspec.json.schema(V2VMessage)`). `decode` raises `MessageError(reason)` with reason
+"garbage" (not msgpack), "schema" (wrong types or fields), "range" (a bound, NaN or inf) or
+"version".
 """
 
 from __future__ import annotations
 
-import math
-from typing import Union
+from typing import Annotated, Union
 
 import msgspec
+from msgspec import Meta
 
 from .dynamics import LENGTH_M, WIDTH_M
 
 SCHEMA_VERSION = 3      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only
 
+# constrained numbers (a bound also rejects NaN; a finite bound rejects inf)
+Count = Annotated[int, Meta(ge=0)]
+Seconds = Annotated[float, Meta(ge=0.0, le=1e10)]                 # virtual or wall time [s]
+Metres = Annotated[float, Meta(ge=-1e6, le=1e6)]                  # a position [m]
+Radians = Annotated[float, Meta(ge=-1e3, le=1e3)]                 # an angle, not wrapped [rad]
+Speed = Annotated[float, Meta(ge=0.0, le=100.0)]                  # [m/s]
+Accel = Annotated[float, Meta(ge=-100.0, le=100.0)]               # [m/s^2]
+Size = Annotated[float, Meta(gt=0.0, le=100.0)]                   # a footprint side [m]
+Cosine = Annotated[float, Meta(ge=-1.0 - 1e-9, le=1.0 + 1e-9)]    # g = cos(psi + beta)
+Lane = Annotated[int, Meta(ge=0, le=5)]                           # roadmap lane index
+MetaAction = Annotated[int, Meta(ge=-1, le=4)]                    # -1: none yet
+Slack = Annotated[float, Meta(ge=0.0, le=1e6)]
+
 
 class _V2V(msgspec.Struct, tag_field="kind", frozen=True, kw_only=True):
     v: int = SCHEMA_VERSION
-    sender: int
-    tick: int
-    seq: int
-    send_time: float          # virtual seconds
+    sender: Count
+    tick: Count
+    seq: Count
+    send_time: Seconds          # virtual seconds
 
 
 class State(_V2V, tag="state"):
     """A CAV's pose, speed, lane and intent."""
 
-    x: float
-    y: float
-    heading: float
-    speed: float
-    course: float             # heading + slip angle of the command in effect
-    lane: int
-    hl_action: int            # last meta-action (0..4), -1 before the first decision
-    target_lane: int
+    x: Metres
+    y: Metres
+    heading: Radians
+    speed: Speed
+    course: Radians           # heading + slip angle of the command in effect
+    lane: Lane
+    hl_action: MetaAction     # last meta-action (0..4), -1 before the first decision
+    target_lane: Lane
 
 
 class SafeInput(_V2V, tag="safe_input"):
     """The safe input a CAV applies this tick."""
 
-    accel: float
-    next_speed: float
-    steering: float
+    accel: Accel
+    next_speed: Speed
+    steering: Radians
 
 
 class GParam(_V2V, tag="gparam"):
     """The actuated-dynamics coefficient g = cos(psi + beta) for this tick."""
 
-    g: float
+    g: Cosine
 
 
 V2VMessage = Union[State, SafeInput, GParam]
+V2V_KINDS = {cls.__struct_config__.tag: cls for cls in (State, SafeInput, GParam)}   # tag -> type
+PARENT_KINDS = (SafeInput.__struct_config__.tag, GParam.__struct_config__.tag)   # what parents send
 _encoder = msgspec.msgpack.Encoder()
 _decoder = msgspec.msgpack.Decoder(V2VMessage)
 
@@ -65,50 +84,28 @@ class MessageError(ValueError):
         self.reason = reason
 
 
-def encode(msg: V2VMessage) -> bytes:
+def encode(msg) -> bytes:
     return _encoder.encode(msg)
-
-
-_FLOATS = {"state": ("x", "y", "heading", "speed", "course", "send_time"),
-           "safe_input": ("accel", "next_speed", "steering", "send_time"),
-           "gparam": ("g", "send_time")}
-
-
-def validate(msg: V2VMessage) -> V2VMessage:
-    """Range checks beyond the types; raises MessageError."""
-    if msg.v != SCHEMA_VERSION:
-        raise MessageError("version", f"schema {msg.v} != {SCHEMA_VERSION}")
-    kind = type(msg).__struct_config__.tag
-    for name in _FLOATS[kind]:
-        if not math.isfinite(getattr(msg, name)):
-            raise MessageError("non-finite", name)
-    if msg.sender < 0 or msg.tick < 0 or msg.seq < 0 or msg.send_time < 0:
-        raise MessageError("range", "negative sender, tick, seq or time")
-    if isinstance(msg, State):
-        if msg.speed < 0 or msg.speed > 100 or not 0 <= msg.lane < 6 or not 0 <= msg.target_lane < 6:
-            raise MessageError("range", "state out of range")
-        if not -1 <= msg.hl_action < 5:
-            raise MessageError("range", "hl_action")
-    elif isinstance(msg, SafeInput):
-        if msg.next_speed < 0 or msg.next_speed > 100 or abs(msg.accel) > 100:
-            raise MessageError("range", "safe input out of range")
-    elif isinstance(msg, GParam) and abs(msg.g) > 1.0 + 1e-9:
-        raise MessageError("range", "g outside [-1, 1]")
-    return msg
 
 
 def _decode_with(decoder, data: bytes):
     try:
-        return decoder.decode(data)
+        msg = decoder.decode(data)
     except msgspec.ValidationError as e:
-        raise MessageError("schema", str(e)) from None
+        text = str(e)
+        bound = "Expected `float` >" in text or "Expected `float` <" in text \
+            or "Expected `int` >" in text or "Expected `int` <" in text
+        raise MessageError("range" if bound else "schema", text) from None
     except msgspec.DecodeError as e:
         raise MessageError("garbage", str(e)) from None
+    if msg.v != SCHEMA_VERSION:
+        raise MessageError("version", f"schema {msg.v} != {SCHEMA_VERSION}")
+    return msg
 
 
 def decode(data: bytes) -> V2VMessage:
     """Bytes -> validated message; raises MessageError with a counter reason."""
-    return validate(_decode_with(_decoder, data))
+    return _decode_with(_decoder, data)
 
 
 # -- world links: sense, command, episode control ------------------------------------------------
@@ -118,17 +115,17 @@ class Observed(msgspec.Struct, array_like=True, frozen=True):
     the wire inside `SenseBatch`, and in the vehicle core's knowledge (one type, no
     conversions)."""
 
-    id: int
-    x: float                 # [m]
-    y: float                 # [m]
-    heading: float           # [rad]
-    speed: float             # [m/s]
-    course: float            # heading + slip angle of its command in effect [rad]
-    lane: int
-    length: float = LENGTH_M  # [m]
-    width: float = WIDTH_M    # [m]
+    id: int                  # vehicle id; negative: the obstacle, virtual fronts
+    x: Metres
+    y: Metres
+    heading: Radians
+    speed: Speed
+    course: Radians          # heading + slip angle of its command in effect
+    lane: int                # roadmap lane (the obstacle's is outside the lanes)
+    length: Size = LENGTH_M
+    width: Size = WIDTH_M
     is_cav: bool = True
-    age_ticks: int = 0       # 0: sensed this tick; k: from a message k ticks old
+    age_ticks: Count = 0     # 0: sensed this tick; k: from a message k ticks old
 
 
 class _World(msgspec.Struct, tag_field="kind", frozen=True, kw_only=True):
@@ -142,7 +139,7 @@ class EpisodeStart(_World, tag="episode_start"):
     cavs: list[int]
     shield: str
     faults: str
-    sensing_range: float
+    sensing_range: Annotated[float, Meta(ge=0.0, le=1e6)]    # [m]
     policy: str
 
 
@@ -159,12 +156,12 @@ class SenseBatch(_World, tag="sense_batch"):
     sensed vehicle travels once (a dense tick: 12 states instead of ~120). Sensing only: a CAV
     computes its policy's observation from its own knowledge (`v2x_mass.observation`)."""
 
-    tick: int
+    tick: Count
     vehicles: list[Observed]
     senses: list[Sensed]
     live: list[int] = []                      # CAVs whose messages to expect this tick
-    deadline_unix: float = 0.0                # real-time mode: the tick's wall deadline; 0 = lockstep
-    tick_start_unix: float = 0.0
+    deadline_unix: Seconds = 0.0              # real-time: the tick's wall deadline; 0: lockstep
+    tick_start_unix: Seconds = 0.0
 
 
 class Sense(msgspec.Struct, frozen=True):
@@ -190,13 +187,13 @@ def senses_of(batch: SenseBatch, vehicles) -> list[Sense]:
 class Command(_World, tag="command"):
     """One CAV's safe input for the world to apply this tick."""
 
-    sender: int
-    tick: int
-    accel: float
-    steering: float
+    sender: Count
+    tick: Count
+    accel: Accel
+    steering: Radians
     fallback: Union[str, None] = None
-    slack: float = 0.0
-    next_speed: Union[float, None] = None   # the announced next speed [m/s] (None: no shield)
+    slack: Slack = 0.0
+    next_speed: Union[Speed, None] = None   # the announced next speed (None: no shield)
 
 
 class CommandBatch(_World, tag="command_batch"):
@@ -204,10 +201,10 @@ class CommandBatch(_World, tag="command_batch"):
     publication per process and tick: a Zenoh put that reaches a subscriber costs tens of µs,
     with ms tails). `sender` is the process's first vehicle, the last part of the key."""
 
-    sender: int
-    tick: int
+    sender: Count
+    tick: Count
     commands: list[Command]
-    published_unix: float = 0.0     # wall time [s] the batch (so the last safe input) went out
+    published_unix: Seconds = 0.0     # wall time [s] the batch (so the last safe input) went out
 
 
 class Ready(_World, tag="ready"):
@@ -241,8 +238,6 @@ _world_decoder = msgspec.msgpack.Decoder(WorldMessage)
 def decode_world(data: bytes):
     """Bytes -> a world-link message; raises MessageError."""
     msg = _decode_with(_world_decoder, data)
-    if msg.v != SCHEMA_VERSION:
-        raise MessageError("version", f"schema {msg.v} != {SCHEMA_VERSION}")
     if isinstance(msg, SenseBatch):
         n = len(msg.vehicles)
         for s in msg.senses:
@@ -252,11 +247,4 @@ def decode_world(data: bytes):
         for c in msg.commands:
             if c.tick != msg.tick:
                 raise MessageError("range", "command of another tick in the batch")
-            if not (math.isfinite(c.accel) and math.isfinite(c.steering) and math.isfinite(c.slack)):
-                raise MessageError("non-finite", "command")
     return msg
-
-
-def key(run: str, *parts) -> str:
-    """Key expression `v2x/<run>/...` (DESIGN §7)."""
-    return "/".join(("v2x", run) + tuple(str(p) for p in parts))

@@ -39,13 +39,6 @@ class Parents:
     parents: tuple[int, ...]
 
 
-@dataclass(frozen=True)
-class Graph:
-    parents: dict[int, tuple[int, ...]]
-    order: tuple[int, ...]          # leaders first
-    depth: int                      # longest parent chain, in vehicles (0 for no vehicle)
-
-
 def ahead(a: Node, b: Node) -> bool:
     """Whether a is strictly ahead of b in the order (x, -id)."""
     return a.x > b.x or (a.x == b.x and a.id < b.id)
@@ -83,21 +76,7 @@ def parents_of(ego: Node, others: Sequence[Node]) -> Parents:
     return Parents(None if ol is None else ol.id, None if oal is None else oal.id, tuple(chosen))
 
 
-def topological_order(nodes: Iterable[Node]) -> tuple[int, ...]:
-    """Vehicle ids front to rear (x descending, ties by id ascending)."""
-    return tuple(n.id for n in sorted(nodes, key=lambda n: (-n.x, n.id)))
-
-
-def build(nodes: Sequence[Node]) -> Graph:
-    """The interaction topology of a set of CAVs: parents, a topological order, the depth."""
-    by_id = {n.id: n for n in nodes}
-    parents = {n.id: tuple(p for p in parents_of(n, nodes).parents if p in by_id) for n in nodes}
-    order = topological_order(nodes)
-    depth: dict[int, int] = {}
-    for vid in order:
-        ps = parents[vid]
-        for p in ps:
-            if p not in depth:
-                raise AssertionError("parent after child in topological order")
-        depth[vid] = 1 + max((depth[p] for p in ps), default=0)
-    return Graph(parents, order, max(depth.values(), default=0))
+def topological_order(positions: Iterable[tuple[int, float]]) -> tuple[int, ...]:
+    """Vehicle ids of (id, x [m]) pairs front to rear: x descending, ties by id ascending (the
+    order `ahead` is strict in, so every parent comes before its children)."""
+    return tuple(i for i, _ in sorted(positions, key=lambda p: (-p[1], p[0])))

@@ -5,8 +5,8 @@ sender can then skip signing what nobody receives), `Bus.prepare(keys)` (declare
 ahead, so that the first tick does not pay for it), `Bus.subscribe(keyexpr, handler)`,
 `Bus.liveliness(token)`, `Bus.watch_liveliness(keyexpr, handler)`, `Bus.close()`. Handlers run
 on the asyncio loop thread: the Zenoh callback only hands (key, bytes) over with
-`call_soon_threadsafe` (calling Zenoh or blocking inside its callbacks can deadlock). Every session is closed, always: an unclosed
-session with a callback subscriber hangs interpreter exit.
+`call_soon_threadsafe` (calling Zenoh or blocking inside its callbacks can deadlock). Every
+session is closed, always: an unclosed session with a callback subscriber hangs interpreter exit.
 
 Zenoh configuration: multicast scouting off, explicit loopback endpoints (`tcp/127.0.0.1:PORT`).
 The world's session is a router listening on one endpoint; agents are clients connected to it
@@ -18,12 +18,40 @@ router (a world or a relay) and the routers connect to each other.
 from __future__ import annotations
 
 import asyncio
-import fnmatch
 import json
 import time
-from typing import Callable
+from functools import lru_cache
+from typing import Callable, Protocol
 
 Handler = Callable[[str, bytes], None]
+
+
+class Bus(Protocol):
+    """What the agents and the world need of a transport (both buses implement it)."""
+
+    def prepare(self, keys) -> None: ...
+    def publish(self, key: str, payload: bytes) -> None: ...
+    def has_subscribers(self, key: str) -> bool: ...
+    def subscribe(self, keyexpr: str, handler: Handler) -> None: ...
+    def liveliness(self, key: str) -> None: ...
+    def watch_liveliness(self, keyexpr: str, handler: Callable[[str, bool], None]) -> None: ...
+    def close(self) -> None: ...
+
+
+@lru_cache(maxsize=4096)
+def key_matches(keyexpr: str, key: str) -> bool:
+    """Zenoh's key-expression matching of a concrete key: chunks between `/`; `*` is exactly one
+    chunk, `**` zero or more chunks; any other chunk matches itself only."""
+    e, k = keyexpr.split("/"), key.split("/")
+
+    @lru_cache(maxsize=None)
+    def match(i: int, j: int) -> bool:
+        if i == len(e):
+            return j == len(k)
+        if e[i] == "**":
+            return match(i + 1, j) or (j < len(k) and match(i, j + 1))
+        return j < len(k) and (e[i] == "*" or e[i] == k[j]) and match(i + 1, j + 1)
+    return match(0, 0)
 
 
 def zenoh_config(listen=(), connect=(), mode: str = "peer"):
@@ -138,7 +166,7 @@ class ZenohBus:
 
 
 class InMemoryBus:
-    """Synchronous in-process delivery with Zenoh-style `*` / `**` key matching."""
+    """Synchronous in-process delivery with Zenoh's `*` / `**` key matching (`key_matches`)."""
 
     def __init__(self):
         self._subs: list[tuple[str, Handler]] = []
@@ -147,8 +175,7 @@ class InMemoryBus:
 
     @staticmethod
     def matches(keyexpr: str, key: str) -> bool:
-        pattern = keyexpr.replace("**", "\0").replace("*", "[!/]*").replace("\0", "*")
-        return fnmatch.fnmatchcase(key, pattern)
+        return key_matches(keyexpr, key)
 
     def publish(self, key: str, payload: bytes) -> None:
         for expr, handler in list(self._subs):

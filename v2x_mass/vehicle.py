@@ -1,13 +1,19 @@
 """The sans-IO vehicle core: one CAV's knowledge, decisions and safe input, fed with events.
 
-Per tick (DESIGN §3), in phases (`Phase`; an event out of order raises `ProtocolError` naming
-the event and the phase): `sense` (own exact state and what the sensors see) -> the State to
-publish; `on_message` for other CAVs' State / SafeInput / GParam (any phase); on decision ticks
-`observation` (the policy's input, from this core's own knowledge) then `decide` (meta-action ->
-set-points); `prepare` (nominal command, lane-change permission, barrier set, parents by
-Algorithm 1) -> the parents whose SafeInput/GParam of this tick it waits for; `resolve` -> the
-command for the world plus its own SafeInput and GParam. No I/O, no clock: the asyncio agent and
-the in-process runner are shells around it.
+The core owns the protocol of a tick (DESIGN §3), in phases (`Phase`; an event out of order
+raises `ProtocolError` naming the event and the phase), and tells its driver what to send and
+what it waits for:
+1. `sense` (own exact state and what the sensors see) -> the State to publish;
+2. `hear` each other CAV's State of this tick as it physically arrives, then `states_in`: the
+   receiver side of the channel (`channel.Inbox`, virtual time) decides which are usable;
+3. on decision ticks (`decision_due`) `observation` (the policy's input, from this core's own
+   knowledge) then `decide` (meta-action -> set-points);
+4. `prepare` (nominal command, lane-change permission, barrier set, parents by Algorithm 1) ->
+   the parents whose SafeInput/GParam of this tick it waits for; `hear` them as they arrive;
+5. `resolve` -> the command for the world plus its own SafeInput and GParam.
+In real-time mode the driver admits messages by the wall clock (`Inbox.admit_realtime`) and
+hands them over with `on_message`. No I/O, no clock: the in-process runner, the lockstep agent
+and the real-time agent are thin drivers of this one machine.
 
 A parent whose messages of this tick are missing is worst case for that parent only (it brakes at
 the maximum from its last known state): MASS degrades to HSS for that constraint. A neighbour
@@ -24,8 +30,9 @@ import numpy as np
 
 from msgspec.structs import replace
 
+from . import channel as chan
 from . import control, roadmap, shield, topology
-from .dynamics import A_MAX_MPS2, DT_S, course_cos
+from .dynamics import A_MAX_MPS2, DT_S, TICKS_PER_DECISION, course_cos
 from .geometry import half_extent_y
 from .messages import GParam, Observed, SafeInput, State
 from .observation import PERCEPTION_M, observe
@@ -43,13 +50,19 @@ class Phase(enum.Enum):
     """Where a core is in its tick: what it accepts next."""
 
     IDLE = "idle"            # before the first tick: sense
-    SENSED = "sensed"        # State sent: observation, decide, prepare
-    PREPARED = "prepared"    # waiting for the parents' messages: resolve
+    HEARING = "hearing"      # own State sent: the others' States of this tick (hear)
+    DECIDING = "deciding"    # States in: observation, decide, prepare
+    PARENTS = "parents"      # waiting for the parents' SafeInput/GParam (hear): resolve
     RESOLVED = "resolved"    # safe input sent: sense (the next tick)
 
 
-_ALLOWED = {"sense": (Phase.IDLE, Phase.RESOLVED), "observation": (Phase.SENSED,),
-            "decide": (Phase.SENSED,), "prepare": (Phase.SENSED,), "resolve": (Phase.PREPARED,)}
+# the first of observation / decide / prepare ends the hearing of States (`states_in`)
+_ALLOWED = {"sense": (Phase.IDLE, Phase.RESOLVED), "hear State": (Phase.HEARING,),
+            "states_in": (Phase.HEARING,),
+            "observation": (Phase.HEARING, Phase.DECIDING),
+            "decide": (Phase.HEARING, Phase.DECIDING), "prepare": (Phase.HEARING, Phase.DECIDING),
+            "hear SafeInput": (Phase.PARENTS,), "hear GParam": (Phase.PARENTS,),
+            "resolve": (Phase.PARENTS,)}
 
 
 class ProtocolError(RuntimeError):
@@ -126,7 +139,8 @@ class VehicleCore:
     """One CAV. `shield` is "none", "hss" or "mass"."""
 
     def __init__(self, vid: int, shield_mode: str = "mass", qp: shield.ClarabelQP | None = None,
-                 compute_s: float = 0.0005):
+                 compute_s: float = 0.0005, inbox: chan.Inbox | None = None):
+        """`inbox`: this vehicle's receiver side of the channel (default: a perfect channel)."""
         if shield_mode not in SHIELDS:
             raise ValueError(f"unknown shield {shield_mode!r}; choose one of {', '.join(SHIELDS)}")
         self.id = vid
@@ -151,11 +165,20 @@ class VehicleCore:
         self.diagnostics = Diagnostics()
         self.last_call: tuple | None = None    # (ego, nominal accel, fronts, SafeResult)
         self.phase = Phase.IDLE
+        self.inbox = inbox if inbox is not None else chan.Inbox(
+            chan.Channel(chan.FaultSpec(), 0), vid, DT_S)
 
     def _enter(self, event: str, phase: Phase) -> None:
         if self.phase not in _ALLOWED[event]:
             raise ProtocolError(self.id, event, self.phase)
+        if self.phase is Phase.HEARING and phase is not Phase.HEARING:
+            self._take_due_states()
         self.phase = phase
+
+    @property
+    def decision_due(self) -> bool:
+        """Whether this tick is a decision tick (the policy picks a meta-action)."""
+        return self.tick % TICKS_PER_DECISION == 0
 
     # -- events ------------------------------------------------------------------------------
     def sense(self, tick: int, own: Observed, seen: list[Observed]) -> State:
@@ -168,7 +191,7 @@ class VehicleCore:
                 raise shield.ShieldInputError(f"vehicle {o.id} on unknown lane {o.lane}")
             if not isfinite(o.x + o.y + o.speed):      # inf or NaN in any term propagates
                 raise shield.ShieldInputError(f"non-finite state of vehicle {o.id}")
-        self.phase = Phase.SENSED
+        self.phase = Phase.HEARING
         self.tick = tick
         self.own = own
         if self.targets is None:
@@ -183,8 +206,30 @@ class VehicleCore:
                      x=own.x, y=own.y, heading=own.heading, speed=own.speed, course=own.course,
                      lane=own.lane, hl_action=self.hl_action, target_lane=self._announced_lane())
 
+    def hear(self, msg) -> None:
+        """A validated V2V message of this tick physically received (lockstep and in-process:
+        the channel decides in virtual time whether and when it is usable). States are heard
+        before the tick's decision, parents' SafeInput/GParam after `prepare`."""
+        self._enter(f"hear {type(msg).__name__}", self.phase)
+        if isinstance(msg, State):
+            self.inbox.receive_state(msg)
+        else:
+            arrival = self.inbox.admit(msg, self.tick)
+            if arrival is not None:
+                self.on_message(msg, arrival)
+
+    def states_in(self) -> None:
+        """Every State of this tick that will physically come is heard: the ones the channel
+        lets through by the tick's deadline are used (a late one at a later tick, aged)."""
+        self._enter("states_in", Phase.DECIDING)
+
+    def _take_due_states(self) -> None:
+        for arrival, st in self.inbox.states_due(self.tick):
+            self.on_message(st, arrival)
+
     def on_message(self, msg, arrival: float | None = None) -> None:
-        """A validated V2V message from another CAV, usable now (`arrival`: virtual time)."""
+        """A validated V2V message from another CAV that the channel has admitted, usable now
+        (`arrival`: virtual time; real-time mode and tests hand messages over here)."""
         if msg.sender == self.id:
             return
         if isinstance(msg, State):
@@ -203,7 +248,7 @@ class VehicleCore:
     def observation(self) -> np.ndarray:
         """The policy's (30,) input from this core's knowledge (sensed this tick, plus heard by
         V2V and aged worst case): call after this tick's States are in, before `decide`."""
-        self._enter("observation", Phase.SENSED)
+        self._enter("observation", Phase.DECIDING)
         own = self.own
         aged = []
         for o in self._knowledge().values():
@@ -232,7 +277,7 @@ class VehicleCore:
 
     def decide(self, action: int) -> None:
         """A meta-action from the policy (decision ticks only)."""
-        self._enter("decide", Phase.SENSED)
+        self._enter("decide", Phase.DECIDING)
         own = self.own
         self.hl_action = int(action)
         self.targets = control.apply_meta_action(self.targets, int(action), own.x, own.y,
@@ -257,7 +302,7 @@ class VehicleCore:
     # -- computation -------------------------------------------------------------------------
     def prepare(self) -> tuple[int, ...]:
         """Nominal command, lane-change permission, fronts and parents. Returns the parents."""
-        self._enter("prepare", Phase.PREPARED)
+        self._enter("prepare", Phase.PARENTS)
         own, t = self.own, self.targets
         if self.held_speed is not None:
             t = control.Targets(t.lane, self.held_speed)

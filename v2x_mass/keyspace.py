@@ -1,0 +1,65 @@
+"""The key space of a run (DESIGN §7): every key is built and parsed here, nowhere else.
+
+    v2x/<run>/<vehicle>/<kind>                V2V; kind: a V2V struct tag (state, safe_input,
+                                              gparam)
+    v2x/<run>/world/sense                     the world's SenseBatch of a tick
+    v2x/<run>/world/control                   episode control (start, end, shutdown)
+    v2x/<run>/world/<command|ready|report>/<sender>
+    v2x/<run>/alive/<vehicle>                 liveliness tokens
+"""
+
+from __future__ import annotations
+
+ROOT = "v2x"
+WORLD = "world"
+ALIVE = "alive"
+ANY = "*"
+
+
+def key(run: str, *parts) -> str:
+    """`v2x/<run>/<parts...>` (parts may be `ANY`, a chunk wildcard)."""
+    return "/".join((ROOT, run) + tuple(str(p) for p in parts))
+
+
+def world(run: str, *parts) -> str:
+    """A world-link key: `v2x/<run>/world/<parts...>`."""
+    return key(run, WORLD, *parts)
+
+
+def v2v(run: str, vehicle, kind: str) -> str:
+    """A V2V key: `v2x/<run>/<vehicle>/<kind>` (vehicle may be `ANY`)."""
+    return key(run, vehicle, kind)
+
+
+def alive(run: str, vehicle) -> str:
+    """A liveliness token key (vehicle may be `ANY`)."""
+    return key(run, ALIVE, vehicle)
+
+
+def everything(run: str) -> str:
+    """The key expression of every key of a run."""
+    return key(run, "**")
+
+
+def tail(k: str) -> str:
+    """The part of a key after `v2x/<run>/`."""
+    return k.split("/", 2)[2] if k.count("/") >= 2 else ""
+
+
+def v2v_parts(k: str) -> tuple[int, str] | None:
+    """(sender, kind) of a V2V key, or None if `k` is not one (the kind is not checked)."""
+    parts = k.split("/")
+    if len(parts) != 4 or parts[0] != ROOT or not parts[2].isdigit():
+        return None
+    return int(parts[2]), parts[3]
+
+
+def last_chunk(k: str) -> str:
+    """The last chunk: the sender of a world key, the vehicle of a liveliness token."""
+    return k.rsplit("/", 1)[-1]
+
+
+def vehicle_of_token(k: str) -> int | None:
+    """The vehicle of a liveliness token key, or None."""
+    last = last_chunk(k)
+    return int(last) if last.isdigit() else None

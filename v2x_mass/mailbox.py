@@ -1,0 +1,187 @@
+"""The validated messages of one run in one process, with the waits of its drivers.
+
+Shared by the agents of one process and used by the world process: V2V samples are decoded,
+validated (schema, sender, signature, sequence, replay window) and kept by (kind, sender, tick);
+world messages (sensing, episode control) by their kind. Bad messages are rejected, counted by
+reason and logged once; nothing here raises on bad input.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import Counter
+
+from . import keyspace
+from . import messages as m
+from .security import TICK_WINDOW
+
+log = logging.getLogger("v2x_mass.agent")
+
+
+def _expire(fut: asyncio.Future) -> None:
+    if not fut.done():
+        fut.set_result(False)
+
+
+class Mailbox:
+    """Validated messages of one run, with waiters; shared by the agents of one process.
+
+    Two kinds of waits: `wait_messages(keys)` for V2V messages (indexed by key: an arrival wakes
+    only the waits that named it, so a tick costs O(messages), not O(messages x waits)), and
+    `wait(predicate)` for anything else (re-checked on world messages and liveliness changes).
+    """
+
+    def __init__(self, run: str, local: frozenset[int] = frozenset(), verifier=None):
+        self.run = run
+        self.local = local       # vehicles hosted by this process: their messages come in-memory
+        self.verifier = verifier  # security.Verifier, or None for an unauthenticated run
+        self.episode = -1
+        self.tick = 0            # newest tick the world has sensed for us
+        self.v2v: dict[tuple[str, int, int], object] = {}   # (kind, sender, tick) -> msg
+        self.received_at: dict[tuple[str, int, int], float] = {}   # wall time of receipt
+        self.world: dict[tuple, object] = {}
+        self.dead: set[int] = set()
+        self.rejected: Counter = Counter()
+        self._last_seq: dict[tuple[str, int], int] = {}
+        self._logged: set[str] = set()
+        self._waiters: list[tuple] = []
+        self._by_key: dict[tuple[str, int, int], list] = {}   # key -> [(pending keys, future)]
+
+    def reject(self, reason: str, detail: str = "") -> None:
+        self.rejected[reason] += 1
+        if reason not in self._logged:
+            self._logged.add(reason)
+            log.warning("rejected message (%s) %s", reason, detail)
+
+    def on_bus(self, key: str, payload: bytes) -> None:
+        """A V2V sample from the bus; our own vehicles' messages are handed over in memory."""
+        v2v = keyspace.v2v_parts(key)
+        if v2v is not None and v2v[0] in self.local:
+            return
+        certified = None
+        if self.verifier is not None:
+            from .security import RejectedMessage
+            try:
+                certified, payload = self.verifier.unwrap(payload, self.episode)
+            except RejectedMessage as e:
+                return self.reject(e.reason, key)
+        self.on_v2v(key, payload, certified)
+
+    def on_v2v(self, key: str, payload: bytes, certified: int | None = None) -> None:
+        v2v = keyspace.v2v_parts(key)
+        cls = None if v2v is None else m.V2V_KINDS.get(v2v[1])
+        if cls is None:
+            return self.reject("bad-key", key)
+        sender, kind = v2v
+        try:
+            msg = m.decode(payload)
+        except m.MessageError as e:
+            return self.reject(e.reason, key)
+        if not isinstance(msg, cls):
+            return self.reject("kind-mismatch", key)
+        if msg.sender != sender:
+            return self.reject("sender-mismatch", key)
+        if certified is not None and certified != msg.sender:
+            return self.reject("sender-not-certified", key)
+        if self.verifier is not None and msg.tick < self.tick - TICK_WINDOW:
+            return self.reject("replay", key)
+        last = self._last_seq.get((kind, sender), -1)
+        if msg.seq <= last:
+            return self.reject("stale-seq", key)
+        self._last_seq[(kind, sender)] = msg.seq
+        self.store(kind, msg)
+
+    def store(self, kind: str, msg) -> None:
+        """Keep a valid V2V message (a co-hosted vehicle's comes here directly) and wake the
+        waits that named it."""
+        k = (kind, msg.sender, msg.tick)
+        self.v2v[k] = msg
+        self.received_at[k] = time.time()
+        self._arrived(k)
+
+    def _arrived(self, k: tuple) -> None:
+        for pending, fut in self._by_key.pop(k, ()):
+            pending.discard(k)
+            if not pending and not fut.done():
+                fut.set_result(True)
+
+    def on_world(self, key: str, payload: bytes) -> None:
+        try:
+            msg = m.decode_world(payload)
+        except m.MessageError as e:
+            return self.reject(e.reason, key)
+        if isinstance(msg, m.SenseBatch):
+            self.tick = max(self.tick, msg.tick)
+            for sense in m.senses_of(msg, self.local):
+                self.world[("sense", sense.vehicle, sense.tick)] = sense
+        elif isinstance(msg, (m.EpisodeStart, m.EpisodeEnd, m.Shutdown)):
+            if isinstance(msg, m.EpisodeStart):    # a new episode: ticks and seqs restart
+                self.episode = msg.episode
+                self.tick = 0
+                self._last_seq.clear()
+                self.v2v.clear()
+                self._by_key.clear()
+                self.world = {k: v for k, v in self.world.items() if k[0] != "sense"}
+            self.world[("control",)] = msg
+            self.world.setdefault(("controls",), []).append(msg)
+        self.notify()
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        vid = keyspace.vehicle_of_token(key)
+        if vid is None:
+            return
+        if alive:
+            self.dead.discard(vid)
+        else:
+            self.dead.add(vid)
+            for k in [k for k in self._by_key if k[1] == vid]:    # a dead sender: wait no more
+                self._arrived(k)
+        self.notify()
+
+    def notify(self) -> None:
+        """Re-check the predicate waits (after a change they may depend on)."""
+        still = []
+        for pred, fut in self._waiters:
+            if fut.done():
+                continue
+            if pred():
+                fut.set_result(True)
+            else:
+                still.append((pred, fut))
+        self._waiters = still
+
+    @staticmethod
+    async def _within(fut: asyncio.Future, timeout: float) -> bool:
+        handle = asyncio.get_running_loop().call_later(timeout, _expire, fut)
+        try:
+            return await fut
+        finally:
+            handle.cancel()
+
+    async def wait(self, pred, timeout: float) -> bool:
+        """Until `pred()` holds (True) or `timeout` seconds passed (False)."""
+        if pred():
+            return True
+        fut = asyncio.get_running_loop().create_future()
+        self._waiters.append((pred, fut))
+        return await self._within(fut, timeout)
+
+    async def wait_messages(self, keys, timeout: float) -> bool:
+        """Until every V2V message `(kind, sender, tick)` in `keys` is in, or its sender is dead
+        (True), or `timeout` seconds passed (False)."""
+        pending = {k for k in keys if k not in self.v2v and k[1] not in self.dead}
+        if not pending:
+            return True
+        fut = asyncio.get_running_loop().create_future()
+        entry = (pending, fut)
+        for k in pending:
+            self._by_key.setdefault(k, []).append(entry)
+        return await self._within(fut, timeout)
+
+    def forget_before(self, tick: int) -> None:
+        self.v2v = {k: v for k, v in self.v2v.items() if k[2] >= tick - 1}
+        self.received_at = {k: v for k, v in self.received_at.items() if k[2] >= tick - 1}
+        self._by_key = {k: v for k, v in self._by_key.items() if k[2] >= tick - 1}
+        self.world = {k: v for k, v in self.world.items() if k[0] != "sense" or k[2] >= tick}
