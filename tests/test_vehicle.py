@@ -135,3 +135,28 @@ def test_a_bad_sensing_leaves_the_phase_unchanged():
     with pytest.raises(shield.ShieldInputError):
         core.sense(0, _obs(1, float("nan")), [])
     assert core.phase is Phase.IDLE
+
+
+def test_a_parent_is_used_cooperatively_only_after_a_quiet_second():
+    """MASS degrades to HSS on a flaky link: after a tick with the parent's input missing, the
+    follower treats that parent worst case for LINK_QUIET_TICKS ticks even when its messages
+    come, then cooperates again."""
+    from v2x_mass.vehicle import LINK_QUIET_TICKS
+    leader, follower = VehicleCore(1, "mass"), VehicleCore(2, "mass")
+    coop = []
+    for tick in range(40):
+        a, b = _obs(1, 360.0 + 20.0 * tick / 15), _obs(2, 330.0 + 20.0 * tick / 15)
+        st1, st2 = leader.sense(tick, a, [b]), follower.sense(tick, b, [a])
+        leader.hear(st2)
+        follower.hear(st1)
+        leader.prepare()
+        _, si, gp = leader.resolve()
+        assert follower.prepare() == (1,)
+        if tick != 10:                      # the only loss
+            follower.hear(si)
+            follower.hear(gp)
+        follower.resolve()
+        coop.append(follower.diagnostics.cooperative[1])
+    assert all(coop[:10])
+    assert not any(coop[10:11 + LINK_QUIET_TICKS])
+    assert all(coop[11 + LINK_QUIET_TICKS:])

@@ -83,6 +83,8 @@ MUTANTS = (
            "        elif msg.tick == self.tick:", "        else:"),
     Mutant("overlap-window-narrowed", "v2x_mass/vehicle.py",
            "+ LATERAL_MARGIN_M + reach", "- LATERAL_MARGIN_M + reach"),
+    Mutant("flaky-parents-trusted", "v2x_mass/vehicle.py",
+           "if j not in last or now - last[j] > quiet", "if True", safety=False),
     # topology.py
     Mutant("nearest-ahead-is-farthest", "v2x_mass/topology.py",
            "if best is None or ahead(best, o):", "if best is None or ahead(o, best):"),

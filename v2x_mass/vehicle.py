@@ -43,6 +43,7 @@ AGED_LATERAL_SHARE = math.sin(math.pi / 4)   # the lane controller's heading-com
 OBSTACLE_ID = -1
 VIRTUAL_ID = -3
 INTENT_MAX_AGE_TICKS = 3             # one decision: a request is renewed at every decision
+LINK_QUIET_TICKS = 15                # cooperate with a parent 1 s after its last missing message
 OBSTACLE_STOP_KEY = "obstacle-stop"   # the obstacle's second (optional) row in a front list
 
 
@@ -160,6 +161,7 @@ class VehicleCore:
         self.inputs: dict[int, SafeInput] = {}
         self.gparams: dict[int, GParam] = {}
         self.plan: Plan | None = None
+        self.last_miss: dict[int, int] = {}      # parent -> last tick its messages were missing
         self.held_speed: float | None = None    # a scripted driver's target speed [m/s]
         self.requested_lane: int | None = None  # the policy's lane-change request, if any
         self.diagnostics = Diagnostics()
@@ -340,7 +342,8 @@ class VehicleCore:
             self.diagnostics = Diagnostics(lane_change=p.lane_change)
         else:
             ego = shield.Ego(own.x, own.y, own.heading, own.speed, p.g, own.length, own.width)
-            fronts = [self._front(o, role, optional, gap, p.parents)
+            coop = self._reliable_parents(p.parents)
+            fronts = [self._front(o, role, optional, gap, coop)
                       for o, role, optional, gap in p.fronts]
             r = shield.safe_input(ego, p.accel, fronts, self.qp)
             self.last_call = (ego, p.accel, fronts, r)
@@ -349,16 +352,29 @@ class VehicleCore:
                                            r.fallback, p.lane_change,
                                            tuple(f.id for f in fronts if f.role == "yield"))
         t = self.tick * DT_S
-        used = [self.arrival[j] for j in p.parents
-                if j in self.arrival and j in self.inputs and j in self.gparams]
         if self.shield != "none":
+            used = [self.arrival[j] for j in coop
+                    if j in self.arrival and j in self.inputs and j in self.gparams]
             t = max([t] + used) + self.compute_s
+            for j in p.parents:
+                if j not in self.inputs or j not in self.gparams:
+                    self.last_miss[j] = self.tick
         si = SafeInput(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t,
                        accel=accel, next_speed=next_speed, steering=p.steering)
         gp = GParam(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t, g=p.g)
         return (accel, p.steering), si, gp
 
     # -- helpers -----------------------------------------------------------------------------
+    def _reliable_parents(self, parents: tuple[int, ...]) -> tuple[int, ...]:
+        """The parents whose SafeInput/GParam MASS may use: those none of whose messages were
+        missing (lost or late) in the last `LINK_QUIET_TICKS` ticks. A follower that closed up
+        on a cooperative parent must brake hard whenever that parent's input goes missing; on a
+        flaky link it keeps HSS's worst-case gap instead (MASS degrades to HSS) until the link
+        has been quiet for a second. At drop=0.05..0.5 this turns MASS from slower than HSS to
+        faster (README, "Cooperation")."""
+        last, quiet, now = self.last_miss, LINK_QUIET_TICKS, self.tick
+        return tuple(j for j in parents if j not in last or now - last[j] > quiet)
+
     def _next_seq(self) -> int:
         self.seq += 1
         return self.seq
