@@ -104,7 +104,7 @@ class MergeParallelEnv(ParallelEnv):
         if self._renderer is None:
             from .render import Renderer
             self._renderer = Renderer()
-        return self._renderer.frame(self.episode.world)
+        return self._renderer.frame(self.episode.world, self.episode.cores)
 
     def close(self):
         if self._renderer is not None:

@@ -2,8 +2,8 @@
 
 A highway-env `Road` is built from `v2x_mass.roadmap` (StraightLane / SineLane with the same
 geometry) and mirrored each frame from the world's arrays; highway-env's `rgb_array` renderer
-draws it (SDL offscreen driver; the `dummy` driver gives black frames). CAVs are green, HDVs
-blue, crashed vehicles red, the obstacle yellow.
+draws it (SDL offscreen driver; the `dummy` driver gives black frames); Pillow adds the labels,
+the banner and the legend. Colours by role (`COLOURS`).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from v2x_mass import roadmap
+from v2x_mass.dynamics import DT_S
 
 
 def build_highway_road(np_random=None):
@@ -41,27 +42,69 @@ def build_highway_road(np_random=None):
     return road
 
 
-class Renderer:
-    """Draws frames of a World with highway-env's viewer."""
+# colours by role [RGB]; a shield that brakes or yields overrides the role
+COLOURS = {"main-lane CAV": (60, 120, 230), "ramp CAV": (245, 150, 40), "HDV": (150, 150, 150),
+           "shield braking hard": (205, 40, 205), "yielding": (30, 200, 200),
+           "crashed": (230, 40, 40), "obstacle": (235, 200, 30)}
+WIDE_SCALING = 2.0            # [px/m]: 1600 px show 800 m around the CAVs
+CLOSE_SCALING = 7.0           # [px/m]: 1600 px show ~230 m around the merge section
+CLOSE_CENTRE_M = (380.0, 5.0)
+BANNER_PX, LEGEND_PX = 34, 30
+WIDE_PX, CLOSE_PX = 80, 170   # rows kept of each view (around the road)
 
-    def __init__(self, width: int = 1600, height: int = 200, scaling: float = 3.0):
+
+def role(world, i: int, core=None) -> str:
+    """The colour key of vehicle i (`core`: its vehicle core, for the shield's state)."""
+    if world.crashed[i]:
+        return "crashed"
+    if not world.is_cav[i]:
+        return "HDV"
+    if core is not None:
+        d = core.diagnostics
+        if d.fallback is not None:
+            return "shield braking hard"
+        if d.counts().get("yield_binding"):
+            return "yielding"
+    return "ramp CAV" if int(world.lane[i]) in roadmap.RAMP_LANES else "main-lane CAV"
+
+
+class Renderer:
+    """Frames of a World drawn by highway-env's viewer: a banner (time and live metrics), a wide
+    view following the CAVs, a close view of the merge section with each vehicle's id and speed,
+    and a colour legend."""
+
+    def __init__(self, width: int = 1600, height: int = 200):
         os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
         if os.environ.get("SDL_VIDEODRIVER") == "dummy":
             os.environ["SDL_VIDEODRIVER"] = "offscreen"
         import gymnasium as gym
         import highway_env  # noqa: F401  (registers the envs)
 
+        self.width, self.height = width, height
         self.env = gym.make("merge-v0", render_mode="rgb_array",
                             config={"screen_width": width, "screen_height": height,
-                                    "scaling": scaling, "centering_position": [0.5, 0.5]})
+                                    "scaling": WIDE_SCALING, "centering_position": [0.5, 0.5]})
         self.env.reset(seed=0)
         self.u = self.env.unwrapped
         self.u.road = build_highway_road()
         self._vehicles = None
+        from PIL import ImageFont
+        self.font = ImageFont.load_default(size=13)
+        self.big = ImageFont.load_default(size=17)
 
-    def frame(self, world) -> np.ndarray:
+    def _view(self, centre, scaling: float) -> tuple[np.ndarray, object]:
+        u = self.u
+        if u.viewer is None:
+            self.env.render()          # creates the viewer
+        u.viewer.sim_surface.scaling = scaling
+        u.viewer.observer_vehicle = SimpleNamespace(position=np.array(centre))
+        return self.env.render(), u.viewer.sim_surface
+
+    def frame(self, world, cores: dict | None = None) -> np.ndarray:
+        """One RGB frame of `world` (`cores`: the vehicle cores, to mark braking and yielding)."""
         from highway_env.vehicle.behavior import IDMVehicle
         from highway_env.vehicle.controller import MDPVehicle
+        from PIL import Image, ImageDraw
 
         u = self.u
         if self._vehicles is None:
@@ -72,16 +115,45 @@ class Renderer:
                 self._vehicles.append(v)
             u.road.vehicles = list(self._vehicles)
             u.controlled_vehicles = [self._vehicles[i] for i in world.cav_ids]
+        roles = [role(world, i, (cores or {}).get(i)) for i in range(world.n)]
         for i, v in enumerate(self._vehicles):
             v.position = np.array([world.x[i], world.y[i]])
             v.heading = float(world.heading[i])
             v.speed = float(world.speed[i])
             v.crashed = bool(world.crashed[i])
-        centre = float(np.clip(np.mean(world.x[world.is_cav]), 260.0, 1200.0))
-        if u.viewer is None:
-            self.env.render()          # creates the viewer
-        u.viewer.observer_vehicle = SimpleNamespace(position=np.array([centre, 5.0]))
-        return self.env.render()
+            v.color = COLOURS[roles[i]]
+        cavs = world.is_cav
+        centre = float(np.clip(np.mean(world.x[cavs]), 400.0, 1100.0))
+        wide, _ = self._view((centre, 5.0), WIDE_SCALING)
+        close, surface = self._view(CLOSE_CENTRE_M, CLOSE_SCALING)
+        top_w, top_c = (self.height - WIDE_PX) // 2, (self.height - CLOSE_PX) // 2
+        close_img = Image.fromarray(close[top_c:top_c + CLOSE_PX])
+        draw = ImageDraw.Draw(close_img)
+        for i in range(world.n):
+            px, py = surface.pos2pix(float(world.x[i]), float(world.y[i]))
+            if 0 <= px < self.width:
+                draw.text((px - 14, py - top_c - 24), f"{i}: {world.speed[i]:.1f}",
+                          fill=(255, 255, 255), font=self.font)
+        out = Image.new("RGB", (self.width, BANNER_PX + WIDE_PX + CLOSE_PX + LEGEND_PX), "white")
+        banner = ImageDraw.Draw(out)
+        from .metrics import headways
+        h = headways(world)
+        v = world.speed[np.asarray(world.cav_ids)]
+        banner.text((8, 8), f"t = {world.tick * DT_S:5.1f} s   tick {world.tick:3d}   CAV speed "
+                    f"{v.mean():4.1f} m/s   merged {world.merge_percent():5.1f} %   min time "
+                    f"headway now {h.min():.2f} s   crashed {int(world.crashed.sum())}",
+                    fill=(0, 0, 0), font=self.big)
+        out.paste(Image.fromarray(wide[top_w:top_w + WIDE_PX]), (0, BANNER_PX))
+        out.paste(close_img, (0, BANNER_PX + WIDE_PX))
+        x = 8
+        y = BANNER_PX + WIDE_PX + CLOSE_PX + 7
+        for name, colour in COLOURS.items():
+            banner.rectangle((x, y, x + 22, y + 14), fill=colour)
+            banner.text((x + 28, y), name, fill=(0, 0, 0), font=self.font)
+            x += 40 + int(banner.textlength(name, font=self.font))
+        banner.text((x + 20, y), "close view: id and speed [m/s]", fill=(0, 0, 0),
+                    font=self.font)
+        return np.asarray(out)
 
     def close(self) -> None:
         self.env.close()

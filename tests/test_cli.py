@@ -120,3 +120,35 @@ def test_table_of_a_short_training_run(tmp_path):
     p = run("table", "--runs", str(tmp_path), "--episodes", "1", "--workers", "1")
     assert p.returncode == 0, p.stderr
     assert (tmp_path / "learning-over-seeds.png").is_file()
+
+
+def test_record_without_a_router_stops_on_ctrl_c_and_writes_nothing(tmp_path):
+    """It once ignored Ctrl-C for 30 s (a blocking retry inside the event loop), printed a Zenoh
+    error with a Rust source path and left a stub recording."""
+    import signal
+    import time
+    out = tmp_path / "r.mcap"
+    p = subprocess.Popen(CLI + ["record", "--run", "x", "--connect", "tcp/127.0.0.1:1", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.5)
+    t0 = time.monotonic()
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=20)
+    assert time.monotonic() - t0 < 3.0
+    assert p.returncode == 130 and err.strip() == "v2x-mass: interrupted", err
+    assert not out.exists()
+
+
+def test_an_unreachable_router_is_one_line_without_zenoh_internals():
+    import asyncio
+
+    from v2x_mass.transport import ZenohBus
+
+    async def main():
+        return await ZenohBus.open(connect=["tcp/127.0.0.1:1"], mode="client",
+                                   connect_timeout_s=0.5)
+    with pytest.raises(ConnectionError) as e:
+        asyncio.run(main())
+    text = str(e.value)
+    assert "no Zenoh router reachable at tcp/127.0.0.1:1 within 0.5 s" in text
+    assert ".rs" not in text and "cargo" not in text and "\n" not in text

@@ -4,6 +4,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 CLI = [sys.executable, "-m", "tools.cli"]
 
 
@@ -32,3 +34,11 @@ def test_bad_grid_is_one_line(tmp_path):
         p = subprocess.run(CLI + ["faults", "--grid", grid, "--out", str(tmp_path)],
                            capture_output=True, text=True, timeout=60)
         assert p.returncode == 2 and "bad --grid" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_heatmap_colours_do_not_stretch_noise():
+    from tools.faults import colour_limits
+    assert colour_limits([25.01, 25.05], 2.0, 0.0, None) == pytest.approx((24.03, 26.03))
+    assert colour_limits([99.5, 100.0], 10.0, 0.0, 100.0) == (90.0, 100.0)
+    assert colour_limits([10.0, 20.0], 2.0, 0.0, None) == (10.0, 20.0)     # a real spread
+    assert colour_limits([None, float("nan")], 1.0, 0.0, 1.0) == (0.0, 1.0)

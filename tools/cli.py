@@ -358,17 +358,60 @@ def _document(parser: argparse.ArgumentParser) -> None:
             action.help += " (required)"
 
 
-def _progress(total: int, label: str, enabled: bool):
+class _PlainProgress:
+    """Progress for a stderr that is not a terminal: a plain line at every tenth of the work
+    (and nothing for work of fewer than 10 steps), with rich's add_task/advance/update calls."""
+
+    def __init__(self, label: str):
+        self.label, self.total, self.done, self.shown = label, 0, 0, 0
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def add_task(self, _description, total: int = 0):
+        self.total = total or 0
+        return 0
+
+    def update(self, _task, completed: int | None = None, total: int | None = None, **_):
+        if total is not None:
+            self.total = total
+        if completed is not None:
+            self.done = completed
+        self._say()
+
+    def advance(self, _task, n: int = 1):
+        self.done += n
+        self._say()
+
+    def _say(self):
+        if self.total < 10:
+            return
+        tenth = min(10, self.done * 10 // self.total)
+        if tenth > self.shown:
+            self.shown = tenth
+            print(f"{self.label}: {self.done}/{self.total} ({tenth * 10} %)", file=sys.stderr,
+                  flush=True)
+
+
+def _progress(total: int, label: str, enabled: bool, unit: str = ""):
+    """A rich progress bar on a terminal; plain lines every 10 % otherwise (`enabled` False:
+    nothing at all)."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
     from rich.console import Console
 
-    return Progress(TextColumn(label), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                    TimeRemainingColumn(), console=Console(stderr=True), disable=not enabled,
-                    transient=True)
+    if enabled and not sys.stderr.isatty():
+        return _PlainProgress(f"{label} {unit}".strip())
+    return Progress(TextColumn(label), BarColumn(),
+                    TextColumn("{task.completed}/{task.total} " + unit), TimeRemainingColumn(),
+                    console=Console(stderr=True), disable=not enabled, transient=True)
 
 
 def cmd_simulate(args) -> int:
     from simulator.render import Renderer, write_video
+    from v2x_mass.dynamics import TICKS_PER_EPISODE
     from simulator.runner import run_episode
     from simulator.metrics import summarise
     from v2x_mass.policy import make_policy
@@ -376,25 +419,31 @@ def cmd_simulate(args) -> int:
     config = _config(args)
     policy = make_policy(args.policy)
     episodes = []
-    show = args.episodes > 3 and sys.stderr.isatty()
     frames: list = []
     renderer = Renderer() if args.video else None
-    with _progress(args.episodes, "simulate", show) as prog:
-        task = prog.add_task("simulate", total=args.episodes)
+    total = args.episodes * TICKS_PER_EPISODE
+    with _progress(total, "simulate", True, "ticks") as prog:
+        task = prog.add_task("simulate", total=total)
         for k in range(args.episodes):
-            hook = None
-            if renderer is not None and k == 0:
-                hook = lambda ep: frames.append(renderer.frame(ep.world))  # noqa: E731
+            record = renderer is not None and k == 0
+
+            def hook(ep):
+                prog.advance(task)
+                if record:
+                    frames.append(renderer.frame(ep.world, ep.cores))
             episodes.append(run_episode(args.seed + k, config, policy, hook))
-            prog.advance(task)
+            prog.update(task, completed=(k + 1) * TICKS_PER_EPISODE)   # an episode ended early
     if renderer is not None:
         write_video(args.video, frames)
         renderer.close()
-    doc = {"episodes": [e.to_dict() for e in episodes], "summary": summarise(episodes)}
+    doc = {"episodes": [e.to_dict() for e in episodes], "summary": summarise(episodes),
+           "files": [args.video] if args.video else []}
     if args.json:
         print(json.dumps(doc))
     else:
         _print_table(doc, f"simulate {_what(args)}")
+        if args.video:
+            print(f"wrote {args.video} ({len(frames)} frames, the first episode)")
     return 0
 
 
@@ -498,7 +547,7 @@ def cmd_compare(args) -> int:
     args.traffic, args.mixed, args.shield = "dense", False, args.a
     config = _config(args)            # validates --faults and --sensing-range
     seeds = [args.seed + k for k in range(args.episodes)]
-    with _progress(2 * len(seeds), "compare", sys.stderr.isatty()) as prog:
+    with _progress(2 * len(seeds), "compare", True, "episodes") as prog:
         task = prog.add_task("compare", total=2 * len(seeds))
         doc = compare(args.a, args.b, args.policy, seeds, config.faults.text,
                       config.sensing_range, workers=args.workers,
@@ -600,15 +649,18 @@ def cmd_run(args) -> int:
         from v2x_mass.policy import best_bundled
         args.policy = best_bundled()
     seeds = [args.seed + k for k in range(args.episodes)]
-    with _progress(len(seeds), "run", sys.stderr.isatty()) as prog:
+    with _progress(len(seeds), "run", True, "episodes") as prog:
         task = prog.add_task("run", total=len(seeds))
         doc = rt.local_run(config, args.policy, seeds, args.processes, args.agents_per_process,
                            timeout_s=args.timeout, secure=not args.insecure,
                            realtime=args.mode == "realtime", record=args.record,
                            progress=lambda: prog.advance(task))
     rtm = doc["runtime"]
+    doc["files"] = [args.record] if args.record else []
     _emit(doc, args, f"run {_what(args)} mode={args.mode} agents={rtm['agents']} "
                      f"processes={rtm['processes']}")
+    if args.record and not args.json:
+        print(f"wrote {args.record} (every message of the run; `v2x-mass inspect` it)")
     return 0
 
 
@@ -710,8 +762,7 @@ def cmd_train(args) -> int:
     faults, rng = _awareness(args)
     config = TrainConfig(controller=args.controller, seed=args.seed, episodes=args.episodes,
                          faults=faults.text, sensing_range=rng)
-    show = sys.stderr.isatty()
-    with _progress(args.episodes, f"train {args.controller}", show) as prog:
+    with _progress(args.episodes, f"train {args.controller}", True, "episodes") as prog:
         task = prog.add_task("train", total=args.episodes)
 
         def hook(done, row):
@@ -819,7 +870,7 @@ def cmd_faults(args) -> int:
     except (faults.GridError, channel.FaultSpecError, ValueError) as e:
         raise CliError(f"bad --grid: {e}") from None
     out = Path(args.out)
-    with _progress(1, "faults", sys.stderr.isatty()) as prog:
+    with _progress(1, "faults", True, "episodes") as prog:
         task = prog.add_task("faults", total=1)
         rows = faults.sweep(axes, shield, policy, args.episodes, args.seed, args.workers, out,
                             lambda done, total: prog.update(task, completed=done, total=total))
@@ -837,10 +888,15 @@ def cmd_faults(args) -> int:
         (out / "distributed.json").write_text(json.dumps(checks, indent=1))
         if not all(c["digests_equal"] for c in checks):
             raise CliError(f"distributed spot check differs from in-process: {checks}")
+    names = ("results.csv", "results.json", "summary.md", "heatmap.png", "curves.png",
+             "distributed.json")
+    files = [str(out / n) for n in names if (out / n).exists()] + [str(out / "cells") + "/"]
     if args.json:
-        print(json.dumps({"out": str(out), "cells": len(rows), "distributed": checks}))
+        print(json.dumps({"out": str(out), "cells": len(rows), "distributed": checks,
+                          "files": files}))
     else:
         print((out / "summary.md").read_text())
+        print(f"wrote {', '.join(files)}")
     return 0
 
 

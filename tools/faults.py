@@ -172,6 +172,29 @@ def write_outputs(axes, rows, out: Path, shield, policy, episodes, seed) -> None
     (out / "summary.md").write_text("\n".join(lines) + "\n")
 
 
+# the smallest colour range per heatmap metric, so that noise is not stretched over the full
+# colour scale (a 0.04 m/s spread stays one colour), and the metric's natural bounds
+HEATMAP_SCALES = {"speed_mps": (2.0, 0.0, None), "merge_percent": (10.0, 0.0, 100.0),
+                  "min_headway_tick_s": (0.5, None, None), "cooperation_rate": (1.0, 0.0, 1.0)}
+
+
+def colour_limits(values, min_span: float, lo: float | None, hi: float | None):
+    """(vmin, vmax) spanning the finite `values`, widened around their middle to `min_span`
+    and kept within the bounds [lo, hi] (None: unbounded)."""
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return (lo if lo is not None else 0.0), (hi if hi is not None else 1.0)
+    a, b = float(v.min()), float(v.max())
+    if b - a < min_span:
+        mid = (a + b) / 2
+        a, b = mid - min_span / 2, mid + min_span / 2
+        if lo is not None and a < lo:
+            a, b = lo, lo + min_span
+        if hi is not None and b > hi:
+            a, b = hi - min_span, hi
+    return a, b
+
+
 def plot(axes, rows, out: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -188,7 +211,9 @@ def plot(axes, rows, out: Path) -> None:
                 if all(r[a] == v[0] for a, v in axes[2:]):
                     val = r[key]
                     grid[yv.index(r[ya]), xv.index(r[xa])] = np.nan if val is None else val
-            im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+            vmin, vmax = colour_limits(grid.ravel(), *HEATMAP_SCALES[key])
+            im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis", vmin=vmin,
+                           vmax=vmax)
             ax.set_xticks(range(len(xv)), xv)
             ax.set_yticks(range(len(yv)), yv)
             ax.set_xlabel(xa)
@@ -196,7 +221,9 @@ def plot(axes, rows, out: Path) -> None:
             ax.set_title(label)
             for (yi, xi), val in np.ndenumerate(grid):
                 if not np.isnan(val):
-                    ax.text(xi, yi, f"{val:.2f}", ha="center", va="center", color="w", fontsize=7)
+                    dark = (val - vmin) < 0.6 * (vmax - vmin)      # viridis: dark at the bottom
+                    ax.text(xi, yi, f"{val:.2f}", ha="center", va="center",
+                            color="w" if dark else "k", fontsize=7)
             fig.colorbar(im, ax=ax)
         fig.tight_layout()
         fig.savefig(out / "heatmap.png", dpi=100)

@@ -158,7 +158,7 @@ async def agents_main(run_id: str, vehicles: list[int], listen: list[str], conne
     from v2x_mass.agent import AgentProcess
     from v2x_mass.transport import ZenohBus
 
-    bus = ZenohBus(listen=listen, connect=connect, mode="client")
+    bus = await ZenohBus.open(listen=listen, connect=connect, mode="client")
     try:
         agent = AgentProcess(bus, run_id, vehicles, timeout_s, keys)
         await agent.serve()
@@ -190,8 +190,8 @@ async def record_main(run_id: str, connect: list[str], path: str) -> int:
     from tools.record import Recorder, classify
     from v2x_mass.transport import ZenohBus
 
+    bus = await ZenohBus.open(connect=connect, mode="client")   # before any file is written
     recorder = Recorder(path, {"run": run_id})
-    bus = ZenohBus(connect=connect, mode="client")
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

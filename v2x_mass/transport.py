@@ -54,6 +54,15 @@ def key_matches(keyexpr: str, key: str) -> bool:
     return match(0, 0)
 
 
+def _session_error(mode: str, listen, connect, error, waited_s: float) -> str:
+    """One line for a session that would not open (Zenoh's text without its Rust source path)."""
+    if mode == "client":
+        return (f"no Zenoh router reachable at {', '.join(connect) or '(no --connect)'} within "
+                f"{waited_s:g} s (start the world or `v2x-mass router` first, or check --connect)")
+    why = str(error).split(" at /")[0].strip().rstrip("!") if error is not None else "failed"
+    return f"cannot open a Zenoh {mode} session on {', '.join(listen) or '(no endpoint)'}: {why}"
+
+
 def zenoh_config(listen=(), connect=(), mode: str = "peer"):
     import zenoh
 
@@ -82,12 +91,28 @@ class ZenohBus:
                 break
             except zenoh.ZError as e:
                 if mode != "client" or time.monotonic() > deadline:
-                    raise ConnectionError(f"cannot open a Zenoh {mode} session ({e})") from None
+                    raise ConnectionError(_session_error(mode, listen, connect, e,
+                                                         connect_timeout_s)) from None
                 time.sleep(0.2)
         self._pubs: dict[str, object] = {}
         self.express = express          # no batching: a tick's messages are latency-bound
         self._entities: list = []
         self._closed = False
+
+    @classmethod
+    async def open(cls, listen=(), connect=(), mode: str = "peer",
+                   connect_timeout_s: float = 30.0, **kwargs) -> "ZenohBus":
+        """A session opened without blocking the event loop: a client retries while its router
+        is not up, sleeping on the loop, so that Ctrl-C (asyncio's cancellation) stops it."""
+        deadline = time.monotonic() + connect_timeout_s
+        while True:
+            try:
+                return cls(listen, connect, mode, connect_timeout_s=0.0, **kwargs)
+            except ConnectionError:
+                if mode != "client" or time.monotonic() > deadline:
+                    raise ConnectionError(_session_error(mode, listen, connect, None,
+                                                         connect_timeout_s)) from None
+                await asyncio.sleep(0.2)
 
     def _publisher(self, key: str):
         pub = self._pubs.get(key)
