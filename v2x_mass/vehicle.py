@@ -16,7 +16,8 @@ hands them over with `on_message`. No I/O, no clock: the in-process runner, the 
 and the real-time agent are thin drivers of this one machine.
 
 A parent whose messages of this tick are missing is worst case for that parent only (it brakes at
-the maximum from its last known state): MASS degrades to HSS for that constraint. A neighbour
+the maximum from its last known state): MASS degrades to HSS for that constraint, and stays so
+for that parent until its messages have come for a second (`LINK_QUIET_TICKS`). A neighbour
 known only from an old message is predicted worst case over the message's age.
 """
 
@@ -27,7 +28,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from msgspec.structs import replace
 
 from . import channel as chan
