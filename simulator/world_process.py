@@ -55,6 +55,7 @@ def dead_vehicle_command(world, i: int) -> tuple[float, float]:
 class WorldServer:
     def __init__(self, bus, run: str, config: EpisodeConfig, policy: str, timeout_s: float = 10.0,
                  realtime: bool = False):
+        self.on_tick = None      # optional callable after every tick (progress)
         self.bus = bus
         self.run = run
         self.config = config
@@ -211,6 +212,8 @@ class WorldServer:
                     if reported_exception(c.slack, c.fallback):
                         explained.add(i)
             ep.end_tick(commands, announced, explained)
+            if self.on_tick is not None:
+                self.on_tick()
             if self.realtime:
                 next_start = t0 + DT_S
                 if time.time() > next_start:

@@ -17,7 +17,11 @@ def run(*args, **kw):
 def test_simulate_json_document():
     p = run("simulate", "--episodes", "2", "--seed", "3", "--shield", "mass", "--json")
     assert p.returncode == 0, p.stderr
-    doc = json.loads(p.stdout)
+    doc = json.loads(p.stdout)          # stdout is the document alone; progress is on stderr
+    # stderr is not a terminal here: plain progress lines, by tick, every 10 %
+    lines = p.stderr.splitlines()
+    assert lines[0] == "simulate ticks: 60/600 (10 %)" and lines[-1] == "simulate ticks: 600/600 (100 %)"
+    assert len(lines) == 10
     assert [e["seed"] for e in doc["episodes"]] == [3, 4]
     assert set(doc["summary"]) == {"episodes", "crashed_episodes", "collisions", "min_headway_s",
                                    "min_headway_tick_s", "mean_speed_mps", "merge_percent",

@@ -648,13 +648,21 @@ def cmd_run(args) -> int:
     if args.policy == "best":
         from v2x_mass.policy import best_bundled
         args.policy = best_bundled()
+    from v2x_mass.dynamics import TICKS_PER_EPISODE
+
     seeds = [args.seed + k for k in range(args.episodes)]
-    with _progress(len(seeds), "run", True, "episodes") as prog:
-        task = prog.add_task("run", total=len(seeds))
+    total = len(seeds) * TICKS_PER_EPISODE
+    episodes_done = [0]
+
+    def episode_done():          # an episode that ended early (a crash) still counts whole
+        episodes_done[0] += 1
+        prog.update(task, completed=episodes_done[0] * TICKS_PER_EPISODE)
+    with _progress(total, "run", True, "ticks") as prog:
+        task = prog.add_task("run", total=total)
         doc = rt.local_run(config, args.policy, seeds, args.processes, args.agents_per_process,
                            timeout_s=args.timeout, secure=not args.insecure,
                            realtime=args.mode == "realtime", record=args.record,
-                           progress=lambda: prog.advance(task))
+                           progress=episode_done, tick_progress=lambda: prog.advance(task))
     rtm = doc["runtime"]
     doc["files"] = [args.record] if args.record else []
     _emit(doc, args, f"run {_what(args)} mode={args.mode} agents={rtm['agents']} "

@@ -46,7 +46,7 @@ def max_cavs(config, seeds: list[int]) -> int:
 async def world_main(config, policy: str, seeds: list[int], run_id: str, listen: list[str],
                      connect: list[str], vehicles: list[int], timeout_s: float,
                      start_agents=None, progress=None, realtime: bool = False,
-                     record: str | None = None) -> dict:
+                     record: str | None = None, tick_progress=None) -> dict:
     from simulator.world_process import WorldServer
     from v2x_mass.transport import ZenohBus
 
@@ -64,6 +64,7 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
             rec_bus = ZenohBus(connect=listen, mode="client")
             rec_bus.subscribe(keyspace.everything(run_id), recorder.on_sample)
         server = WorldServer(bus, run_id, config, policy, timeout_s, realtime)
+        server.on_tick = tick_progress
         if start_agents is not None:
             procs = start_agents()
         if not await server.wait_for_agents(vehicles, 60.0):
@@ -97,7 +98,8 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
 
 def local_run(config, policy: str, seeds: list[int], processes: int | None = None,
               per_process: int | None = None, *, timeout_s: float = 10.0, secure: bool = True,
-              realtime: bool = False, record: str | None = None, progress=None) -> dict:
+              realtime: bool = False, record: str | None = None, progress=None,
+              tick_progress=None) -> dict:
     """A distributed run on this host: the world here, the agents in processes of their own
     (`groups_of`), on a fresh loopback endpoint; with `secure`, V2V signed with fresh keys of
     this run (removed afterwards). Returns the run document (`runtime.processes` included)."""
@@ -118,7 +120,7 @@ def local_run(config, policy: str, seeds: list[int], processes: int | None = Non
         doc = asyncio.run(world_main(
             config, policy, seeds, run_id, [endpoint], [], vehicles, timeout_s,
             start_agents=lambda: spawn_agents(run_id, endpoint, groups, timeout_s, keys),
-            progress=progress, realtime=realtime, record=record))
+            progress=progress, realtime=realtime, record=record, tick_progress=tick_progress))
     finally:
         if keys:
             shutil.rmtree(keys, ignore_errors=True)
