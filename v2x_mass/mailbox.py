@@ -17,7 +17,7 @@ from . import keyspace
 from . import messages as m
 from .security import TICK_WINDOW
 
-log = logging.getLogger("v2x_mass.agent")
+log = logging.getLogger("v2x_mass.mailbox")
 
 
 def _expire(fut: asyncio.Future) -> None:
