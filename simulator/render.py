@@ -45,10 +45,10 @@ def build_highway_road(np_random=None):
 # colours by role [RGB]; a shield that brakes or yields overrides the role
 COLOURS = {"main-lane CAV": (60, 120, 230), "ramp CAV": (245, 150, 40), "HDV": (150, 150, 150),
            "shield braking hard": (205, 40, 205), "yielding": (30, 200, 200),
-           "crashed": (230, 40, 40), "obstacle": (235, 200, 30)}
+           "crashed": (230, 40, 40), "obstacle": (200, 200, 0)}   # highway-env's obstacle
 WIDE_SCALING = 2.0            # [px/m]: 1600 px show 800 m around the CAVs
 CLOSE_SCALING = 7.0           # [px/m]: 1600 px show ~230 m around the merge section
-CLOSE_CENTRE_M = (380.0, 5.0)
+CLOSE_CENTRE_M = ((roadmap.MERGE_START_M + roadmap.OBSTACLE_X_M) / 2, 5.0)  # ramp to obstacle
 BANNER_PX, LEGEND_PX = 34, 30
 WIDE_PX, CLOSE_PX = 80, 170   # rows kept of each view (around the road)
 

@@ -231,7 +231,7 @@ async def replay_main(records, listen: list[str], connect: list[str], rate: floa
             if tick is not None and ((t_from is not None and tick < t_from)
                                      or (t_to is not None and tick > t_to)):
                 continue
-            if only and only != kind and keyspace.tail(key).split("/")[:1] != [only]:
+            if only and only != kind and keyspace.area(key) != only:
                 continue
             if t0_log is None:
                 t0_log, t0_wall = log_ns, time.perf_counter()

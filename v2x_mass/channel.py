@@ -290,13 +290,17 @@ class Inbox:
     def deadline(self, tick: int) -> float:
         return tick * self.dt + self.channel.spec.deadline
 
-    def _arrival(self, msg) -> float | None:
+    def _latency(self, msg) -> float | None:
+        """The channel's latency [s] for this message to this receiver, or None (counted lost)."""
         lat = self.channel.decide(msg.sender, self.receiver, type(msg).__struct_config__.tag,
                                   msg.tick)
         if lat is None:
             self.counts["lost"] += 1
-            return None
-        return msg.send_time + lat
+        return lat
+
+    def _arrival(self, msg) -> float | None:
+        lat = self._latency(msg)
+        return None if lat is None else msg.send_time + lat
 
     def receive_state(self, msg) -> None:
         arrival = self._arrival(msg)
@@ -331,9 +335,8 @@ class Inbox:
         that time plus the channel's latency is before the tick's wall deadline. Returns (the
         wall time [s] from which it may be used, its virtual arrival [s]), or None if it is lost
         or late; the driver waits until the first before handing it to the core."""
-        lat = self.channel.decide(msg.sender, self.receiver, type(msg).__struct_config__.tag, tick)
+        lat = self._latency(msg)
         if lat is None:
-            self.counts["lost"] += 1
             return None
         at = received_unix + lat
         if at > deadline_unix:

@@ -46,6 +46,11 @@ def tail(k: str) -> str:
     return k.split("/", 2)[2] if k.count("/") >= 2 else ""
 
 
+def area(k: str) -> str:
+    """The first chunk after `v2x/<run>/`: a vehicle id (V2V), `world` or `alive`."""
+    return tail(k).split("/", 1)[0]
+
+
 def v2v_parts(k: str) -> tuple[int, str] | None:
     """(sender, kind) of a V2V key, or None if `k` is not one (the kind is not checked)."""
     parts = k.split("/")

@@ -11,6 +11,7 @@ decoding rejects NaN, infinities and out-of-range values, and the bounds are in 
 
 from __future__ import annotations
 
+import re
 from typing import Annotated, Union
 
 import msgspec
@@ -88,14 +89,15 @@ def encode(msg) -> bytes:
     return _encoder.encode(msg)
 
 
+_BOUND = re.compile(r"Expected `(?:int|float)` [<>]")   # msgspec's text for a Meta bound
+
+
 def _decode_with(decoder, data: bytes):
     try:
         msg = decoder.decode(data)
     except msgspec.ValidationError as e:
         text = str(e)
-        bound = "Expected `float` >" in text or "Expected `float` <" in text \
-            or "Expected `int` >" in text or "Expected `int` <" in text
-        raise MessageError("range" if bound else "schema", text) from None
+        raise MessageError("range" if _BOUND.search(text) else "schema", text) from None
     except msgspec.DecodeError as e:
         raise MessageError("garbage", str(e)) from None
     if msg.v != SCHEMA_VERSION:

@@ -59,7 +59,7 @@ def _session_error(mode: str, listen, connect, error, waited_s: float) -> str:
     if mode == "client":
         return (f"no Zenoh router reachable at {', '.join(connect) or '(no --connect)'} within "
                 f"{waited_s:g} s (start the world or `v2x-mass router` first, or check --connect)")
-    why = str(error).split(" at /")[0].strip().rstrip("!") if error is not None else "failed"
+    why = str(error).split(" at /")[0].strip().rstrip("!")
     return f"cannot open a Zenoh {mode} session on {', '.join(listen) or '(no endpoint)'}: {why}"
 
 
@@ -109,7 +109,9 @@ class ZenohBus:
             try:
                 return cls(listen, connect, mode, connect_timeout_s=0.0, **kwargs)
             except ConnectionError:
-                if mode != "client" or time.monotonic() > deadline:
+                if mode != "client":
+                    raise                      # a router or peer: Zenoh's reason, no retry
+                if time.monotonic() > deadline:
                     raise ConnectionError(_session_error(mode, listen, connect, None,
                                                          connect_timeout_s)) from None
                 await asyncio.sleep(0.2)
