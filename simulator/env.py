@@ -35,7 +35,8 @@ class MergeParallelEnv(ParallelEnv):
 
     def __init__(self, traffic: str = "dense", shield: str = "none", reward: str = "default",
                  seed: int = 0, mixed: bool = False, render_mode: str | None = None,
-                 sensing_range: float = PERCEPTION_M, faults: str | chan.FaultSpec = ""):
+                 sensing_range: float = PERCEPTION_M, faults: str | chan.FaultSpec = "",
+                 profile: str = "provable"):
         if traffic not in TRAFFIC:
             raise ConfigError(f"unknown traffic {traffic!r}")
         if reward not in rewards.REWARDS:
@@ -48,7 +49,7 @@ class MergeParallelEnv(ParallelEnv):
             except chan.FaultSpecError as e:
                 raise ConfigError(f"bad faults: {e}") from None
         self.config = EpisodeConfig(traffic=traffic, shield=shield, mixed=mixed, faults=faults,
-                                    sensing_range=float(sensing_range))
+                                    sensing_range=float(sensing_range), profile=profile)
         Episode(seed, self.config)  # validates the shield name early
         self.weights = rewards.REWARDS[reward]
         self.next_seed = seed

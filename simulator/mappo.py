@@ -54,6 +54,7 @@ class TrainConfig:
     eval_episodes: int = 20
     faults: str = ""                    # V2V fault spec of training and its evaluations
     sensing_range: float = PERCEPTION_M  # onboard sensor range [m]; 0: V2V-only awareness
+    profile: str = "provable"           # the shields: "provable" or "paper" (paper-time)
 
     @property
     def shield(self) -> str:
@@ -159,7 +160,7 @@ class Trainer:
         torch = self.torch
         c = self.config
         env = make_env(traffic="dense", shield=c.shield, reward=c.reward, seed=env_seed,
-                       sensing_range=c.sensing_range, faults=c.faults)
+                       sensing_range=c.sensing_range, faults=c.faults, profile=c.profile)
         obs, _ = env.reset()
         buf = {"obs": [], "cobs": [], "act": [], "logp": [], "rew": [], "val": [], "done": []}
         info = None
@@ -290,15 +291,18 @@ def load_checkpoint(path: Path) -> dict:
 
 
 def evaluate_actor(actor_path: Path, shield: str, episodes: int, seed: int, greedy: bool = True,
-                   faults: str = "", sensing_range: float = PERCEPTION_M):
+                   faults: str = "", sensing_range: float = PERCEPTION_M,
+                   profile: str = "provable"):
     """Per-episode metrics of an exported actor on `episodes` dense episodes from `seed`, under
-    the V2V fault spec `faults` with onboard sensing of `sensing_range` m."""
+    the V2V fault spec `faults` with onboard sensing of `sensing_range` m and the shields of
+    `profile`."""
     from v2x_mass import channel as chan
     from v2x_mass.policy import load_actor
     from .runner import EpisodeConfig, run_episode
 
     pol = load_actor(actor_path, greedy=greedy)
-    config = EpisodeConfig(shield=shield, faults=chan.parse(faults), sensing_range=sensing_range)
+    config = EpisodeConfig(shield=shield, faults=chan.parse(faults), sensing_range=sensing_range,
+                           profile=profile)
     return [run_episode(seed + k, config, pol) for k in range(episodes)]
 
 
@@ -330,7 +334,8 @@ def train(config: TrainConfig, out: Path, progress=None, on_start=None) -> Path:
             export_actor(tr.actor, out / "actor-last.npz")
             ms = evaluate_actor(out / "actor-last.npz", config.shield, config.eval_episodes,
                                 seed=10_000_000 + config.seed * 1000, greedy=True,
-                                faults=config.faults, sensing_range=config.sensing_range)
+                                faults=config.faults, sensing_range=config.sensing_range,
+                                profile=config.profile)
             ev = {"episodes": tr.state.episodes,
                   "speed": float(np.mean([m.mean_speed_mps for m in ms])),
                   "merge": float(np.mean([m.merge_percent for m in ms])),

@@ -20,6 +20,7 @@ from v2x_mass import topology
 from v2x_mass.dynamics import DT_S, TICKS_PER_DECISION, TICKS_PER_EPISODE
 from v2x_mass.messages import encode
 from v2x_mass.observation import PERCEPTION_M
+from v2x_mass.paper_shield import ProfileError, parse_profile
 from v2x_mass.vehicle import VehicleCore
 
 from .invariants import reported_exception
@@ -40,6 +41,8 @@ class EpisodeConfig:
     mixed: bool = False
     faults: chan.FaultSpec = chan.FaultSpec()
     sensing_range: float = PERCEPTION_M   # onboard sensor range [m]; 0: V2V-only awareness
+    profile: str = "provable"     # the shields: "provable" (the promise) or "paper[:switches]"
+                                  # (paper-time; `v2x_mass.paper_shield.parse_profile`)
 
 
 class Episode:
@@ -48,6 +51,10 @@ class Episode:
     def __init__(self, seed: int, config: EpisodeConfig, world: World | None = None):
         if config.shield not in SHIELDS:
             raise ConfigError(f"unknown shield {config.shield!r}; choose one of {', '.join(SHIELDS)}")
+        try:
+            self.profile = parse_profile(config.profile)[0]
+        except ProfileError as e:
+            raise ConfigError(str(e)) from None
         self.config = config
         self.seed = seed
         self.world = world if world is not None else World(config.traffic, seed, config.mixed)
@@ -55,7 +62,8 @@ class Episode:
         spec = config.faults
         self.channel = chan.Channel(spec, seed)
         self.cores = {i: VehicleCore(i, core_shield, compute_s=spec.compute,
-                                     inbox=chan.Inbox(self.channel, i, DT_S))
+                                     inbox=chan.Inbox(self.channel, i, DT_S),
+                                     profile=config.profile)
                       for i in self.world.cav_ids}
         self.metrics = MetricsRecorder(self.world)
         self.supervisor = None
@@ -101,6 +109,8 @@ class Episode:
         and count the barrier exceptions the shields did not report; ignored without a shield)."""
         if self.config.shield not in ("hss", "mass"):
             announced = explained = None
+        elif self.profile == "paper":     # no braking barrier to explain exceptions of
+            explained = None
         w = self.world
         w.step(commands)
         self.metrics.after_tick(w.tick % TICKS_PER_DECISION == 0, explained, announced)

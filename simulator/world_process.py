@@ -124,7 +124,8 @@ class WorldServer:
         self.published.clear()
         self._control(m.EpisodeStart(run=self.run, episode=index, seed=seed, cavs=list(w.cav_ids),
                                      shield=self.config.shield, faults=spec.text,
-                                     sensing_range=self.config.sensing_range, policy=self.policy))
+                                     sensing_range=self.config.sensing_range, policy=self.policy,
+                                     profile=self.config.profile))
         await self.mail.wait(lambda: all((index, i) in self.ready or i in self.gone
                                          for i in w.cav_ids), self.timeout_s)
         gc.collect()

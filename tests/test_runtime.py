@@ -82,6 +82,17 @@ def test_agents_per_process_layout_gives_the_same_digests():
     assert dist["runtime"]["processes"] == math.ceil(most / 4)
 
 
+def test_the_paper_profile_runs_distributed_with_the_same_digests():
+    """The paper-time MASS through real agents (its parents' SafeInput/GParam over Zenoh, under
+    loss): the same protocol machine, so the same digests as in-process."""
+    args = ["--episodes", "2", "--seed", "61", "--shield", "mass", "--policy", "random",
+            "--faults", FAULTS, "--profile", "paper"]
+    dist = _json(["run", "--agents-per-process", "4"] + args)
+    local = _json(["simulate"] + args)
+    assert [e["digest"] for e in dist["episodes"]] == [e["digest"] for e in local["episodes"]]
+    assert dist["profile"] == local["profile"] == "paper"
+
+
 def test_realtime_mode_gives_the_same_digest_when_nothing_is_late():
     """Wall-clock 15 Hz with wall deadlines: with every agent in one process nothing is late
     on this machine, and the run is then the same as in virtual time."""

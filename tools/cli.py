@@ -52,8 +52,29 @@ def _add_world_args(p: argparse.ArgumentParser, policy: str = "random") -> None:
     _add_awareness_args(p)
 
 
+def _add_profile_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--profile", default="provable",
+                   help="the shields' formulation: provable (ours: braking barrier, the promise "
+                        "of no collision and headway >= 0.5 s at every tick) | paper (the "
+                        "paper-time HSS/MASS of the authors' code, whole: no braking barrier, "
+                        "NO promise; paper:standstill-trap=off,unshielded-ticks=0 switches "
+                        "those paper-time behaviours off); default provable")
+
+
+def _profile(args) -> str:
+    from v2x_mass.paper_shield import ProfileError, parse_profile
+    prof = getattr(args, "profile", "provable")
+    try:
+        parse_profile(prof)
+    except ProfileError as e:
+        raise CliError(str(e)) from None
+    return prof
+
+
 def _add_awareness_args(p: argparse.ArgumentParser) -> None:
-    """What a CAV can know: its sensors' range and the V2V channel (shield and policy alike)."""
+    """What a CAV can know: its sensors' range and the V2V channel (shield and policy alike);
+    and which shields it runs (--profile)."""
+    _add_profile_arg(p)
     p.add_argument("--faults", default="", metavar="SPEC",
                    help="V2V fault spec, e.g. 'drop=0.2,latency=10ms,jitter=5ms' or 'ge=0.05:0.5' "
                         "(grammar: python -c 'import v2x_mass.channel as c; help(c)')")
@@ -240,6 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("--seed", type=int, default=0)
     fl.add_argument("--workers", type=_positive, default=2)
     fl.add_argument("--out", required=True)
+    _add_profile_arg(fl)
     fl.add_argument("--distributed", type=int, default=0, metavar="K",
                     help="also run the first K cells through real agents and check their digests")
     fl.add_argument("--json", action="store_true")
@@ -437,7 +459,7 @@ def cmd_simulate(args) -> int:
         write_video(args.video, frames)
         renderer.close()
     doc = {"episodes": [e.to_dict() for e in episodes], "summary": summarise(episodes),
-           "files": [args.video] if args.video else []}
+           "profile": config.profile, "files": [args.video] if args.video else []}
     if args.json:
         print(json.dumps(doc))
     else:
@@ -451,6 +473,7 @@ def _what(args) -> str:
     """The title of a result table: what was run."""
     return (f"shield={args.shield} policy={args.policy} traffic={args.traffic} "
             f"faults={args.faults or 'none'} sensing={args.sensing_range:g} m "
+            f"profile={args.profile} "
             f"seeds={args.seed}..{args.seed + args.episodes - 1}")
 
 
@@ -464,7 +487,7 @@ def _config(args):
         raise CliError(f"unknown shield {args.shield!r}; choose one of {', '.join(SHIELDS)}")
     faults, rng = _awareness(args)
     return EpisodeConfig(traffic=args.traffic, shield=args.shield, mixed=args.mixed,
-                         faults=faults, sensing_range=rng)
+                         faults=faults, sensing_range=rng, profile=_profile(args))
 
 
 def _print_table(doc: dict, title: str) -> None:
@@ -493,7 +516,10 @@ def _print_table(doc: dict, title: str) -> None:
           "left the ramp lanes; min headway s = at decisions (the paper's metric), /tick = at "
           "every tick (the promise); min barrier m = smallest braking-barrier margin on ground "
           "truth (< 0: broken); all = minima, sums and means over the episodes")
-    if s.get("episodes"):
+    if s.get("episodes") and doc.get("profile", "provable").startswith("paper"):
+        print("promise: not offered (the paper profile's shields have no braking barrier; "
+              "collisions and headways below 0.5 s are measured, not excluded)")
+    elif s.get("episodes"):
         kept = s["collisions"] == 0 and s["min_headway_tick_s"] >= 0.5
         print(f"promise kept (0 collisions, headway >= 0.5 s at every tick): "
               f"{'yes' if kept else 'NO'}")
@@ -551,7 +577,7 @@ def cmd_compare(args) -> int:
         task = prog.add_task("compare", total=2 * len(seeds))
         doc = compare(args.a, args.b, args.policy, seeds, config.faults.text,
                       config.sensing_range, workers=args.workers,
-                      progress=lambda: prog.advance(task))
+                      progress=lambda: prog.advance(task), profile=config.profile)
     if args.json:
         print(json.dumps(doc))
         return 0
@@ -769,7 +795,7 @@ def cmd_train(args) -> int:
     out = Path(args.out or f"runs/{args.controller}-s{args.seed}")
     faults, rng = _awareness(args)
     config = TrainConfig(controller=args.controller, seed=args.seed, episodes=args.episodes,
-                         faults=faults.text, sensing_range=rng)
+                         faults=faults.text, sensing_range=rng, profile=_profile(args))
     with _progress(args.episodes, f"train {args.controller}", True, "episodes") as prog:
         task = prog.add_task("train", total=args.episodes)
 
@@ -819,16 +845,17 @@ def cmd_evaluate(args) -> int:
     if path.is_dir():
         path = path / "actor-best.npz"
     faults, rng = _awareness(args)
+    profile = _profile(args)
     ms = evaluate_actor(path, shield, args.episodes, args.seed, greedy=not args.sample,
-                        faults=faults.text, sensing_range=rng)
+                        faults=faults.text, sensing_range=rng, profile=profile)
     doc = {"episodes": [m.to_dict() for m in ms], "summary": summarise(ms),
            "actions": "sampled" if args.sample else "greedy", "actor": str(path), "shield": shield,
-           "faults": faults.text, "sensing_range_m": rng}
+           "faults": faults.text, "sensing_range_m": rng, "profile": profile}
     if args.json:
         print(json.dumps(doc))
     else:
         _print_table(doc, f"evaluate {path} shield={shield} actions={doc['actions']} "
-                          f"faults={faults.text or 'none'} sensing={rng:g} m")
+                          f"faults={faults.text or 'none'} sensing={rng:g} m profile={profile}")
     return 0
 
 
@@ -851,7 +878,8 @@ def cmd_table(args) -> int:
     if not actors:
         raise CliError(f"no trained policies found in {args.runs or BUNDLED_DIR}")
     faults, rng = _awareness(args)
-    doc = table.build_table(actors, args.episodes, args.workers, faults.text, rng)
+    doc = table.build_table(actors, args.episodes, args.workers, faults.text, rng,
+                            _profile(args))
     print(json.dumps(doc) if args.json else table.markdown(doc))
     return 0
 
@@ -872,22 +900,25 @@ def cmd_faults(args) -> int:
             raise CliError(str(e)) from None
         shield, policy = c.shield, args.controller
     _check_policy(policy)
+    profile = _profile(args)
     try:
         axes = faults.parse_grid(args.grid)
-        faults.cells_of(axes)
+        faults.cells_of(axes, profile)
     except (faults.GridError, channel.FaultSpecError, ValueError) as e:
         raise CliError(f"bad --grid: {e}") from None
     out = Path(args.out)
     with _progress(1, "faults", True, "episodes") as prog:
         task = prog.add_task("faults", total=1)
         rows = faults.sweep(axes, shield, policy, args.episodes, args.seed, args.workers, out,
-                            lambda done, total: prog.update(task, completed=done, total=total))
+                            lambda done, total: prog.update(task, completed=done, total=total),
+                            profile)
     checks = []
     for r in rows[: args.distributed]:
         from simulator.runner import EpisodeConfig
         config = EpisodeConfig(traffic=r.get("traffic", "dense"), shield=shield,
                                faults=channel.parse(r["faults"]),
-                               sensing_range=float(r.get("sensing", PERCEPTION_M)))
+                               sensing_range=float(r.get("sensing", PERCEPTION_M)),
+                               profile=r.get("profile", profile))
         seeds = [args.seed + k for k in range(args.episodes)]
         doc = rt.local_run(config, policy, seeds, processes=2, secure=False)
         same = [e["digest"] for e in doc["episodes"]] == r["digests"]

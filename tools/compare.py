@@ -19,9 +19,9 @@ def _episode(args) -> dict:
     from v2x_mass import channel
     from v2x_mass.policy import make_policy
 
-    shield, policy, seed, faults, sensing, traffic = args
+    shield, policy, seed, faults, sensing, traffic, profile = args
     config = EpisodeConfig(traffic=traffic, shield=shield, faults=channel.parse(faults),
-                           sensing_range=sensing)
+                           sensing_range=sensing, profile=profile)
     counters: dict[str, int] = {}
 
     def count(ep):
@@ -43,9 +43,10 @@ def _paired(a: list[float], b: list[float]) -> dict:
 
 def compare(a: str, b: str, policy: str, seeds: list[int], faults: str = "",
             sensing_range: float = PERCEPTION_M, traffic: str = "dense", workers: int = 2,
-            progress=None) -> dict:
-    """Run shields `a` and `b` on every seed; the paired differences b - a."""
-    jobs = [(sh, policy, s, faults, sensing_range, traffic) for s in seeds for sh in (a, b)]
+            progress=None, profile: str = "provable") -> dict:
+    """Run shields `a` and `b` (of `profile`) on every seed; the paired differences b - a."""
+    jobs = [(sh, policy, s, faults, sensing_range, traffic, profile)
+            for s in seeds for sh in (a, b)]
     results: dict[tuple[str, int], dict] = {}
     with ProcessPoolExecutor(workers) as pool:
         for job, r in zip(jobs, pool.map(_episode, jobs, chunksize=2)):
@@ -72,5 +73,6 @@ def compare(a: str, b: str, policy: str, seeds: list[int], faults: str = "",
     diff = {k: _paired([results[(a, s)][k] for s in seeds], [results[(b, s)][k] for s in seeds])
             for k in ("mean_speed_mps", "merge_percent", "min_headway_tick_s")}
     return {"a": a, "b": b, "policy": policy, "faults": faults, "sensing_range": sensing_range,
+            "profile": profile,
             "episodes": len(seeds), "seeds": [seeds[0], seeds[-1]], "shields": side,
             "paired_b_minus_a": diff}

@@ -2,7 +2,8 @@
 
 A grid is `AXIS=V1,V2,...;AXIS=...`. Axes are fault-spec keys (drop, latency, jitter, ge,
 deadline, compute; `state:drop` style scopes work too) plus `sensing` (sensor range in m; 0 =
-V2V-only) and `traffic` (light | moderate | dense). Every cell of the cartesian product runs the
+V2V-only), `traffic` (light | moderate | dense) and `profile` (provable | paper; default: the
+sweep's `profile`). Every cell of the cartesian product runs the
 same seeds in-process (in parallel workers). Per cell: collisions, min headway per tick, mean
 speed and merging (mean and standard error over episodes), the fallback rate (share of shield
 calls that fell back to strongest braking) and the cooperation rate (share of parent
@@ -23,7 +24,7 @@ import numpy as np
 from simulator.metrics import standard_error
 from v2x_mass.observation import PERCEPTION_M
 
-SPECIAL = ("sensing", "traffic")
+SPECIAL = ("sensing", "traffic", "profile")
 
 
 class GridError(ValueError):
@@ -47,8 +48,9 @@ def parse_grid(text: str) -> list[tuple[str, list[str]]]:
     return axes
 
 
-def cells_of(axes) -> list[dict]:
+def cells_of(axes, profile: str = "provable") -> list[dict]:
     from v2x_mass import channel
+    from v2x_mass.paper_shield import ProfileError, parse_profile
     names = [a for a, _ in axes]
     cells = []
     for combo in itertools.product(*(v for _, v in axes)):
@@ -57,14 +59,22 @@ def cells_of(axes) -> list[dict]:
         channel.parse(spec)                       # fail early on a bad value
         if "sensing" in cell:
             float(cell["sensing"])
+        prof = cell.get("profile", profile)
+        try:
+            parse_profile(prof)
+        except ProfileError as e:
+            raise GridError(str(e)) from None
         cells.append({"axes": cell, "faults": spec,
                       "sensing": float(cell.get("sensing", PERCEPTION_M)),
-                      "traffic": cell.get("traffic", "dense")})
+                      "traffic": cell.get("traffic", "dense"), "profile": prof})
     return cells
 
 
 def cell_key(cell: dict, shield: str, policy: str, episodes: int, seed: int) -> str:
-    raw = json.dumps([cell["axes"], shield, policy, episodes, seed], sort_keys=True)
+    key = [cell["axes"], shield, policy, episodes, seed]
+    if cell.get("profile", "provable") != "provable" and "profile" not in cell["axes"]:
+        key.append(cell["profile"])          # the default keeps its old key
+    raw = json.dumps(key, sort_keys=True)
     return hashlib.sha256(raw.encode()).hexdigest()[:16]
 
 
@@ -76,7 +86,8 @@ def run_cell(job) -> dict:
     from v2x_mass.policy import make_policy
 
     config = EpisodeConfig(traffic=cell["traffic"], shield=shield,
-                           faults=channel.parse(cell["faults"]), sensing_range=cell["sensing"])
+                           faults=channel.parse(cell["faults"]), sensing_range=cell["sensing"],
+                           profile=cell.get("profile", "provable"))
     counts = {"calls": 0, "fallback": 0, "parents": 0, "coop": 0}
 
     def hook(ep):
@@ -94,7 +105,8 @@ def run_cell(job) -> dict:
         return float(np.mean(xs)), standard_error(xs)
     speed, speed_se = mean_se([m.mean_speed_mps for m in ms])
     merge, merge_se = mean_se([m.merge_percent for m in ms])
-    return {**cell["axes"], "faults": cell["faults"], "episodes": episodes,
+    return {**cell["axes"], "faults": cell["faults"], "profile": config.profile,
+            "episodes": episodes,
             "collisions": int(sum(m.collisions for m in ms)),
             "min_headway_tick_s": float(min(m.min_headway_tick_s for m in ms)),
             "speed_mps": speed, "speed_se": speed_se, "merge_percent": merge, "merge_se": merge_se,
@@ -104,11 +116,11 @@ def run_cell(job) -> dict:
 
 
 def sweep(axes, shield: str, policy: str, episodes: int, seed: int, workers: int, out: Path,
-          progress=None) -> list[dict]:
+          progress=None, profile: str = "provable") -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
     cdir = out / "cells"
     cdir.mkdir(exist_ok=True)
-    cells = cells_of(axes)
+    cells = cells_of(axes, profile)
     results: dict[int, dict] = {}
     todo = []
     for i, cell in enumerate(cells):
@@ -135,11 +147,12 @@ def sweep(axes, shield: str, policy: str, episodes: int, seed: int, workers: int
             if progress:
                 progress(len(results), len(cells))
     rows = [results[i] for i in range(len(cells))]
-    write_outputs(axes, rows, out, shield, policy, episodes, seed)
+    write_outputs(axes, rows, out, shield, policy, episodes, seed, profile)
     return rows
 
 
-def write_outputs(axes, rows, out: Path, shield, policy, episodes, seed) -> None:
+def write_outputs(axes, rows, out: Path, shield, policy, episodes, seed,
+                  profile: str = "provable") -> None:
     import csv
 
     cols = [a for a, _ in axes] + ["collisions", "min_headway_tick_s", "speed_mps", "speed_se",
@@ -151,10 +164,11 @@ def write_outputs(axes, rows, out: Path, shield, policy, episodes, seed) -> None
         w.writerows(rows)
     (out / "results.json").write_text(json.dumps(
         {"shield": shield, "policy": policy, "episodes": episodes, "seed": seed,
+         "profile": profile,
          "axes": dict(axes), "cells": rows}, indent=1))
     plot(axes, rows, out)
-    lines = [f"# Fault sweep: shield {shield}, policy {policy}, {episodes} episodes per cell "
-             f"(seeds {seed}..{seed + episodes - 1})", "",
+    lines = [f"# Fault sweep: shield {shield} ({profile} profile), policy {policy}, {episodes} "
+             f"episodes per cell (seeds {seed}..{seed + episodes - 1})", "",
              "| " + " | ".join(cols[:-8] + ["collisions", "min headway s", "speed m/s",
                                             "merging %", "fallback", "cooperation"]) + " |",
              "|" + "---|" * (len(cols) - 2)]
@@ -166,7 +180,10 @@ def write_outputs(axes, rows, out: Path, shield, policy, episodes, seed) -> None
                      f"{r['merge_percent']:.1f} ± {r['merge_se']:.1f} | "
                      f"{r['fallback_rate']:.4f} | {coop} |")
     unsafe = [r for r in rows if r["collisions"] or r["min_headway_tick_s"] < 0.5]
-    lines += ["", f"Cells where the promise broke (collision or headway < 0.5 s): {len(unsafe)}"
+    what = ("Cells where the promise broke" if not profile.startswith("paper") else
+            "Cells with a collision or a headway below 0.5 s (the paper profile does not carry "
+            "the promise)")
+    lines += ["", f"{what} (collision or headway < 0.5 s): {len(unsafe)}"
               + ("" if not unsafe else ": " + "; ".join(
                   ", ".join(f"{a}={r[a]}" for a, _ in axes) for r in unsafe))]
     (out / "summary.md").write_text("\n".join(lines) + "\n")

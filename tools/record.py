@@ -202,7 +202,8 @@ def resimulate(meta: dict) -> dict[tuple[int, str, int, int], bytes]:
         return out
     config = EpisodeConfig(traffic=run.get("traffic", "dense"), shield=run["shield"],
                            faults=channel.parse(run.get("faults", "")),
-                           sensing_range=float(run.get("sensing_range", PERCEPTION_M)))
+                           sensing_range=float(run.get("sensing_range", PERCEPTION_M)),
+                           profile=run.get("profile", "provable"))
     seeds = json.loads(run["seeds"])
     base = make_policy(run["policy"])
     for e, seed in enumerate(seeds):

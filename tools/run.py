@@ -59,6 +59,7 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
             recorder = Recorder(record, {
                 "run": run_id, "seeds": json.dumps(seeds), "shield": config.shield,
                 "faults": config.faults.text, "sensing_range": config.sensing_range,
+                "profile": config.profile,
                 "traffic": config.traffic, "policy": policy,
                 "mode": "realtime" if realtime else "lockstep"})
             rec_bus = ZenohBus(connect=listen, mode="client")
@@ -79,6 +80,7 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
         wall = time.perf_counter() - t0
         server.shutdown()
         doc = {"episodes": [e.to_dict() for e in episodes], "summary": summarise(episodes),
+               "profile": config.profile,
                "runtime": {"mode": "realtime" if realtime else "lockstep", "run": run_id, "agents": len(vehicles),
                            "processes": len(procs) if procs else None,
                            "wall_s": wall, "faults": config.faults.text,

@@ -18,16 +18,18 @@ def _evaluate(job):
     import json
 
     from simulator.mappo import evaluate_actor
-    name, seed, path, episodes, faults, sensing_range = job
+    name, seed, path, episodes, faults, sensing_range, profile = job
     h = hashlib.sha256(Path(path).read_bytes())
     if faults or sensing_range != PERCEPTION_M:      # the default setting keeps its old key
         h.update(f"{faults}|{sensing_range!r}".encode())
+    if profile != "provable":
+        h.update(f"|{profile}".encode())
     digest = h.hexdigest()[:16]
     cache = Path(path).with_name(f"{Path(path).stem}.eval-{episodes}-{digest}.json")
     if cache.is_file():
         return name, seed, json.loads(cache.read_text())
     ms = evaluate_actor(Path(path), controllers.get(name).shield, episodes, seed=0,
-                        faults=faults, sensing_range=sensing_range)
+                        faults=faults, sensing_range=sensing_range, profile=profile)
     result = {
         "min_headway_s": min(m.min_headway_s for m in ms),
         "mean_speed_mps": float(np.mean([m.mean_speed_mps for m in ms])),
@@ -54,10 +56,10 @@ def find_actors(runs: Path) -> list[tuple[str, int, Path]]:
 
 
 def build_table(actors, episodes: int = 100, workers: int = 2, faults: str = "",
-                sensing_range: float = PERCEPTION_M) -> dict:
+                sensing_range: float = PERCEPTION_M, profile: str = "provable") -> dict:
     """Every actor evaluated on `episodes` dense episodes (seeds 0..) under the V2V fault spec
-    `faults` with onboard sensing of `sensing_range` m."""
-    jobs = [(n, s, str(p), episodes, faults, sensing_range) for n, s, p in actors]
+    `faults` with onboard sensing of `sensing_range` m and the shields of `profile`."""
+    jobs = [(n, s, str(p), episodes, faults, sensing_range, profile) for n, s, p in actors]
     with ProcessPoolExecutor(max_workers=workers) as pool:
         results = list(pool.map(_evaluate, jobs))
     rows = {}
@@ -75,6 +77,7 @@ def build_table(actors, episodes: int = 100, workers: int = 2, faults: str = "",
         row["collisions"] = int(sum(r["collisions"] for r in per_seed.values()))
         rows[name] = row
     return {"episodes_per_seed": episodes, "faults": faults, "sensing_range_m": sensing_range,
+            "profile": profile,
             "rows": list(rows.values())}
 
 

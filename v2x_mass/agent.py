@@ -165,7 +165,8 @@ class AgentProcess:
         """One vehicle through one episode."""
         spec = chan.parse(start.faults)
         core = VehicleCore(vid, start.shield, compute_s=spec.compute,
-                           inbox=chan.Inbox(chan.Channel(spec, start.seed), vid, DT_S))
+                           inbox=chan.Inbox(chan.Channel(spec, start.seed), vid, DT_S),
+                           profile=start.profile)
         policy = copy.copy(make_policy(start.policy))
         policy.reset(start.seed, vid)
         mail, run, to = self.mail, self.run, self.timeout_s

@@ -19,7 +19,8 @@ from msgspec import Meta
 
 from .dynamics import LENGTH_M, WIDTH_M
 
-SCHEMA_VERSION = 3      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only
+SCHEMA_VERSION = 4      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only;
+                        # 4: EpisodeStart.profile
 
 # constrained numbers (a bound also rejects NaN; a finite bound rejects inf)
 Count = Annotated[int, Meta(ge=0)]
@@ -143,6 +144,7 @@ class EpisodeStart(_World, tag="episode_start"):
     faults: str
     sensing_range: Annotated[float, Meta(ge=0.0, le=1e6)]    # [m]
     policy: str
+    profile: str = "provable"     # the shields' formulation: "provable" or "paper"
 
 
 class Sensed(msgspec.Struct, array_like=True, frozen=True):

@@ -19,6 +19,11 @@ A parent whose messages of this tick are missing is worst case for that parent o
 the maximum from its last known state): MASS degrades to HSS for that constraint, and stays so
 for that parent until its messages have come for a second (`LINK_QUIET_TICKS`). A neighbour
 known only from an old message is predicted worst case over the message's age.
+
+`profile="paper"` swaps the shield for the paper-time HSS/MASS (`paper_shield`; no promise): its
+parents are the leader and the adjacent leader of the paper's slots, its permission is checked
+at the safe input in `resolve` (abort at any time), and its g-parameter is the paper's g(x_o)
+after the step. The protocol and the phases are the same.
 """
 
 from __future__ import annotations
@@ -31,8 +36,8 @@ import numpy as np
 from msgspec.structs import replace
 
 from . import channel as chan
-from . import control, roadmap, shield, topology
-from .dynamics import A_MAX_MPS2, DT_S, TICKS_PER_DECISION, course_cos
+from . import control, paper_shield, roadmap, shield, topology
+from .dynamics import A_MAX_MPS2, DT_S, LENGTH_M, TICKS_PER_DECISION, course_cos, slip_angle
 from .geometry import half_extent_y
 from .messages import GParam, Observed, SafeInput, State
 from .observation import PERCEPTION_M, observe
@@ -137,15 +142,20 @@ class Diagnostics:
 
 
 class VehicleCore:
-    """One CAV. `shield` is "none", "hss" or "mass"."""
+    """One CAV. `shield` is "none", "hss" or "mass"; `profile` "provable" or "paper"."""
 
     def __init__(self, vid: int, shield_mode: str = "mass", qp: shield.ClarabelQP | None = None,
-                 compute_s: float = 0.0005, inbox: chan.Inbox | None = None):
+                 compute_s: float = 0.0005, inbox: chan.Inbox | None = None,
+                 profile: str = "provable"):
         """`inbox`: this vehicle's receiver side of the channel (default: a perfect channel)."""
         if shield_mode not in SHIELDS:
             raise ValueError(f"unknown shield {shield_mode!r}; choose one of {', '.join(SHIELDS)}")
+        self.profile, self.switches = paper_shield.parse_profile(profile)
         self.id = vid
         self.shield = shield_mode
+        self.collaborate_adj = False     # paper MASS: h_lona invariant at the last tick
+        self.g_last = 1.0                # paper: own g(x) after the last tick
+        self.paper_plan: tuple | None = None   # paper: (Slots, constrain_adj) of this tick
         self.qp = qp
         self.compute_s = compute_s      # modelled solve time before SafeInput is sent [s]
         self.tick = 0
@@ -251,13 +261,16 @@ class VehicleCore:
         """The policy's (30,) input from this core's knowledge (sensed this tick, plus heard by
         V2V and aged worst case): call after this tick's States are in, before `decide`."""
         self._enter("observation", Phase.DECIDING)
-        own = self.own
-        aged = []
-        for o in self._knowledge().values():
+        return observe(self.own, self._aged(self._knowledge().values()))
+
+    def _aged(self, known) -> list[Observed]:
+        """Known vehicles, each one from an old message predicted worst case over its age."""
+        own, aged = self.own, []
+        for o in known:
             if o.age_ticks:
                 o = (predict_worst_front if o.x > own.x else predict_worst_rear)(o, o.age_ticks)
             aged.append(o)
-        return observe(own, aged)
+        return aged
 
     def _knowledge(self) -> dict[int, Observed]:
         """Sensed vehicles, plus vehicles known only from (possibly old) State messages."""
@@ -311,6 +324,9 @@ class VehicleCore:
         self.known = self._knowledge()
         t = control.Targets(control.follow_road(t.lane, own.x), t.speed)
         a, steer = control.nominal_command(t, own.x, own.y, own.heading, own.speed)
+        self.paper_plan = None
+        if self.profile == "paper" and self.shield != "none":
+            return self._prepare_paper(own, t, a, steer)
         me = self._node(own, t.lane)
         lane_change = None
         if self.shield != "none" and topology.is_changing_lane(me):
@@ -336,7 +352,11 @@ class VehicleCore:
         """Safe command for the world, plus own SafeInput and GParam of this tick."""
         self._enter("resolve", Phase.RESOLVED)
         own, p = self.own, self.plan
-        if self.shield == "none":
+        steering, g, coop = p.steering, p.g, p.parents
+        if self.paper_plan is not None:
+            accel, steering = self._resolve_paper()
+            next_speed = max(0.0, own.speed + accel * DT_S)
+        elif self.shield == "none" or self.profile == "paper":   # (paper: unshielded first ticks)
             accel = p.accel
             next_speed = max(0.0, own.speed + accel * DT_S)
             self.diagnostics = Diagnostics(lane_change=p.lane_change)
@@ -351,6 +371,11 @@ class VehicleCore:
             self.diagnostics = Diagnostics(r.slack, r.feasible, r.active, r.cooperative,
                                            r.fallback, p.lane_change,
                                            tuple(f.id for f in fronts if f.role == "yield"))
+        if self.profile == "paper":
+            # the paper's g(x_o): cos(psi + beta) after this tick's step (heading advanced)
+            beta = slip_angle(steering)
+            heading = own.heading + own.speed * math.sin(beta) / (LENGTH_M / 2.0) * DT_S
+            g = self.g_last = math.cos(heading + beta)
         t = self.tick * DT_S
         if self.shield != "none":
             used = [self.arrival[j] for j in coop
@@ -360,9 +385,75 @@ class VehicleCore:
                 if j not in self.inputs or j not in self.gparams:
                     self.last_miss[j] = self.tick
         si = SafeInput(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t,
-                       accel=accel, next_speed=next_speed, steering=p.steering)
-        gp = GParam(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t, g=p.g)
-        return (accel, p.steering), si, gp
+                       accel=accel, next_speed=next_speed, steering=steering)
+        gp = GParam(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t, g=g)
+        return (accel, steering), si, gp
+
+    # -- the paper profile -------------------------------------------------------------------
+    def _prepare_paper(self, own: Observed, t: control.Targets, a: float,
+                       steer: float) -> tuple[int, ...]:
+        """The paper-time slots, `constrain_adj` and parents (leader and adjacent leader, when
+        ahead in the topological order: MASS reads their applied safe inputs)."""
+        self.targets = t
+        g = course_cos(own.heading, steer)
+        if self.tick < self.switches.unshielded_ticks:
+            self.plan = Plan(a, steer, g, [], (), None)
+            return ()
+        slots = paper_shield.select(own, self._aged(self.known.values()))
+        mass = self.shield == "mass"
+        oa = slots.adjacent
+        oa_hl = None
+        if oa is not None and oa.id >= 0 and self._fresh_intent(oa.id) is not None:
+            oa_hl = self.last_state[oa.id].hl_action
+        constrain = mass and paper_shield.constrain_adjacent(self.collaborate_adj, own,
+                                                             self.hl_action, oa, oa_hl)
+        me = self._node(own, None)
+        parents = tuple(o.id for o in (slots.leader, oa) if mass and o is not None and o.id >= 0
+                        and topology.ahead(self._node(o, None), me))
+        self.plan = Plan(a, steer, g, [], parents, None)
+        self.paper_plan = (slots, constrain)
+        return parents
+
+    def _resolve_paper(self) -> tuple[float, float]:
+        """The paper-time QP and permission: (acceleration, steering); may abort the lane
+        change (target back to the current lane)."""
+        own, p = self.own, self.plan
+        slots, constrain = self.paper_plan
+        mass = self.shield == "mass"
+
+        def other(o: Observed | None, rear: bool) -> paper_shield.Other:
+            if o is None:
+                off = paper_shield.VIRTUAL_OFFSET_M
+                return paper_shield.virtual(own.x - off if rear else own.x + off)
+            if o.id == OBSTACLE_ID:
+                return paper_shield.Other(o.x, 0.0, 0.0, 0.0)
+            vx = o.speed * math.cos(o.heading)
+            si, gp = self.inputs.get(o.id), self.gparams.get(o.id)
+            if mass and not rear and o.id in p.parents and si is not None and gp is not None:
+                return paper_shield.Other(o.x, vx, si.accel, gp.g)
+            return paper_shield.Other(o.x, vx)     # unknown input: braking, g = 1 (HDV rule)
+
+        scene = paper_shield.Scene(self.shield, own.x, own.speed, own.speed * math.cos(own.heading),
+                                   self.g_last, p.accel, other(slots.leader, False),
+                                   other(slots.adjacent, False), other(slots.adjacent_rear, True),
+                                   constrain, self.switches.standstill_trap)
+        r = paper_shield.solve(scene)
+        steer, t = p.steering, self.targets
+        changing = topology.is_changing_lane(self._node(own, t.lane))
+        if not r.lane_change_ok and changing:     # abort (the reference resets any target)
+            t = self.targets = control.Targets(control.follow_road(own.lane, own.x), t.speed)
+            steer = control.steering_control(t.lane, own.x, own.y, own.heading, own.speed)
+        self.collaborate_adj = r.collaborate_adj
+        ids = {"lon": slots.leader, "lona": slots.adjacent}
+        active = [(VIRTUAL_ID if ids.get(k) is None else ids[k].id, k) for k in r.active
+                  if k != "bound"]
+        coop = {o.id: o.id in p.parents and o.id in self.inputs and o.id in self.gparams
+                for o in (slots.leader, slots.adjacent) if o is not None and o.id >= 0}
+        self.diagnostics = Diagnostics(r.slack, r.slack <= 1e-9, active, coop,
+                                       "infeasible:cbf" if r.slack > 1e-9 else None,
+                                       r.reason if changing else None,
+                                       (slots.adjacent.id,) if constrain else ())
+        return r.accel, steer
 
     # -- helpers -----------------------------------------------------------------------------
     def _reliable_parents(self, parents: tuple[int, ...]) -> tuple[int, ...]:
