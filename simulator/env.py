@@ -36,7 +36,7 @@ class MergeParallelEnv(ParallelEnv):
     def __init__(self, traffic: str = "dense", shield: str = "none", reward: str = "default",
                  seed: int = 0, mixed: bool = False, render_mode: str | None = None,
                  sensing_range: float = PERCEPTION_M, faults: str | chan.FaultSpec = "",
-                 profile: str = "provable"):
+                 profile: str = "provable", invariants: bool = True):
         if traffic not in TRAFFIC:
             raise ConfigError(f"unknown traffic {traffic!r}")
         if reward not in rewards.REWARDS:
@@ -51,6 +51,7 @@ class MergeParallelEnv(ParallelEnv):
         self.config = EpisodeConfig(traffic=traffic, shield=shield, mixed=mixed, faults=faults,
                                     sensing_range=float(sensing_range), profile=profile)
         Episode(seed, self.config)  # validates the shield name early
+        self.invariants = invariants     # the per-tick barrier metrics (off: faster training)
         self.weights = rewards.REWARDS[reward]
         self.next_seed = seed
         self.render_mode = render_mode
@@ -74,7 +75,7 @@ class MergeParallelEnv(ParallelEnv):
     def reset(self, seed=None, options=None):
         if seed is not None:
             self.next_seed = int(seed)
-        self.episode = Episode(self.next_seed, self.config)
+        self.episode = Episode(self.next_seed, self.config, invariants=self.invariants)
         self.next_seed += 1
         self.agents = [f"cav_{i}" for i in self.episode.world.cav_ids]
         self.possible_agents = list(self.agents)

@@ -157,6 +157,9 @@ class InvariantMonitor:
                 1 for e in err if e > 1e-9)
             self.max_announce_error_mps = max([self.max_announce_error_mps, *err])
 
+    SUMMARY_KEYS = ("min_barrier_m", "min_gap_margin_m", "barrier_violations", "gap_violations",
+                    "unexplained_violations", "announce_mismatches")
+
     def summary(self) -> dict:
         finite = (lambda v: v if math.isfinite(v) else None)   # noqa: E731
         return {"min_barrier_m": finite(self.min_barrier_m),

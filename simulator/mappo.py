@@ -95,9 +95,7 @@ def critic_input(obs: np.ndarray) -> np.ndarray:
 def export_actor(actor, path: Path) -> None:
     """Write the actor as numpy weights (`v2x_mass.policy` format)."""
     from v2x_mass.policy import save_actor
-    layers = [m for m in actor if hasattr(m, "weight")]
-    save_actor(path, [(m.weight.detach().double().numpy().T.copy(),
-                       m.bias.detach().double().numpy().copy()) for m in layers])
+    save_actor(path, _layers(actor))
 
 
 @dataclass
@@ -111,8 +109,65 @@ class RunState:
     history: list = field(default_factory=list)
 
 
+def _layers(net) -> list[tuple[np.ndarray, np.ndarray]]:
+    """A torch MLP's (weight.T, bias) pairs as float64 numpy arrays."""
+    return [(m.weight.detach().double().numpy().T.copy(), m.bias.detach().double().numpy().copy())
+            for m in net if hasattr(m, "weight")]
+
+
+def _forward(layers, x: np.ndarray) -> np.ndarray:
+    """The MLP (ReLU between layers) on a batch, in float64 numpy."""
+    h = np.asarray(x, dtype=np.float64)
+    for k, (w, b) in enumerate(layers):
+        h = h @ w + b
+        if k < len(layers) - 1:
+            h = np.maximum(h, 0.0)
+    return h
+
+
+def rollout(job) -> tuple[dict, dict]:
+    """One training episode: (buffer, episode info). `job` = (TrainConfig, actor layers, critic
+    layers, env seed, action-sampling seed); pure, so it runs in any process with the same
+    result (numpy forward passes, float64)."""
+    from .env import make_env
+
+    c, actor, critic, env_seed, rng_seed = job
+    rng = np.random.default_rng(rng_seed)
+    env = make_env(traffic="dense", shield=c.shield, reward=c.reward, seed=env_seed,
+                   sensing_range=c.sensing_range, faults=c.faults, profile=c.profile,
+                   invariants=False)
+    obs, _ = env.reset()
+    buf = {"obs": [], "cobs": [], "act": [], "logp": [], "rew": [], "val": [], "done": []}
+    info = None
+    team_reward = 0.0
+    while env.agents:
+        agents = list(env.agents)
+        o = np.stack([obs[a] for a in agents])
+        co = critic_input(o)
+        logits = _forward(actor, o)
+        val = _forward(critic, co)[:, 0]
+        p = np.exp(logits - logits.max(axis=1, keepdims=True))
+        p /= p.sum(axis=1, keepdims=True)
+        acts = np.array([rng.choice(N_ACTIONS, p=pi) for pi in p])
+        obs, rew, term, trunc, infos = env.step({a: int(x) for a, x in zip(agents, acts)})
+        done = not env.agents
+        buf["obs"].append(o)
+        buf["cobs"].append(co)
+        buf["act"].append(acts)
+        buf["logp"].append(np.log(p[np.arange(len(acts)), acts]))
+        r = np.array([rew[a] for a in agents])
+        team_reward += float(r.mean())
+        buf["rew"].append(r / c.reward_scale)
+        buf["val"].append(val)
+        buf["done"].append(done)
+        if done:
+            info = dict(next(iter(infos.values()))["episode"], reward=team_reward)
+    return buf, info
+
+
 class Trainer:
-    def __init__(self, config: TrainConfig, out: Path):
+    def __init__(self, config: TrainConfig, out: Path, workers: int = 1):
+        """`workers`: processes collecting an update's episodes (results do not depend on it)."""
         torch = _torch()
         self.torch = torch
         self.config = config
@@ -125,6 +180,9 @@ class Trainer:
         self.state = RunState()
         self.ckpt = self.out / "checkpoint.pt"
         self.extended_from: int | None = None   # the episodes the run was started with, if longer
+        self.timing: dict = {}      # the last update's wall time [s]: rollouts, learning, steps
+        self.workers = workers
+        self._pool = None
         if self.ckpt.exists():
             self.load(self.ckpt)
 
@@ -154,41 +212,29 @@ class Trainer:
         self.state = RunState(**d["state"])
 
     # -- rollouts ---------------------------------------------------------------------------
-    def _rollout(self, rng: np.random.Generator, env_seed: int):
-        from .env import make_env
+    def pool(self):
+        """The worker pool (None with one worker), started on first use."""
+        if self.workers <= 1:
+            return None
+        if self._pool is None:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+            self._pool = ProcessPoolExecutor(self.workers, mp.get_context("spawn"))
+        return self._pool
 
-        torch = self.torch
-        c = self.config
-        env = make_env(traffic="dense", shield=c.shield, reward=c.reward, seed=env_seed,
-                       sensing_range=c.sensing_range, faults=c.faults, profile=c.profile)
-        obs, _ = env.reset()
-        buf = {"obs": [], "cobs": [], "act": [], "logp": [], "rew": [], "val": [], "done": []}
-        info = None
-        team_reward = 0.0
-        while env.agents:
-            agents = list(env.agents)
-            o = np.stack([obs[a] for a in agents])
-            co = critic_input(o)
-            with torch.no_grad():
-                logits = self.actor(torch.from_numpy(o)).double().numpy()
-                val = self.critic(torch.from_numpy(co)).squeeze(-1).double().numpy()
-            p = np.exp(logits - logits.max(axis=1, keepdims=True))
-            p /= p.sum(axis=1, keepdims=True)
-            acts = np.array([rng.choice(N_ACTIONS, p=pi) for pi in p])
-            obs, rew, term, trunc, infos = env.step({a: int(x) for a, x in zip(agents, acts)})
-            done = not env.agents
-            buf["obs"].append(o)
-            buf["cobs"].append(co)
-            buf["act"].append(acts)
-            buf["logp"].append(np.log(p[np.arange(len(acts)), acts]))
-            r = np.array([rew[a] for a in agents])
-            team_reward += float(r.mean())
-            buf["rew"].append(r / c.reward_scale)
-            buf["val"].append(val)
-            buf["done"].append(done)
-            if done:
-                info = dict(next(iter(infos.values()))["episode"], reward=team_reward)
-        return buf, info
+    def _rollouts(self, jobs: list) -> list:
+        """Each job's episode, in this process or spread over the worker pool (the same
+        result either way: a job carries its own seeds and the nets' weights)."""
+        pool = self.pool()
+        if pool is None:
+            return [rollout(j) for j in jobs]
+        return list(pool.map(rollout, jobs))
+
+    def close(self) -> None:
+        """Stop the rollout workers, if any."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
 
     def _advantages(self, buf):
         c = self.config
@@ -219,15 +265,19 @@ class Trainer:
         c = self.config
         rng = np.random.default_rng([c.seed, self.state.update, 0xA11])
         batch, infos = {k: [] for k in ("obs", "cobs", "act", "logp", "adv", "ret")}, []
-        for k in range(c.episodes_per_update):
-            env_seed = c.seed * 1_000_003 + self.state.episodes + k
-            buf, info = self._rollout(rng, env_seed)
+        t0 = time.perf_counter()
+        actor, critic = _layers(self.actor), _layers(self.critic)
+        jobs = [(c, actor, critic, c.seed * 1_000_003 + self.state.episodes + k,
+                 [c.seed, self.state.update, k, 0xA11]) for k in range(c.episodes_per_update)]
+        for buf, info in self._rollouts(jobs):
             adv, ret = self._advantages(buf)
             for key in ("obs", "cobs", "act", "logp"):
                 batch[key] += buf[key]
             batch["adv"] += adv
             batch["ret"] += ret
             infos.append(info)
+        t1 = time.perf_counter()
+        steps = len(batch["adv"])            # decision steps (one array of CAVs each)
         data = {k: np.concatenate(v) for k, v in batch.items()}
         self._update_norm(data["ret"])
         std = math.sqrt(self.state.ret_var)
@@ -261,6 +311,8 @@ class Trainer:
                 losses.append((pg.item(), vl.item(), ent.item()))
         self.state.update += 1
         self.state.episodes += c.episodes_per_update
+        self.timing = {"rollout_s": t1 - t0, "learn_s": time.perf_counter() - t1,
+                       "decision_steps": steps, "agent_steps": n}
         pg, vl, ent = np.mean(losses, axis=0)
         row = {"update": self.state.update, "episodes": self.state.episodes,
                "reward": float(np.mean([i["reward"] for i in infos])),
@@ -292,24 +344,35 @@ def load_checkpoint(path: Path) -> dict:
 
 def evaluate_actor(actor_path: Path, shield: str, episodes: int, seed: int, greedy: bool = True,
                    faults: str = "", sensing_range: float = PERCEPTION_M,
-                   profile: str = "provable"):
+                   profile: str = "provable", pool=None):
     """Per-episode metrics of an exported actor on `episodes` dense episodes from `seed`, under
     the V2V fault spec `faults` with onboard sensing of `sensing_range` m and the shields of
-    `profile`."""
+    `profile` (`pool`: an executor to spread the episodes over)."""
     from v2x_mass import channel as chan
-    from v2x_mass.policy import load_actor
-    from .runner import EpisodeConfig, run_episode
+    from .runner import EpisodeConfig
 
-    pol = load_actor(actor_path, greedy=greedy)
     config = EpisodeConfig(shield=shield, faults=chan.parse(faults), sensing_range=sensing_range,
                            profile=profile)
-    return [run_episode(seed + k, config, pol) for k in range(episodes)]
+    jobs = [(str(actor_path), greedy, config, seed + k) for k in range(episodes)]
+    if pool is None:
+        return [_eval_episode(j) for j in jobs]
+    return list(pool.map(_eval_episode, jobs))
 
 
-def train(config: TrainConfig, out: Path, progress=None, on_start=None) -> Path:
+def _eval_episode(job):
+    """One evaluation episode of an exported actor: (actor path, greedy, config, seed)."""
+    from v2x_mass.policy import load_actor
+    from .runner import run_episode
+
+    path, greedy, config, seed = job
+    return run_episode(seed, config, load_actor(Path(path), greedy=greedy))
+
+
+def train(config: TrainConfig, out: Path, progress=None, on_start=None, workers: int = 1) -> Path:
     """Train (or resume, or extend to more episodes) a run; returns the path of the exported
-    best actor. `on_start(trainer)` is called once the checkpoint, if any, is loaded."""
-    tr = Trainer(config, out)
+    best actor. `on_start(trainer)` is called once the checkpoint, if any, is loaded; `workers`
+    processes collect each update's episodes (the result does not depend on it)."""
+    tr = Trainer(config, out, workers)
     if on_start is not None:
         on_start(tr)
     out = tr.out
@@ -323,6 +386,16 @@ def train(config: TrainConfig, out: Path, progress=None, on_start=None) -> Path:
         with evals.open(newline="") as f:
             kept = [r for r in csv.DictReader(f) if int(r["episodes"]) <= tr.state.episodes]
         _rewrite(evals, kept)
+    try:
+        _train_loop(tr, config, out, metrics, evals, progress)
+    finally:
+        tr.close()
+    plot_run(out)
+    return out / "actor-best.npz"
+
+
+def _train_loop(tr: Trainer, config: TrainConfig, out: Path, metrics: Path, evals: Path,
+                progress) -> None:
     t0 = time.perf_counter()
     while tr.state.episodes < config.episodes:
         row = tr.update()
@@ -335,7 +408,7 @@ def train(config: TrainConfig, out: Path, progress=None, on_start=None) -> Path:
             ms = evaluate_actor(out / "actor-last.npz", config.shield, config.eval_episodes,
                                 seed=10_000_000 + config.seed * 1000, greedy=True,
                                 faults=config.faults, sensing_range=config.sensing_range,
-                                profile=config.profile)
+                                profile=config.profile, pool=tr.pool())
             ev = {"episodes": tr.state.episodes,
                   "speed": float(np.mean([m.mean_speed_mps for m in ms])),
                   "merge": float(np.mean([m.merge_percent for m in ms])),
@@ -349,8 +422,6 @@ def train(config: TrainConfig, out: Path, progress=None, on_start=None) -> Path:
         tr.save()
         if progress is not None:
             progress(tr.state.episodes, row)
-    plot_run(out)
-    return out / "actor-best.npz"
 
 
 def _rewrite(path: Path, rows: list[dict]) -> None:

@@ -80,9 +80,10 @@ class EpisodeMetrics:
 class MetricsRecorder:
     """Accumulates one episode's metrics tick by tick."""
 
-    def __init__(self, world):
+    def __init__(self, world, invariants: bool = True):
+        """`invariants=False`: no barrier invariants (training rollouts; their fields are None)."""
         self.world = world
-        self.invariants = InvariantMonitor(world)
+        self.invariants = InvariantMonitor(world) if invariants else None
         self.min_tick = np.inf
         self.min_decision = np.inf
         self.speeds: list[float] = []
@@ -92,7 +93,8 @@ class MetricsRecorder:
         """After the world moved: headways, speeds and the invariants (`explained`, `announced`
         as `InvariantMonitor.after_tick`)."""
         w = self.world
-        self.invariants.after_tick(explained, announced)
+        if self.invariants is not None:
+            self.invariants.after_tick(explained, announced)
         h = float(headways(w).min())
         self.min_tick = min(self.min_tick, h)
         if decision_boundary:
@@ -110,7 +112,8 @@ class MetricsRecorder:
             collisions=int(w.collisions), min_headway_s=float(self.min_decision),
             min_headway_tick_s=float(self.min_tick), mean_speed_mps=float(np.mean(self.speeds)),
             merge_percent=float(w.merge_percent()), ticks=int(w.tick), digest=w.digest,
-            **self.invariants.summary())
+            **(self.invariants.summary() if self.invariants is not None
+               else dict.fromkeys(InvariantMonitor.SUMMARY_KEYS)))
 
 
 def summarise(episodes: list[EpisodeMetrics]) -> dict:

@@ -48,7 +48,9 @@ class EpisodeConfig:
 class Episode:
     """One episode, advanced one decision (3 ticks) at a time."""
 
-    def __init__(self, seed: int, config: EpisodeConfig, world: World | None = None):
+    def __init__(self, seed: int, config: EpisodeConfig, world: World | None = None,
+                 invariants: bool = True):
+        """`invariants=False` skips the per-tick barrier invariants (training rollouts)."""
         if config.shield not in SHIELDS:
             raise ConfigError(f"unknown shield {config.shield!r}; choose one of {', '.join(SHIELDS)}")
         try:
@@ -65,7 +67,7 @@ class Episode:
                                      inbox=chan.Inbox(self.channel, i, DT_S),
                                      profile=config.profile)
                       for i in self.world.cav_ids}
-        self.metrics = MetricsRecorder(self.world)
+        self.metrics = MetricsRecorder(self.world, invariants)
         self.supervisor = None
         if config.shield == "cs":
             from .supervisor import PrioritySupervisor

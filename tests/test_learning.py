@@ -33,6 +33,18 @@ def test_few_episode_training_end_to_end(tmp_path):
     assert doc["actions"] == "greedy" and doc["summary"]["collisions"] == 0
 
 
+def test_the_weights_do_not_depend_on_the_rollout_workers(tmp_path):
+    """Each episode of an update is a pure job (its seeds and the nets' weights): one worker or
+    two processes give the same trained actor, bit for bit."""
+    cfg = dict(SMALL, episodes=4)
+    one = train(TrainConfig(controller="marl-mass", seed=3, **cfg), tmp_path / "one", workers=1)
+    two = train(TrainConfig(controller="marl-mass", seed=3, **cfg), tmp_path / "two", workers=2)
+    assert one.read_bytes() == two.read_bytes()
+    rows = [(tmp_path / d / "metrics.csv").read_text().splitlines() for d in ("one", "two")]
+    strip = [[",".join(r.split(",")[:-1]) for r in rs] for rs in rows]   # all but wall_s
+    assert strip[0] == strip[1]
+
+
 def test_a_run_killed_mid_way_resumes_to_the_same_result(tmp_path):
     """SIGKILL a training process after its first checkpoint; the same command continues it and
     ends with the weights and the per-update rows of an uninterrupted run."""

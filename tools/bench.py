@@ -249,3 +249,68 @@ def crypto_costs(n: int = 2000) -> dict:
             "ed25519_sign_us": med(lambda: ed.sign(payload)),
             "ed25519_verify_us": med(lambda: ed.public_key().verify(sig, payload)),
             "envelope_bytes": len(env), "payload_bytes": len(payload)}
+
+
+def bench_train(controller: str = "marl-mass", updates: int = 3, profile: str = "provable",
+                target_episodes: int = 20_000, workers: int = 2) -> dict:
+    """`_train_throughput` with one rollout worker (the baseline) and with `workers`, in the
+    same run; the projection uses `workers`."""
+    base = _train_throughput(controller, updates, profile, target_episodes, 1)
+    if workers <= 1:
+        return base
+    fast = _train_throughput(controller, updates, profile, target_episodes, workers)
+    return {**fast, "baseline_1_worker": base,
+            "speedup": base["wall_s_per_episode"] / fast["wall_s_per_episode"]}
+
+
+def _train_throughput(controller: str, updates: int, profile: str, target_episodes: int,
+                      workers: int) -> dict:
+    """Training throughput on this machine: decision steps per second in rollouts, updates per
+    second, and the projected wall time of a `target_episodes` run (its evaluations included:
+    `eval_episodes` greedy episodes every `eval_every`, timed here too). A throwaway run in a
+    temporary folder; `updates` updates of `episodes_per_update` episodes each."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from simulator.mappo import Trainer, TrainConfig, evaluate_actor, export_actor
+
+    config = TrainConfig(controller=controller, seed=0, episodes=updates * 4, profile=profile)
+    out = Path(tempfile.mkdtemp(prefix="v2x-mass-bench-train-"))
+    try:
+        tr = Trainer(config, out, workers)
+        tr.pool()
+        if workers > 1:                         # start the workers outside the timing
+            list(tr.pool().map(abs, range(workers)))
+        rows = []
+        try:
+            for _ in range(updates):
+                t0 = time.perf_counter()
+                tr.update()
+                rows.append({**tr.timing, "wall_s": time.perf_counter() - t0})
+            export_actor(tr.actor, out / "actor.npz")
+            t0 = time.perf_counter()
+            evaluate_actor(out / "actor.npz", config.shield, 4, seed=10_000_000,
+                           profile=profile, pool=tr.pool())
+            eval_episode_s = (time.perf_counter() - t0) / 4
+        finally:
+            tr.close()
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    episodes = updates * config.episodes_per_update
+    roll = sum(r["rollout_s"] for r in rows)
+    learn = sum(r["learn_s"] for r in rows)
+    wall = sum(r["wall_s"] for r in rows)
+    steps = sum(r["decision_steps"] for r in rows)
+    per_episode = wall / episodes
+    evals = target_episodes // config.eval_every * config.eval_episodes
+    projected = target_episodes * per_episode + evals * eval_episode_s
+    return {"controller": controller, "profile": profile, "workers": workers, "updates": updates,
+            "episodes": episodes, "episodes_per_update": config.episodes_per_update,
+            "decision_steps_per_s": steps / roll,
+            "agent_steps_per_s": sum(r["agent_steps"] for r in rows) / roll,
+            "updates_per_s": updates / wall, "rollout_share": roll / wall,
+            "learn_s_per_update": learn / updates, "wall_s_per_episode": per_episode,
+            "eval_s_per_episode": eval_episode_s,
+            "projected_hours": projected / 3600.0, "projected_for_episodes": target_episodes,
+            "median_update_s": float(np.median([r["wall_s"] for r in rows]))}

@@ -226,6 +226,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--episodes", type=_positive, default=1200)
     tr.add_argument("--out", default=None, help="run folder (default runs/<controller>-s<seed>)")
     _add_awareness_args(tr)
+    tr.add_argument("--workers", type=_positive, default=2,
+                    help="processes collecting each update's episodes and the evaluations "
+                         "(the trained weights do not depend on it)")
     tr.add_argument("--json", action="store_true")
 
     ev = sub.add_parser("evaluate", help="evaluate a trained policy (same JSON as simulate)",
@@ -312,6 +315,20 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--policy", default="idle", help="idle | random (default idle)")
     bs.add_argument("--episodes", type=_positive, default=10)
     bs.add_argument("--json", action="store_true")
+    bt = bsub.add_parser("train", help="training throughput and the projected 20,000-episode time",
+                         description="A throwaway MAPPO run (a temporary folder): decision steps "
+                         "per second in rollouts, updates per second, the share of time in "
+                         "rollouts, and the projected wall time of a 20,000-episode run with its "
+                         "evaluations (the paper's budget).")
+    bt.add_argument("--controller", default="marl-mass", help="the controller to train")
+    bt.add_argument("--updates", type=_positive, default=3,
+                    help="updates to time (4 episodes each)")
+    bt.add_argument("--episodes-target", type=_positive, default=20_000,
+                    help="the run length to project")
+    _add_profile_arg(bt)
+    bt.add_argument("--workers", type=_positive, default=2,
+                    help="rollout workers of the measured run (the baseline is 1, same run)")
+    bt.add_argument("--json", action="store_true")
     br = bsub.add_parser("runtime", help="11 agents: real-time tick latency, lockstep episode time",
                          description="11 agents over loopback Zenoh. Real-time tick latency "
                          "(tick start -> every safe input published; -> every command in at the "
@@ -538,6 +555,14 @@ def cmd_bench(args) -> int:
         result = bench.bench_sim(_config(args), args.policy, args.episodes)
     elif args.bench == "shield":
         result = bench.bench_shield(args.calls)
+    elif args.bench == "train":
+        from simulator import controllers
+        try:
+            controllers.get(args.controller)
+        except ValueError as e:
+            raise CliError(str(e)) from None
+        result = bench.bench_train(args.controller, args.updates, _profile(args),
+                                   args.episodes_target, args.workers)
     elif args.bench == "seek":
         result = bench.bench_seek(args.hours)
     elif args.bench == "runtime":
@@ -553,8 +578,8 @@ def cmd_bench(args) -> int:
         except mutants.MutantError as e:
             raise CliError(str(e)) from None
     else:
-        raise CliError("v2x-mass bench: choose what to benchmark: sim | shield | runtime | seek "
-                       "| mutants")
+        raise CliError("v2x-mass bench: choose what to benchmark: sim | shield | train | runtime "
+                       "| seek | mutants")
     if args.json:
         print(json.dumps(result))
     else:
@@ -812,7 +837,7 @@ def cmd_train(args) -> int:
                 how = (f", extending it from {tr.extended_from} to {args.episodes} episodes"
                        if tr.extended_from is not None else "")
                 print(f"resuming {out} at episode {tr.state.episodes}{how}", file=sys.stderr)
-        best = train(config, out, hook, on_start)
+        best = train(config, out, hook, on_start, workers=args.workers)
     files = [str(out / f) for f in ("checkpoint.pt", "actor-best.npz", "actor-last.npz",
                                     "metrics.csv", "eval.csv", "learning.png", "headway.png")
              if (out / f).exists()]
