@@ -166,8 +166,9 @@ def rollout(job) -> tuple[dict, dict]:
 
 
 class Trainer:
-    def __init__(self, config: TrainConfig, out: Path, workers: int = 1):
-        """`workers`: processes collecting an update's episodes (results do not depend on it)."""
+    def __init__(self, config: TrainConfig, out: Path, workers: int = 1, pool=None):
+        """`workers`: processes collecting an update's episodes, or `pool` an executor to use
+        instead (a Ray cluster's; not shut down here). Results depend on neither."""
         torch = _torch()
         self.torch = torch
         self.config = config
@@ -183,6 +184,7 @@ class Trainer:
         self.timing: dict = {}      # the last update's wall time [s]: rollouts, learning, steps
         self.workers = workers
         self._pool = None
+        self._given_pool = pool
         if self.ckpt.exists():
             self.load(self.ckpt)
 
@@ -214,6 +216,8 @@ class Trainer:
     # -- rollouts ---------------------------------------------------------------------------
     def pool(self):
         """The worker pool (None with one worker), started on first use."""
+        if self._given_pool is not None:
+            return self._given_pool
         if self.workers <= 1:
             return None
         if self._pool is None:
@@ -368,11 +372,13 @@ def _eval_episode(job):
     return run_episode(seed, config, load_actor(Path(path), greedy=greedy))
 
 
-def train(config: TrainConfig, out: Path, progress=None, on_start=None, workers: int = 1) -> Path:
+def train(config: TrainConfig, out: Path, progress=None, on_start=None, workers: int = 1,
+          pool=None) -> Path:
     """Train (or resume, or extend to more episodes) a run; returns the path of the exported
     best actor. `on_start(trainer)` is called once the checkpoint, if any, is loaded; `workers`
-    processes collect each update's episodes (the result does not depend on it)."""
-    tr = Trainer(config, out, workers)
+    processes (or the executor `pool`) collect each update's episodes (the result does not
+    depend on either)."""
+    tr = Trainer(config, out, workers, pool)
     if on_start is not None:
         on_start(tr)
     out = tr.out

@@ -52,6 +52,14 @@ def _add_world_args(p: argparse.ArgumentParser, policy: str = "random") -> None:
     _add_awareness_args(p)
 
 
+def _add_cluster_arg(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--cluster", default=None, metavar="ADDRESS",
+                   help="run on a Ray cluster (pip install -e \".[cluster]\"): auto (the one "
+                        "`ray start` made), local (a Ray started here), HOST:PORT or "
+                        f"ray://HOST:10001; {what}; results equal the local ones; default: local "
+                        "processes (--workers)")
+
+
 def _add_profile_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", default="provable",
                    help="the shields' formulation: provable (ours: braking barrier, the promise "
@@ -223,8 +231,13 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--controller", required=True,
                     help="marl-mass | marl-mass-wdr | marl-hss-wcr | marl-hss | marl-cs | unsafe")
     tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--seeds", default=None, metavar="LIST",
+                    help="several runs, one per seed (e.g. 0,2000,2024 or 0-4); with several "
+                         "controllers (comma-separated) or seeds --out is their parent folder")
     tr.add_argument("--episodes", type=_positive, default=1200)
     tr.add_argument("--out", default=None, help="run folder (default runs/<controller>-s<seed>)")
+    _add_cluster_arg(tr, "several runs: one Ray task per run; one run: its rollouts and "
+                         "evaluations as Ray tasks")
     _add_awareness_args(tr)
     tr.add_argument("--workers", type=_positive, default=2,
                     help="processes collecting each update's episodes and the evaluations "
@@ -240,6 +253,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--sample", action="store_true", help="sample actions instead of argmax")
     _add_awareness_args(ev)
+    ev.add_argument("--workers", type=_positive, default=1,
+                    help="processes running the episodes (the metrics do not depend on it)")
+    _add_cluster_arg(ev, "one Ray task per episode")
     ev.add_argument("--json", action="store_true")
 
     tb = sub.add_parser("table", help="the paper's Table from trained runs",
@@ -250,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--episodes", type=_positive, default=100)
     tb.add_argument("--workers", type=_positive, default=2)
     _add_awareness_args(tb)
+    _add_cluster_arg(tb, "one Ray task per trained actor")
     tb.add_argument("--json", action="store_true")
 
     fl = sub.add_parser("faults", help="communication-fault sweeps (in-process, parallel, resumable)",
@@ -265,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("--workers", type=_positive, default=2)
     fl.add_argument("--out", required=True)
     _add_profile_arg(fl)
+    _add_cluster_arg(fl, "one Ray task per cell")
     fl.add_argument("--distributed", type=int, default=0, metavar="K",
                     help="also run the first K cells through real agents and check their digests")
     fl.add_argument("--json", action="store_true")
@@ -807,22 +825,80 @@ def cmd_world(args) -> int:
     return 0
 
 
+def _seed_list(text: str) -> list[int]:
+    """"0,2000,2024" or "0-4" -> seeds."""
+    out = []
+    try:
+        for part in filter(None, text.split(",")):
+            lo, sep, hi = part.partition("-")
+            out += list(range(int(lo), int(hi) + 1)) if sep and lo else [int(part)]
+    except ValueError:
+        raise CliError(f"bad --seeds {text!r}: give e.g. 0,2000,2024 or 0-4") from None
+    if not out:
+        raise CliError("--seeds is empty")
+    return out
+
+
+_RUN_FILES = ("checkpoint.pt", "actor-best.npz", "actor-last.npz", "metrics.csv", "eval.csv",
+              "learning.png", "headway.png")
+
+
 def cmd_train(args) -> int:
     from pathlib import Path
 
     from simulator import controllers
-    from simulator.mappo import TrainConfig, train
+    from simulator.mappo import TrainConfig
 
-    try:
-        controllers.get(args.controller)
-    except ValueError as e:
-        raise CliError(str(e)) from None
-    out = Path(args.out or f"runs/{args.controller}-s{args.seed}")
+    names = [n for n in args.controller.split(",") if n]
+    for n in names:
+        try:
+            controllers.get(n)
+        except ValueError as e:
+            raise CliError(str(e)) from None
+    seeds = _seed_list(args.seeds) if args.seeds else [args.seed]
     faults, rng = _awareness(args)
-    config = TrainConfig(controller=args.controller, seed=args.seed, episodes=args.episodes,
-                         faults=faults.text, sensing_range=rng, profile=_profile(args))
-    with _progress(args.episodes, f"train {args.controller}", True, "episodes") as prog:
-        task = prog.add_task("train", total=args.episodes)
+    profile = _profile(args)
+    runs = [(TrainConfig(controller=n, seed=s, episodes=args.episodes, faults=faults.text,
+                         sensing_range=rng, profile=profile),
+             Path(args.out) / f"{n}-s{s}" if len(names) * len(seeds) > 1 and args.out
+             else Path(args.out or f"runs/{n}-s{s}"))
+            for n in names for s in seeds]
+    t0 = time.perf_counter()
+    if len(runs) > 1 and args.cluster:
+        results = _train_on_cluster(runs, args)
+    else:
+        results = [_train_one(config, out, args) for config, out in runs]
+    for r in results:
+        r["wall_s"] = time.perf_counter() - t0 if len(results) > 1 else r["wall_s"]
+    if args.json:
+        print(json.dumps(results[0] if len(results) == 1 else {"runs": results}))
+    else:
+        for r in results:
+            print(f"trained {r['controller']} seed {r['seed']} -> {r['best_actor']}\n"
+                  f"wrote {', '.join(r['files'])}")
+    return 0
+
+
+def _run_result(config, out, best, wall_s, resumed_at) -> dict:
+    files = [str(out / f) for f in _RUN_FILES if (out / f).exists()]
+    return {"controller": config.controller, "seed": config.seed, "out": str(out),
+            "best_actor": str(best), "wall_s": wall_s, "resumed_at_episode": resumed_at,
+            "files": files}
+
+
+def _train_one(config, out, args) -> dict:
+    """One run here: its rollouts on --workers local processes, or on the cluster."""
+    from simulator.mappo import train
+    from tools import cluster
+
+    pool = None
+    if args.cluster:
+        try:
+            pool = cluster.RayExecutor(args.cluster)
+        except cluster.ClusterError as e:
+            raise CliError(str(e)) from None
+    with _progress(config.episodes, f"train {config.controller}", True, "episodes") as prog:
+        task = prog.add_task("train", total=config.episodes)
 
         def hook(done, row):
             prog.update(task, completed=done, description=(
@@ -834,18 +910,57 @@ def cmd_train(args) -> int:
         def on_start(tr):
             started["from"] = tr.state.episodes
             if tr.state.episodes and not args.json:
-                how = (f", extending it from {tr.extended_from} to {args.episodes} episodes"
+                how = (f", extending it from {tr.extended_from} to {config.episodes} episodes"
                        if tr.extended_from is not None else "")
                 print(f"resuming {out} at episode {tr.state.episodes}{how}", file=sys.stderr)
-        best = train(config, out, hook, on_start, workers=args.workers)
-    files = [str(out / f) for f in ("checkpoint.pt", "actor-best.npz", "actor-last.npz",
-                                    "metrics.csv", "eval.csv", "learning.png", "headway.png")
-             if (out / f).exists()]
-    result = {"out": str(out), "best_actor": str(best), "wall_s": time.perf_counter() - t0,
-              "resumed_at_episode": started.get("from", 0), "files": files}
-    print(json.dumps(result) if args.json else
-          f"trained {args.controller} -> {best}\nwrote {', '.join(files)}")
-    return 0
+        try:
+            best = train(config, out, hook, on_start, workers=args.workers, pool=pool)
+        finally:
+            if pool is not None:
+                pool.shutdown()
+    return _run_result(config, out, best, time.perf_counter() - t0, started.get("from", 0))
+
+
+def _train_on_cluster(runs, args) -> list[dict]:
+    """One Ray task per run (`tools.cluster.train_remote`); each run's folder travels to the
+    task and back, so it lands here and a partial run resumes."""
+    from concurrent.futures import as_completed
+
+    from simulator.mappo import CheckpointError, load_checkpoint
+    from tools import cluster
+
+    resumed = {}
+    for config, out in runs:
+        ck = out / "checkpoint.pt"
+        try:
+            resumed[out] = load_checkpoint(ck)["state"]["episodes"] if ck.exists() else 0
+        except CheckpointError as e:
+            raise CliError(str(e)) from None
+    try:
+        pool = cluster.RayExecutor(args.cluster)
+    except cluster.ClusterError as e:
+        raise CliError(str(e)) from None
+    results = {}
+    t0 = time.perf_counter()
+    with pool, _progress(len(runs), "train (cluster)", True, "runs") as prog:
+        task = prog.add_task("train", total=len(runs))
+        futs = {pool.submit(cluster.train_remote, (config, cluster.folder_files(out))): (config, out)
+                for config, out in runs}
+        for fut in as_completed(futs):
+            config, out = futs[fut]
+            try:
+                files = fut.result()
+            except CheckpointError as e:
+                raise CliError(str(e)) from None
+            out.mkdir(parents=True, exist_ok=True)
+            for name, data in files.items():
+                tmp = out / (name + ".tmp")
+                tmp.write_bytes(data)
+                tmp.replace(out / name)
+            results[out] = _run_result(config, out, out / "actor-best.npz",
+                                       time.perf_counter() - t0, resumed[out])
+            prog.advance(task)
+    return [results[out] for _, out in runs]
 
 
 def cmd_evaluate(args) -> int:
@@ -871,8 +986,14 @@ def cmd_evaluate(args) -> int:
         path = path / "actor-best.npz"
     faults, rng = _awareness(args)
     profile = _profile(args)
-    ms = evaluate_actor(path, shield, args.episodes, args.seed, greedy=not args.sample,
-                        faults=faults.text, sensing_range=rng, profile=profile)
+    from tools import cluster
+    try:
+        with cluster.executor(args.cluster, args.workers) as pool:
+            ms = evaluate_actor(path, shield, args.episodes, args.seed, greedy=not args.sample,
+                                faults=faults.text, sensing_range=rng, profile=profile,
+                                pool=pool if args.cluster or args.workers > 1 else None)
+    except cluster.ClusterError as e:
+        raise CliError(str(e)) from None
     doc = {"episodes": [m.to_dict() for m in ms], "summary": summarise(ms),
            "actions": "sampled" if args.sample else "greedy", "actor": str(path), "shield": shield,
            "faults": faults.text, "sensing_range_m": rng, "profile": profile}
@@ -903,8 +1024,12 @@ def cmd_table(args) -> int:
     if not actors:
         raise CliError(f"no trained policies found in {args.runs or BUNDLED_DIR}")
     faults, rng = _awareness(args)
-    doc = table.build_table(actors, args.episodes, args.workers, faults.text, rng,
-                            _profile(args))
+    from tools import cluster
+    try:
+        doc = table.build_table(actors, args.episodes, args.workers, faults.text, rng,
+                                _profile(args), args.cluster)
+    except cluster.ClusterError as e:
+        raise CliError(str(e)) from None
     print(json.dumps(doc) if args.json else table.markdown(doc))
     return 0
 
@@ -934,9 +1059,14 @@ def cmd_faults(args) -> int:
     out = Path(args.out)
     with _progress(1, "faults", True, "episodes") as prog:
         task = prog.add_task("faults", total=1)
-        rows = faults.sweep(axes, shield, policy, args.episodes, args.seed, args.workers, out,
-                            lambda done, total: prog.update(task, completed=done, total=total),
-                            profile)
+        from tools import cluster
+        try:
+            rows = faults.sweep(axes, shield, policy, args.episodes, args.seed, args.workers,
+                                out, lambda done, total: prog.update(task, completed=done,
+                                                                     total=total),
+                                profile, args.cluster)
+        except cluster.ClusterError as e:
+            raise CliError(str(e)) from None
     checks = []
     for r in rows[: args.distributed]:
         from simulator.runner import EpisodeConfig

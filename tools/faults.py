@@ -16,7 +16,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from pathlib import Path
 
 import numpy as np
@@ -116,7 +116,11 @@ def run_cell(job) -> dict:
 
 
 def sweep(axes, shield: str, policy: str, episodes: int, seed: int, workers: int, out: Path,
-          progress=None, profile: str = "provable") -> list[dict]:
+          progress=None, profile: str = "provable", cluster: str | None = None) -> list[dict]:
+    """Every cell of the grid (kept per cell: an interrupted sweep resumes), in `workers` local
+    processes or as tasks on the Ray cluster at `cluster` (`tools.cluster`; same rows)."""
+    from tools.cluster import executor
+
     out.mkdir(parents=True, exist_ok=True)
     cdir = out / "cells"
     cdir.mkdir(exist_ok=True)
@@ -134,7 +138,7 @@ def sweep(axes, shield: str, policy: str, episodes: int, seed: int, workers: int
         todo.append((i, cell, f))
     if progress:
         progress(len(results), len(cells))
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with executor(cluster, workers) as pool:
         futs = {pool.submit(run_cell, (cell, shield, policy, episodes, seed)): (i, f)
                 for i, cell, f in todo}
         for fut in as_completed(futs):

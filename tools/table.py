@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -56,11 +55,13 @@ def find_actors(runs: Path) -> list[tuple[str, int, Path]]:
 
 
 def build_table(actors, episodes: int = 100, workers: int = 2, faults: str = "",
-                sensing_range: float = PERCEPTION_M, profile: str = "provable") -> dict:
+                sensing_range: float = PERCEPTION_M, profile: str = "provable",
+                cluster: str | None = None) -> dict:
     """Every actor evaluated on `episodes` dense episodes (seeds 0..) under the V2V fault spec
     `faults` with onboard sensing of `sensing_range` m and the shields of `profile`."""
     jobs = [(n, s, str(p), episodes, faults, sensing_range, profile) for n, s, p in actors]
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    from tools.cluster import executor
+    with executor(cluster, workers) as pool:
         results = list(pool.map(_evaluate, jobs))
     rows = {}
     for name in controllers.CONTROLLERS:
