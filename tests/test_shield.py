@@ -77,9 +77,8 @@ def test_result_satisfies_every_row_or_reports_slack(ego_v, a_nom, fronts):
         assert r.feasible
         # the braking barrier holds at the chosen speed for every mandatory front
         for f in fs:
-            gap = shield.next_gap(ego.x, ego.heading, ego.speed, ego.g, ego.length, ego.width, f)
-            h = shield.braking_barrier(gap, r.next_speed, f.g * f.next_speed, f.standstill_gap,
-                                       shield.discretisation_margin(ego.speed))
+            gap = shield.next_gap(ego.x, ego.speed, ego.g, ego.length, ego.width, f)
+            h = shield.braking_barrier(gap, r.next_speed, f.g * f.next_speed, f.standstill_gap)
             if not f.optional:
                 assert h >= -1e-7
 
@@ -103,12 +102,46 @@ def test_closed_form_equals_clarabel(ego_v, a_nom, fronts):
         assert a.next_speed == pytest.approx(max(0.0, ego_v - 12.5 * DT_S), abs=1e-12)
 
 
-@settings(max_examples=200, deadline=None)
+def _brute_force_run(gap, u, w, d0):
+    """min over the discrete braking run of gap_k - tau u_k - d0, tick by tick (no formula)."""
+    beta = 12.5 * DT_S
+    worst = gap - 0.5 * u - d0
+    while u > 0 or w > 0:
+        gap += (w - u) * DT_S
+        u, w = max(0.0, u - beta), max(0.0, w - beta)
+        worst = min(worst, gap - 0.5 * u - d0)
+    return worst
+
+
+@settings(max_examples=400, deadline=None)
+@given(gap=st.floats(-5, 150), u=st.floats(0, 42), w=st.floats(0, 40), d0=st.floats(1, 10))
+def test_the_braking_barrier_is_exact_on_the_worlds_integrator(gap, u, w, d0):
+    assert shield.braking_barrier(gap, u, w, d0) == pytest.approx(
+        _brute_force_run(gap, u, w, d0 + shield.ROUNDING_M), abs=1e-9)
+
+
+@settings(max_examples=300, deadline=None)
 @given(gap=st.floats(-5, 150), w=st.floats(0, 40), d0=st.floats(1, 10))
 def test_braking_bound_is_the_root_of_the_barrier(gap, w, d0):
-    ub = shield.braking_bound(gap, w, d0, 0.5)
-    assert shield.braking_barrier(gap, ub, w, d0, 0.5) == pytest.approx(0.0, abs=1e-6)
-    assert shield.braking_barrier(gap, ub + 0.1, w, d0, 0.5) < 0
+    ub = shield.braking_bound(gap, w, d0)
+    d = d0 + shield.ROUNDING_M
+    if ub >= 0:
+        assert _brute_force_run(gap, ub, w, d) == pytest.approx(0.0, abs=1e-7)
+        assert _brute_force_run(gap, ub, w, d0) > 0           # 1 um in hand
+        assert _brute_force_run(gap, ub + 1e-3, w, d) < 0
+
+
+@settings(max_examples=300, deadline=None)
+@given(gap=st.floats(0, 150), u=st.floats(0, 42), w=st.floats(0, 40), d0=st.floats(1, 10),
+       w_next=st.floats(0, 40))
+def test_braking_now_keeps_a_barrier_that_held(gap, u, w, d0, w_next):
+    """Recursive feasibility: H(u) >= 0 at this tick and a front no worse than predicted (its
+    next x-speed >= w - beta) => strongest braking keeps H >= 0 at the next tick."""
+    assume(shield.braking_barrier(gap, u, w, d0) >= 0)
+    w1 = max(w_next, w - 12.5 * DT_S)
+    gap1 = gap + (w - u) * DT_S
+    u1 = max(0.0, u - 12.5 * DT_S)
+    assert shield.braking_barrier(gap1, u1, w1, d0) >= -1e-9
 
 
 def test_bad_input_raises_one_exception_type():

@@ -1,5 +1,7 @@
 """The sans-IO vehicle core: cooperative vs worst-case parents, bad input."""
 
+import math
+
 import msgspec
 import pytest
 
@@ -87,7 +89,10 @@ def test_yield_rows_are_cbf_only_with_the_derived_buffer():
     rear.resolve()
     (y,) = [f for f in rear.last_call[2] if f.role == "yield"]
     assert y.optional and not y.barrier
-    expected = (shield.discretisation_margin(25.0) + 0.5 * A_MAX_MPS2 * DT_S + shield.YIELD_SLACK_M)
+    # the merger's permission at the yield equilibrium: one tick of +a_max, the half diagonals
+    # of the barrier's gap against the CBF row's half lengths, and the slack
+    expected = (0.5 * A_MAX_MPS2 * DT_S + 2 * (math.hypot(5.0, 2.0) / 2 - 2.5)
+                + shield.YIELD_SLACK_M)
     assert y.standstill_gap == pytest.approx(shield.STANDSTILL_GAP_M + expected)
     rows = [r for r in shield.build_rows(rear.last_call[0], 25.0, [y])]
     assert [r.kind for r in rows] == ["cbf"]

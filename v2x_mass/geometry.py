@@ -25,9 +25,9 @@ def rectangles_overlap(a: tuple, b: tuple) -> bool:
     return True
 
 
-def half_extent_x(heading: float, length: float, width: float) -> float:
-    """Half the footprint's extent along x [m]."""
-    return abs(length / 2.0 * math.cos(heading)) + abs(width / 2.0 * math.sin(heading))
+def half_diagonal(length: float, width: float) -> float:
+    """The largest half extent of a footprint along any axis, at any heading [m]."""
+    return 0.5 * math.hypot(length, width)
 
 
 def half_extent_y(heading: float, length: float, width: float) -> float:

@@ -27,28 +27,28 @@ def _rows_of(i: int, call, index: dict, u_dec: np.ndarray):
     v_nom = res.nominal_next_speed
     coef = max(max(ego.g, 0.0) * DT_S, shield.MIN_COEF)
     vx = ego.speed * math.cos(ego.heading)
-    margin = shield.discretisation_margin(ego.speed)
     rows = []
     lo = v_nom + (max(0.0, v + A_MIN_MPS2 * DT_S) - v_nom)
     for f in fronts:
         j = index.get(f.id) if f.cooperative else None
         c = (ego.length + f.length) / 2.0 + f.standstill_gap
         h = f.x - ego.x - shield.TAU_S * vx - c
-        gap = shield.next_gap(ego.x, ego.heading, ego.speed, ego.g, ego.length, ego.width, f)
+        gap = shield.next_gap(ego.x, ego.speed, ego.g, ego.length, ego.width, f)
         if j is None:
             rhs = shield.ETA * h + (f.g * f.next_speed - ego.g * v_nom) * DT_S
             cbf = ({i: coef}, rhs + coef * v_nom)
-            ub = shield.braking_bound(gap, f.g * f.next_speed, f.standstill_gap, margin)
+            ub = shield.braking_bound(gap, f.g * f.next_speed, f.standstill_gap)
             brk = ({i: 1.0}, ub)
         else:
             rhs = shield.ETA * h - ego.g * v_nom * DT_S
             cbf = ({i: coef, j: -f.g * DT_S}, rhs + coef * v_nom)
             w0 = f.g * u_dec[j]
-            ub0 = shield.braking_bound(gap, w0, f.standstill_gap, margin)
-            a = gap - f.standstill_gap - margin
-            slope = 0.0 if a / shield.TAU_S <= w0 + shield.TAU_S * shield.BRAKE_MPS2 else w0 / ub0
+            ub0, k = shield.braking_bound_k(gap, w0, f.standstill_gap)
+            # dU_b/dw: 0 where the next tick binds; else dR/dw / (dt k + tau), R's S_w(w)
+            slope = 0.0 if k is None else (DT_S * shield.stopping_ticks(w0)
+                                           / (DT_S * k + shield.TAU_S))
             brk = ({i: 1.0, j: -slope * f.g}, ub0 - slope * w0)
-        for row in (cbf, brk):
+        for row in ((cbf, brk) if f.barrier else (cbf,)):    # a yield front: the CBF row only
             if f.optional and row[1] - sum(cf * (lo if k == i else u_dec[k])
                                            for k, cf in row[0].items()) < -1e-12:
                 continue      # a yield row the decentralised CAV dropped as infeasible

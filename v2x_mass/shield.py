@@ -13,19 +13,36 @@ Each vehicle j ahead of the ego that the ego must stay behind (a "front") contri
    c = (L_e + L_j)/2 + d0, and h(x+) >= (1 - eta) h(x) - eps with x+ = x + g u dt for ego and
    front. HSS takes the front's worst-case next speed (braking at 12.5 m/s^2); MASS takes a
    parent's actual safe next speed and g-parameter from its messages.
-2. **The braking barrier** (ours; this is what makes the promise provable). The world integrates
-   positions with the speed at the start of a tick, so the ego's next position is already fixed;
-   u decides the future. H(x+) >= 0 requires that if from the next tick the front brakes at
-   12.5 m/s^2 and the ego does too, the bumper gap stays >= tau v_e + d0 at every future instant:
-       A = gap+ - d0 - m,   H = A - tau u - max(0, u - w - tau b)(u + w - tau b) / (2 b),
-   w = g_j v_j+ the front's x-speed, b = 12.5 m/s^2, m = u_max dt / 2 + b dt^2 the explicit-Euler
-   excess of a discrete braking run over the continuous one. H is decreasing in u, so the row is
-   u <= U_b with U_b = A / tau if A / tau <= w + tau b, else sqrt(w^2 + 2 b A - (b tau)^2).
-   If H >= 0 held at the last tick, braking at the maximum keeps it >= 0 (the braking run from
-   the next tick is the tail of the one already proven), so the row is always feasible as long as
-   every front behaves no worse than the prediction: it never brakes harder than 12.5 m/s^2
-   (HSS) or it applies the safe input it announced (MASS).
-   H >= 0 implies bumper gap >= tau v + d0, i.e. a time headway >= tau = 0.5 s.
+2. **The braking barrier** (ours; this is what makes the promise provable), exact on the world's
+   integrator. The world advances positions with the speed at the start of a tick, so the gap
+   after this tick, G_0 = gap+, is already fixed; u (the ego's next speed) decides the future.
+   The braking run from the next tick: both brake at b = 12.5 m/s^2, tick by tick, speeds
+   u_k = max(0, u - k beta) and w_k = max(0, w - k beta) (beta = b dt, w = g_j v_j+ the front's
+   next x-speed), G_{k+1} = G_k + dt (w_k - u_k). H(u) = min_k (G_k - tau u_k) - d0: the bumper
+   gap stays >= tau v_e + d0 at every tick of the run (the promise is per tick). Closed form
+   (`braking_barrier`): the increments dt (w_k - u_k) + tau (u_k - u_{k+1}) never decrease while
+   the ego closes in, so
+   * u <= w + tau b: the minimum is at k = 0, H = gap+ - d0 - tau u;
+   * u > w + tau b: it is at k0 = max(p, ceil((u - tau b) / beta)), after the front has stopped
+     (p = ceil(w / beta) ticks, distance S_w = dt (p w - beta p (p - 1) / 2)) and once the ego
+     is down to tau b: H = gap+ + S_w - F_k0(u) - d0 with F_k(u) = dt (k u - beta k (k - 1) / 2)
+     + tau (u - k beta), linear in u.
+   H is decreasing in u, so the row is u <= U_b (`braking_bound`): U_b = (gap+ - d0) / tau if
+   that is <= w + tau b, else min over integers k >= p of (R + dt beta k (k - 1) / 2 + tau k beta)
+   / (dt k + tau), R = gap+ + S_w - d0 (each line F_k <= R; the minimum of this convex function
+   of k is at the floor or ceiling of its stationary point). A property test checks both against
+   a brute-force run (tests/test_shield.py).
+   Recursive feasibility: if H(u) >= 0 held for the speed applied at the last tick, then braking
+   at the maximum now (next speed max(0, u - beta)) has as its braking run the tail of the run
+   already proven, if the front behaves no worse than predicted (it never brakes harder than
+   12.5 m/s^2 (HSS) or it applies the safe input it announced (MASS)); so the strongest braking
+   always meets the row. Conservative choices that keep it so: the ego moves along x with its
+   full speed, the front's x-speed loses beta per tick (its true loss is g beta <= beta).
+   H >= 0 implies bumper gap >= tau v + d0, i.e. a time headway >= tau = 0.5 s. d0 carries
+   `ROUNDING_M` (1 um) against floating-point rounding.
+   (Before this, H was the continuous run less a fixed explicit-Euler margin of
+   (u_max dt / 2 + b dt^2), 0.90 m at 25 m/s: it kept MASS 0.9 m behind where its parents'
+   announcements would allow.)
 
 Rows with `optional=True` (MASS yielding to a vehicle that requests a lane change into the
 ego's lane; the obstacle's 10 m stop gap) are dropped when even the strongest braking cannot
@@ -61,12 +78,16 @@ from typing import Sequence
 
 import numpy as np
 
-from .dynamics import A_MAX_MPS2, A_MIN_MPS2, DT_S, LENGTH_M
-from .geometry import half_extent_x
+from .dynamics import A_MAX_MPS2, A_MIN_MPS2, DT_S, LENGTH_M, WIDTH_M
+from .geometry import half_diagonal
 
 TAU_S = 0.5                                 # time headway
 ETA = 0.03125                               # CBF decay per tick (reference configs)
 BRAKE_MPS2 = -A_MIN_MPS2                    # 12.5
+BETA_MPS = BRAKE_MPS2 * DT_S                # speed lost per tick braking at the maximum [m/s]
+# The exact barrier binds at equality; this much [m] is kept in hand against floating-point
+# rounding of the world's sums (without it the ground-truth observer saw -8e-9 m)
+ROUNDING_M = 1e-6
 # The reference's buffer is (a_max + 0.1) dt tau with an unexplained 0.1; ours is the growth of
 # tau v in one tick at maximum acceleration, tau a_max dt = 0.2 m.
 BUFFER_M = TAU_S * A_MAX_MPS2 * DT_S
@@ -86,6 +107,8 @@ OBSTACLE_STOP_GAP_M = 10.0
 OBSTACLE_PASS_GAP_M = 2.0
 SLACK_WEIGHT = 1e9
 YIELD_SLACK_M = 0.1                         # a yield row's equilibrium, strictly inside [m]
+# what two footprints' half diagonals add to their half lengths (the barrier's gap, `next_gap`)
+EXTENT_ALLOWANCE_M = 2.0 * (half_diagonal(LENGTH_M, WIDTH_M) - LENGTH_M / 2.0)
 TOL = 1e-9
 STAGE2_SCALE = 1e4    # stage 2's objective scale: an absolute gap TOL then means ~3e-7 m/s
 MIN_COEF = 1e-3 * DT_S
@@ -152,22 +175,56 @@ def worst_case_next_speed(speed: float) -> float:
     return max(0.0, speed - BRAKE_MPS2 * DT_S)
 
 
-def braking_bound(gap_next: float, w_front: float, d0: float, margin: float) -> float:
-    """Largest follower next speed u with H >= 0 (see module docstring)."""
-    a = gap_next - d0 - margin
-    w = max(w_front, 0.0)
-    u1 = a / TAU_S
-    if u1 <= w + TAU_S * BRAKE_MPS2:
-        return u1
-    return math.sqrt(w * w + 2.0 * BRAKE_MPS2 * a - (BRAKE_MPS2 * TAU_S) ** 2)
+def stopping_ticks(speed: float) -> int:
+    """Ticks a vehicle braking at the maximum still moves: ceil(v / beta)."""
+    return math.ceil(speed / BETA_MPS - 1e-12) if speed > 0.0 else 0
 
 
-def braking_barrier(gap_next: float, u: float, w_front: float, d0: float, margin: float) -> float:
-    """H for follower next speed u: >= 0 iff both can brake with the headway kept."""
+def run_distance(speed: float, ticks: int) -> float:
+    """Distance [m] the world's integrator moves a vehicle braking at the maximum from `speed`
+    in `ticks` ticks, unclipped: dt (k v - beta k (k - 1) / 2)."""
+    return DT_S * (ticks * speed - BETA_MPS * ticks * (ticks - 1) / 2.0)
+
+
+def braking_barrier(gap_next: float, u: float, w_front: float, d0: float) -> float:
+    """H for follower next speed u [m]: >= 0 iff both can brake, tick by tick, with the
+    headway kept (module docstring)."""
     w = max(w_front, 0.0)
     tb = TAU_S * BRAKE_MPS2
-    return (gap_next - d0 - margin - TAU_S * u
-            - max(0.0, u - w - tb) * (u + w - tb) / (2.0 * BRAKE_MPS2))
+    d0 = d0 + ROUNDING_M
+    if u <= w + tb:
+        return gap_next - d0 - TAU_S * u
+    k = max(stopping_ticks(w), math.ceil((u - tb) / BETA_MPS - 1e-12))
+    return (gap_next + run_distance(w, stopping_ticks(w)) - run_distance(u, k)
+            - TAU_S * (u - k * BETA_MPS) - d0)
+
+
+def braking_bound_k(gap_next: float, w_front: float, d0: float) -> tuple[float, int | None]:
+    """(U_b, k): the largest follower next speed with H >= 0, and the tick of the run where the
+    headway binds (None: the next tick, k = 0, where U_b does not depend on w)."""
+    w = max(w_front, 0.0)
+    d0 = d0 + ROUNDING_M
+    u1 = (gap_next - d0) / TAU_S
+    if u1 <= w + TAU_S * BRAKE_MPS2:
+        return u1, None
+    p = stopping_ticks(w)
+    r = gap_next + run_distance(w, p) - d0
+    a, c = DT_S * BETA_MPS / 2.0, TAU_S * BETA_MPS - DT_S * BETA_MPS / 2.0
+
+    def line(k: int) -> float:        # F_k(u) <= R  <=>  u <= line(k)
+        return (r + a * k * k + c * k) / (DT_S * k + TAU_S)
+    disc = (a * TAU_S) ** 2 - a * DT_S * (c * TAU_S - DT_S * r)
+    ks = {p}
+    if disc >= 0.0:
+        k_star = (-a * TAU_S + math.sqrt(disc)) / (a * DT_S)
+        ks |= {max(p, math.floor(k_star)), max(p, math.ceil(k_star))}
+    best = min(ks, key=line)
+    return line(best), best
+
+
+def braking_bound(gap_next: float, w_front: float, d0: float) -> float:
+    """Largest follower next speed u with H >= 0 (module docstring)."""
+    return braking_bound_k(gap_next, w_front, d0)[0]
 
 
 def yield_buffer(rear_speed: float, merger_speed: float) -> float:
@@ -176,29 +233,28 @@ def yield_buffer(rear_speed: float, merger_speed: float) -> float:
     A yielding rear settles where its CBF row binds: bumper gap = tau v_r + d0 + buffer. The
     merger's permission needs the rear's braking barrier to hold with the rear accelerating for
     one tick (+a_max dt, i.e. tau a_max dt more headway) while the merger brakes at the maximum,
-    after both move one tick (the gap shrinks by (v_r - v_m) dt), with the Euler margin m(v_r).
-    Within tau b of closing speed (always, here) that is
-        gap >= d0 + m(v_r) + tau (v_r + a_max dt) + (v_r - v_m) dt,
-    so the buffer must exceed m(v_r) + tau a_max dt + max(0, v_r - v_m) dt (1.10 m at 25/25 m/s;
-    without it the equilibrium leaves the permission short and merging deadlocks). A further
-    0.1 m keeps it strictly inside.
+    after both move one tick (the gap shrinks by (v_r - v_m) dt). Within tau b of closing speed
+    (always, here) the exact barrier binds at the next tick, and it measures the gap with half
+    diagonals (`next_gap`) where the CBF row uses half lengths, so that is
+        gap >= d0 + tau (v_r + a_max dt) + (v_r - v_m) dt + 2 (diagonal - length) / 2,
+    and the buffer must exceed tau a_max dt + max(0, v_r - v_m) dt + 0.385 m (0.585 m at
+    25/25 m/s; without it the equilibrium leaves the permission short and merging deadlocks).
+    A further 0.1 m keeps it strictly inside.
     The reference's unexplained 2.0134 m plays this role for its own (looser) permission."""
-    return (discretisation_margin(rear_speed) + TAU_S * A_MAX_MPS2 * DT_S
-            + max(0.0, rear_speed - merger_speed) * DT_S + YIELD_SLACK_M)
+    return (TAU_S * A_MAX_MPS2 * DT_S + max(0.0, rear_speed - merger_speed) * DT_S
+            + EXTENT_ALLOWANCE_M + YIELD_SLACK_M)
 
 
-def discretisation_margin(speed: float) -> float:
-    """Explicit-Euler excess of a discrete braking run from speed <= speed + a_max dt [m]."""
-    return (speed + A_MAX_MPS2 * DT_S) * DT_S / 2.0 + BRAKE_MPS2 * DT_S * DT_S
-
-
-def next_gap(rear_x: float, rear_heading: float, rear_speed: float, rear_g: float,
-             rear_length: float, rear_width: float, f: Front) -> float:
-    """Bumper gap [m] between a rear vehicle and front f after this tick (positions are fixed)."""
+def next_gap(rear_x: float, rear_speed: float, rear_g: float, rear_length: float,
+             rear_width: float, f: Front) -> float:
+    """Bumper gap [m] between a rear vehicle and front f after this tick (positions are fixed),
+    each footprint's x-extent taken as its largest at any heading, half its diagonal: a vehicle
+    that turns during the braking run cannot bring its bumper closer than this gap says (with
+    the extents of the current headings the ground-truth gap fell 3.6 cm below a barrier that
+    bound, for a CAV steering back from an aborted merge at 3 m/s)."""
     xr = rear_x + rear_speed * rear_g * DT_S
     xf = f.x + f.speed * f.g * DT_S
-    return (xf - xr - half_extent_x(rear_heading, rear_length, rear_width)
-            - half_extent_x(f.heading, f.length, f.width))
+    return xf - xr - half_diagonal(rear_length, rear_width) - half_diagonal(f.length, f.width)
 
 
 def _check(values: Sequence[float]) -> None:
@@ -215,7 +271,6 @@ def build_rows(ego: Ego, nominal_next_speed: float, fronts: Sequence[Front]) -> 
     coef = max(ego.g, 0.0) * DT_S
     coef = coef if coef > MIN_COEF else MIN_COEF
     vx = ego.speed * math.cos(ego.heading)
-    margin = discretisation_margin(ego.speed)
     rows: list[Row] = []
     for f in fronts:
         _check((f.x, f.y, f.heading, f.speed, f.g, f.next_speed))
@@ -227,8 +282,8 @@ def build_rows(ego: Ego, nominal_next_speed: float, fronts: Sequence[Front]) -> 
         rows.append(Row(coef, rhs, f.id, "cbf", f.optional))
         if not f.barrier:
             continue
-        gap = next_gap(ego.x, ego.heading, ego.speed, ego.g, ego.length, ego.width, f)
-        ub = braking_bound(gap, f.g * f.next_speed, f.standstill_gap, margin)
+        gap = next_gap(ego.x, ego.speed, ego.g, ego.length, ego.width, f)
+        ub = braking_bound(gap, f.g * f.next_speed, f.standstill_gap)
         rows.append(Row(1.0, ub - nominal_next_speed, f.id, "brake", f.optional))
     return rows
 
@@ -385,18 +440,17 @@ def lane_change_allowed(ego: Ego, adj_front: Front | None,
     """
     v_min = worst_case_next_speed(ego.speed)
     if adj_front is not None:
-        gap = next_gap(ego.x, ego.heading, ego.speed, ego.g, ego.length, ego.width, adj_front)
+        gap = next_gap(ego.x, ego.speed, ego.g, ego.length, ego.width, adj_front)
         h = braking_barrier(gap, v_min, adj_front.g * adj_front.next_speed,
-                            adj_front.standstill_gap, discretisation_margin(ego.speed))
+                            adj_front.standstill_gap)
         if h < 0.0:
             return False, "adjacent-front"
     if adj_rear is not None:
         me = Front(id=-2, x=ego.x, y=ego.y, heading=ego.heading, speed=ego.speed, g=ego.g,
                    next_speed=v_min, length=ego.length, width=ego.width)
-        gap = next_gap(adj_rear.x, adj_rear.heading, adj_rear.speed, adj_rear.g,
+        gap = next_gap(adj_rear.x, adj_rear.speed, adj_rear.g,
                        adj_rear.length, adj_rear.width, me)
-        h = braking_barrier(gap, adj_rear.next_speed, ego.g * v_min, adj_rear.standstill_gap,
-                            discretisation_margin(adj_rear.speed))
+        h = braking_barrier(gap, adj_rear.next_speed, ego.g * v_min, adj_rear.standstill_gap)
         if h < 0.0:
             return False, "adjacent-rear"
     return True, "ok"
