@@ -56,6 +56,7 @@ class WorldServer:
     def __init__(self, bus, run: str, config: EpisodeConfig, policy: str, timeout_s: float = 10.0,
                  realtime: bool = False):
         self.on_tick = None      # optional callable after every tick (progress)
+        self.current = None      # the episode being run
         self.bus = bus
         self.run = run
         self.config = config
@@ -117,7 +118,7 @@ class WorldServer:
         self.bus.publish(keyspace.world(self.run, "control"), m.encode(msg))
 
     async def episode(self, index: int, seed: int):
-        ep = Episode(seed, self.config)
+        ep = self.current = Episode(seed, self.config)
         w = ep.world
         spec = self.config.faults
         self.commands.clear()         # late ones of the last episode

@@ -52,6 +52,24 @@ def _add_world_args(p: argparse.ArgumentParser, policy: str = "random") -> None:
     _add_awareness_args(p)
 
 
+def _add_live_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--live", nargs="?", const="8765", default=None, metavar="[HOST:]PORT",
+                   help="serve the run to Foxglove as it happens (WebSocket, foxglove-sdk): "
+                        "open Foxglove, connect to ws://HOST:PORT; /scene (vehicles, topology "
+                        "arrows), /vehicle/<id>/shield and /messages, and every message on its "
+                        "key as `export` writes it; HOST defaults to 127.0.0.1, PORT to 8765")
+
+
+def _live(args) -> tuple[str, int] | None:
+    if getattr(args, "live", None) is None:
+        return None
+    from tools.live import parse_live
+    try:
+        return parse_live(args.live)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+
+
 def _add_cluster_arg(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--cluster", default=None, metavar="ADDRESS",
                    help="run on a Ray cluster (pip install -e \".[cluster]\"): auto (the one "
@@ -143,6 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "message is a transport fault (default 10)")
     run.add_argument("--json", action="store_true")
     run.add_argument("--record", metavar="FILE.mcap", help="record every message of the run (MCAP)")
+    _add_live_arg(run)
     run.add_argument("--insecure", action="store_true",
                      help="unsigned V2V messages (default: every message signed, ECDSA P-256)")
 
@@ -217,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     wd.add_argument("--seed", type=int, default=0)
     wd.add_argument("--timeout", type=_seconds, default=10.0,
                     help="seconds before a missing message is a transport fault (default 10)")
+    _add_live_arg(wd)
     wd.add_argument("--json", action="store_true")
 
     rt = sub.add_parser("router", help="a Zenoh router for one host of a multi-host run",
@@ -731,7 +751,8 @@ def cmd_run(args) -> int:
         doc = rt.local_run(config, args.policy, seeds, args.processes, args.agents_per_process,
                            timeout_s=args.timeout, secure=not args.insecure,
                            realtime=args.mode == "realtime", record=args.record,
-                           progress=episode_done, tick_progress=lambda: prog.advance(task))
+                           progress=episode_done, tick_progress=lambda: prog.advance(task),
+                           live=_live(args))
     rtm = doc["runtime"]
     doc["files"] = [args.record] if args.record else []
     _emit(doc, args, f"run {_what(args)} mode={args.mode} agents={rtm['agents']} "
@@ -820,7 +841,8 @@ def cmd_world(args) -> int:
     _check_policy(args.policy)
     seeds = [args.seed + k for k in range(args.episodes)]
     doc = asyncio.run(rt.world_main(config, args.policy, seeds, args.run, args.listen,
-                                    args.connect, _vehicles(args.vehicles), args.timeout))
+                                    args.connect, _vehicles(args.vehicles), args.timeout,
+                                    live=_live(args)))
     _emit(doc, args, f"world run={args.run}")
     return 0
 

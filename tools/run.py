@@ -46,14 +46,19 @@ def max_cavs(config, seeds: list[int]) -> int:
 async def world_main(config, policy: str, seeds: list[int], run_id: str, listen: list[str],
                      connect: list[str], vehicles: list[int], timeout_s: float,
                      start_agents=None, progress=None, realtime: bool = False,
-                     record: str | None = None, tick_progress=None) -> dict:
+                     record: str | None = None, tick_progress=None,
+                     live: tuple[str, int] | None = None) -> dict:
+    """`live`: (host, port) of a Foxglove WebSocket server showing the run (`tools.live`)."""
     from simulator.world_process import WorldServer
     from v2x_mass.transport import ZenohBus
 
     bus = ZenohBus(listen=listen, connect=connect, mode="router")
     procs = []
-    rec_bus = recorder = None
+    rec_bus = recorder = view = None
     try:
+        if live:
+            from tools.live import LiveView
+            view = LiveView(*live)
         if record:
             from tools.record import Recorder
             recorder = Recorder(record, {
@@ -62,10 +67,19 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
                 "profile": config.profile,
                 "traffic": config.traffic, "policy": policy,
                 "mode": "realtime" if realtime else "lockstep"})
+        taps = [t.on_sample for t in (recorder, view) if t is not None]
+        if taps:
             rec_bus = ZenohBus(connect=listen, mode="client")
-            rec_bus.subscribe(keyspace.everything(run_id), recorder.on_sample)
+            rec_bus.subscribe(keyspace.everything(run_id),
+                              lambda key, payload: [tap(key, payload) for tap in taps])
         server = WorldServer(bus, run_id, config, policy, timeout_s, realtime)
-        server.on_tick = tick_progress
+
+        def on_tick():
+            if tick_progress is not None:
+                tick_progress()
+            if view is not None:
+                view.on_tick(server.current)
+        server.on_tick = on_tick
         if start_agents is not None:
             procs = start_agents()
         if not await server.wait_for_agents(vehicles, 60.0):
@@ -95,13 +109,15 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
             rec_bus.close()
         if recorder is not None:
             recorder.close()
+        if view is not None:
+            view.close()
         bus.close()
 
 
 def local_run(config, policy: str, seeds: list[int], processes: int | None = None,
               per_process: int | None = None, *, timeout_s: float = 10.0, secure: bool = True,
               realtime: bool = False, record: str | None = None, progress=None,
-              tick_progress=None) -> dict:
+              tick_progress=None, live: tuple[str, int] | None = None) -> dict:
     """A distributed run on this host: the world here, the agents in processes of their own
     (`groups_of`), on a fresh loopback endpoint; with `secure`, V2V signed with fresh keys of
     this run (removed afterwards). Returns the run document (`runtime.processes` included)."""
@@ -122,7 +138,8 @@ def local_run(config, policy: str, seeds: list[int], processes: int | None = Non
         doc = asyncio.run(world_main(
             config, policy, seeds, run_id, [endpoint], [], vehicles, timeout_s,
             start_agents=lambda: spawn_agents(run_id, endpoint, groups, timeout_s, keys),
-            progress=progress, realtime=realtime, record=record, tick_progress=tick_progress))
+            progress=progress, realtime=realtime, record=record, tick_progress=tick_progress,
+            live=live))
     finally:
         if keys:
             shutil.rmtree(keys, ignore_errors=True)

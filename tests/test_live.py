@@ -1,0 +1,88 @@
+"""`run --live`: a live distributed run served over Foxglove's WebSocket protocol.
+
+A real run (agents in a process of their own, real-time mode) with `--live PORT`; a real
+WebSocket client (the `websockets` package, subprotocol foxglove.sdk.v1) connects, reads the
+advertised channels, subscribes to the scene and to one vehicle's shield topic, and receives
+ticks as the run goes: a SceneUpdate (protobuf) and a JSON shield document of a tick.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+
+import pytest
+import websockets
+
+CLI = [sys.executable, "-m", "tools.cli"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def _watch(port: int, deadline: float) -> dict:
+    """Connect, subscribe to /scene and /vehicle/0/shield, collect one message of each."""
+    while True:
+        try:
+            ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"])
+            break
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.2)
+    got: dict = {"channels": {}}
+    subscribed: dict[int, str] = {}
+    async with ws:
+        while time.monotonic() < deadline and not {"/scene", "/vehicle/0/shield"} <= set(got):
+            raw = await asyncio.wait_for(ws.recv(), max(0.1, deadline - time.monotonic()))
+            if isinstance(raw, str):
+                op = json.loads(raw)
+                if op["op"] == "advertise":
+                    for ch in op["channels"]:
+                        got["channels"][ch["topic"]] = ch
+                        if ch["topic"] in ("/scene", "/vehicle/0/shield") and ch["id"] not in subscribed.values():
+                            sub = len(subscribed) + 1
+                            subscribed[sub] = ch["topic"]
+                            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                                {"id": sub, "channelId": ch["id"]}]}))
+                continue
+            assert raw[0] == 0x01                                 # message data
+            sub, log_ns = struct.unpack_from("<IQ", raw, 1)
+            topic = subscribed[sub]
+            got.setdefault("topics", []).append(topic)
+            got.setdefault(topic, (log_ns, raw[13:]))
+    return got
+
+
+def test_a_live_run_streams_ticks_to_a_websocket_client():
+    port = _free_port()
+    run = subprocess.Popen(CLI + ["run", "--live", str(port), "--mode", "realtime", "--processes",
+                                  "1", "--policy", "rule", "--seed", "3", "--json"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        got = asyncio.run(_watch(port, time.monotonic() + 60.0))
+    finally:
+        run.send_signal(signal.SIGINT)
+        out, err = run.communicate(timeout=60)
+    assert "/scene" in got and "/vehicle/0/shield" in got, (got.get("topics"), err[-2000:])
+    scene = got["channels"]["/scene"]
+    assert scene["encoding"] == "protobuf" and scene["schemaName"] == "foxglove.SceneUpdate"
+    ns, payload = got["/scene"]
+    assert ns > 0 and len(payload) > 100                     # boxes, labels, arrows of a tick
+    ns, payload = got["/vehicle/0/shield"]
+    doc = json.loads(payload)
+    assert doc["tick"] >= 1 and doc["tick"] * 1e9 / 15 == pytest.approx(ns, abs=1e3)
+    assert "accel_mps2" in doc and doc["fallback"] is None
+    # the run's own messages are advertised on their keys with the export's JSON schemas
+    states = [c for t, c in got["channels"].items() if t.endswith("/state")]
+    assert states and states[0]["encoding"] == "json" and states[0]["schemaEncoding"] == "jsonschema"
+    assert run.returncode == 130 and "interrupted" in err
