@@ -165,3 +165,98 @@ def test_a_parent_is_used_cooperatively_only_after_a_quiet_second():
     assert all(coop[:10])
     assert not any(coop[10:11 + LINK_QUIET_TICKS])
     assert all(coop[11 + LINK_QUIET_TICKS:])
+
+
+def _merger_tick(core, tick, merger, seen, msgs=()):
+    from v2x_mass import control
+    core.sense(tick, merger, seen)
+    core.states_in()
+    if core.decision_due:
+        core.decide(control.LANE_LEFT)
+    parents = core.prepare()
+    for msg in msgs:
+        if msg.sender in parents:
+            core.hear(msg)
+    core.resolve()
+    return parents
+
+
+def _gap_for(ego_v, front_v, front_next):
+    """The centre distance at which a merger braking at the maximum is just safe behind an
+    adjacent front whose next speed is front_next (scene set-up, by bisection)."""
+    from v2x_mass.dynamics import DT_S
+    lo, hi = 5.0, 200.0
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        f = shield.Front(2, 360.0 + mid, 0.0, 0.0, front_v, 1.0, front_next)
+        gap = shield.next_gap(360.0, ego_v, 1.0, 5.0, 2.0, f)
+        ok = shield.braking_barrier(gap, max(0.0, ego_v - 12.5 * DT_S), front_next,
+                                    shield.STANDSTILL_GAP_M) >= 0
+        lo, hi = (lo, mid) if ok else (mid, hi)
+    return hi
+
+
+def test_the_mass_permission_waits_for_the_adjacent_fronts_announced_input():
+    """A merger closing fast on an adjacent front: refused at the front's worst case, allowed
+    once the front (a parent) announces it keeps its speed; refused again, and the lane change
+    aborted, when that announcement is missing."""
+    from v2x_mass.messages import GParam
+    worst = shield.worst_case_next_speed(20.0)
+    d = (_gap_for(30.0, 20.0, worst) + _gap_for(30.0, 20.0, 20.0)) / 2   # between the two
+    merger = _obs(1, 360.0, lane=5, speed=30.0, y=4.0)
+    front = _obs(2, 360.0 + d, lane=1, speed=20.0)
+    msgs = (SafeInput(sender=2, tick=0, seq=1, send_time=0.0, accel=0.0, next_speed=20.0,
+                      steering=0.0), GParam(sender=2, tick=0, seq=2, send_time=0.0, g=1.0))
+    core = VehicleCore(1, "mass")
+    assert 2 in _merger_tick(core, 0, merger, [front], msgs)
+    assert core.diagnostics.lane_change == "ok-cooperative" and core.targets.lane == 1
+    quiet = VehicleCore(1, "mass")
+    _merger_tick(quiet, 0, merger, [front], ())
+    assert quiet.diagnostics.lane_change == "adjacent-front" and quiet.targets.lane == 5
+    assert all(f.role != "target-front" for f in quiet.last_call[2])   # it stays in lane
+    hss = VehicleCore(1, "hss")
+    _merger_tick(hss, 0, merger, [front], msgs)
+    assert hss.diagnostics.lane_change == "adjacent-front"           # HSS: worst case only
+
+
+def test_a_yielding_rear_commits_not_to_accelerate_and_the_merger_takes_it_at_its_word():
+    from v2x_mass import control
+    from v2x_mass.dynamics import DT_S
+    rear = VehicleCore(2, "mass")
+    # a merger 30 m ahead at 18 m/s: the yield row binds within the rear's feasible speeds
+    merger_state = State(sender=1, tick=0, seq=1, send_time=0.0, x=360.0, y=4.0, heading=0.0,
+                         speed=18.0, course=0.0, lane=5, hl_action=0, target_lane=1)
+    rear.sense(0, _obs(2, 330.0, lane=1, speed=21.0), [_obs(1, 360.0, lane=5, speed=18.0, y=4.0)])
+    rear.hear(merger_state)
+    rear.states_in()
+    rear.decide(control.FASTER)
+    rear.prepare()
+    rear.resolve()
+    assert rear.yielding                                   # its yield row bound
+    st = rear.sense(1, _obs(2, 331.4, lane=1, speed=20.9), [])
+    assert st.speed_cap == pytest.approx(20.9)
+    # the merger gives up: no yield row now, the rear is free to accelerate but committed
+    rear.hear(msgspec.structs.replace(merger_state, tick=1, seq=2, send_time=DT_S, x=361.2,
+                                      hl_action=1, target_lane=5))
+    rear.states_in()
+    rear.prepare()
+    (_, _), si, _ = rear.resolve()
+    assert not any(f.role == "yield" for f in rear.last_call[2])
+    assert si.next_speed == pytest.approx(20.9)            # honoured, though FASTER
+    # a merger whose rear check fails at +6 m/s^2 but holds at the rear's committed speed
+    gap_next = 15.3                                        # between 5.2 + 0.5 * 20 and + 20.4
+    dx = gap_next + math.hypot(5.0, 2.0)                  # plus the two half diagonals
+    merger = _obs(1, 360.0, lane=5, speed=20.0, y=4.0)
+    back = _obs(3, 360.0 - dx, lane=1, speed=20.0)
+    for cap, reason in ((None, "adjacent-rear"), (20.0, "ok")):
+        core = VehicleCore(1, "mass")
+        core.sense(0, merger, [back])
+        core.hear(State(sender=3, tick=0, seq=1, send_time=0.0, x=back.x, y=0.0, heading=0.0,
+                        speed=20.0, course=0.0, lane=1, hl_action=3, target_lane=1,
+                        speed_cap=cap))
+        core.states_in()
+        core.decide(control.LANE_LEFT)
+        core.prepare()
+        core.resolve()
+        assert core.diagnostics.lane_change == reason, cap
+        assert core.sense(1, merger, [back]).speed_cap is None    # it never yielded

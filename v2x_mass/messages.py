@@ -19,8 +19,8 @@ from msgspec import Meta
 
 from .dynamics import LENGTH_M, WIDTH_M
 
-SCHEMA_VERSION = 4      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only;
-                        # 4: EpisodeStart.profile
+SCHEMA_VERSION = 5      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only;
+                        # 4: EpisodeStart.profile; 5: State.speed_cap (yield commitments)
 
 # constrained numbers (a bound also rejects NaN; a finite bound rejects inf)
 Count = Annotated[int, Meta(ge=0)]
@@ -55,6 +55,8 @@ class State(_V2V, tag="state"):
     lane: Lane
     hl_action: MetaAction     # last meta-action (0..4), -1 before the first decision
     target_lane: Lane
+    # a yield commitment (MASS): this sender's speed after this tick will not exceed it [m/s]
+    speed_cap: Union[Speed, None] = None
 
 
 class SafeInput(_V2V, tag="safe_input"):

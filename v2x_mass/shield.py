@@ -397,12 +397,16 @@ class ClarabelQP:
 
 
 def safe_input(ego: Ego, nominal_accel: float, fronts: Sequence[Front],
-               qp: ClarabelQP | None = None) -> SafeResult:
-    """The safe acceleration of one CAV this tick (HSS or MASS: the fronts say which)."""
+               qp: ClarabelQP | None = None, speed_cap: float | None = None) -> SafeResult:
+    """The safe acceleration of one CAV this tick (HSS or MASS: the fronts say which).
+    `speed_cap`: a yield commitment the CAV announced this tick (its next speed will not exceed
+    it); always >= its current speed, so the strongest braking still meets it."""
     _check((nominal_accel,))
     v = ego.speed
     v_min = max(0.0, v + A_MIN_MPS2 * DT_S)
     v_max = v + A_MAX_MPS2 * DT_S
+    if speed_cap is not None:
+        v_max = max(min(v_max, speed_cap), v_min)
     v_nom = min(max(v + nominal_accel * DT_S, v_min), v_max)
     rows = build_rows(ego, v_nom, fronts)
     lo, hi = v_min - v_nom, v_max - v_nom

@@ -108,7 +108,8 @@ class Plan:
     g: float
     fronts: list                      # [(Observed, role, optional, standstill_gap)]
     parents: tuple[int, ...]
-    lane_change: str | None = None    # None, "ok" or the abort reason
+    lane_change: str | None = None    # None, "ok", "deferred" (MASS) or the abort reason
+    nodes: dict | None = None         # the topology's view of the known vehicles
 
 
 @dataclass
@@ -173,6 +174,8 @@ class VehicleCore:
         self.plan: Plan | None = None
         self.last_miss: dict[int, int] = {}      # parent -> last tick its messages were missing
         self.held_speed: float | None = None    # a scripted driver's target speed [m/s]
+        self.yielding = False                   # MASS: a yield row bound at the last tick
+        self.speed_cap: float | None = None     # the yield commitment announced this tick
         self.requested_lane: int | None = None  # the policy's lane-change request, if any
         self.diagnostics = Diagnostics()
         self.last_call: tuple | None = None    # (ego, nominal accel, fronts, SafeResult)
@@ -214,9 +217,14 @@ class VehicleCore:
         self.gparams.clear()
         self.arrival.clear()
         self.plan = None
+        # a CAV whose yield row bound at the last tick commits not to accelerate in this one (its
+        # next speed <= its speed now: always feasible), so a merger's permission may take it
+        # at its word instead of at +6 m/s^2 (`_lane_change_allowed`)
+        self.speed_cap = own.speed if self.yielding and self.profile == "provable" else None
         return State(sender=self.id, tick=tick, seq=self._next_seq(), send_time=tick * DT_S,
                      x=own.x, y=own.y, heading=own.heading, speed=own.speed, course=own.course,
-                     lane=own.lane, hl_action=self.hl_action, target_lane=self._announced_lane())
+                     lane=own.lane, hl_action=self.hl_action, target_lane=self._announced_lane(),
+                     speed_cap=self.speed_cap)
 
     def hear(self, msg) -> None:
         """A validated V2V message of this tick physically received (lockstep and in-process:
@@ -329,9 +337,16 @@ class VehicleCore:
             return self._prepare_paper(own, t, a, steer)
         me = self._node(own, t.lane)
         lane_change = None
+        nodes = {o.id: self._node(o, self._fresh_intent(o.id)) for o in self.known.values()
+                 if o.id >= 0}
+        deferred = False
         if self.shield != "none" and topology.is_changing_lane(me):
-            ok, lane_change = self._lane_change_allowed(own, t.lane, steer)
-            if not ok:     # abort: keep the current lane until the policy asks again
+            ok, lane_change, adj = self._lane_change_allowed(own, t.lane, steer, ())
+            # MASS: an adjacent front that is a parent may make room with its announced input;
+            # decide when its messages are in (`resolve`), before the QP
+            deferred = (not ok and self.shield == "mass" and lane_change == "adjacent-front"
+                        and adj in topology.parents_of(me, list(nodes.values())).parents)
+            if not ok and not deferred:     # abort: keep the current lane until asked again
                 t = control.Targets(control.follow_road(own.lane, own.x), t.speed)
                 steer = control.steering_control(t.lane, own.x, own.y, own.heading, own.speed)
                 me = self._node(own, t.lane)
@@ -340,12 +355,11 @@ class VehicleCore:
         if self.shield == "none":
             self.plan = Plan(a, steer, g, [], (), lane_change)
             return ()
-        nodes = {o.id: self._node(o, self._fresh_intent(o.id)) for o in self.known.values()
-                 if o.id >= 0}
         links = topology.parents_of(me, list(nodes.values()))
         parents = links.parents if self.shield == "mass" else ()
         fronts = self._fronts(own, t, me, links, nodes)
-        self.plan = Plan(a, steer, g, fronts, parents, lane_change)
+        self.plan = Plan(a, steer, g, fronts, parents, "deferred" if deferred else lane_change,
+                         nodes)
         return parents
 
     def resolve(self) -> tuple[tuple[float, float], SafeInput, GParam]:
@@ -361,12 +375,17 @@ class VehicleCore:
             next_speed = max(0.0, own.speed + accel * DT_S)
             self.diagnostics = Diagnostics(lane_change=p.lane_change)
         else:
-            ego = shield.Ego(own.x, own.y, own.heading, own.speed, p.g, own.length, own.width)
             coop = self._reliable_parents(p.parents)
+            if p.lane_change == "deferred":
+                self._decide_deferred_lane_change(coop)
+                steering, g = p.steering, p.g
+            ego = shield.Ego(own.x, own.y, own.heading, own.speed, p.g, own.length, own.width)
             fronts = [self._front(o, role, optional, gap, coop)
                       for o, role, optional, gap in p.fronts]
-            r = shield.safe_input(ego, p.accel, fronts, self.qp)
+            r = shield.safe_input(ego, p.accel, fronts, self.qp, self.speed_cap)
             self.last_call = (ego, p.accel, fronts, r)
+            yield_ids = {f.id for f in fronts if f.role == "yield"}
+            self.yielding = any(i in yield_ids for i, _ in r.active)    # a binding yield row
             accel, next_speed = r.accel, r.next_speed
             self.diagnostics = Diagnostics(r.slack, r.feasible, r.active, r.cooperative,
                                            r.fallback, p.lane_change,
@@ -388,6 +407,22 @@ class VehicleCore:
                        accel=accel, next_speed=next_speed, steering=steering)
         gp = GParam(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t, g=g)
         return (accel, steering), si, gp
+
+    def _decide_deferred_lane_change(self, coop: tuple[int, ...]) -> None:
+        """The MASS permission once the parents' messages of the tick are in: the adjacent front
+        at its announced input (if a reliable parent), else at its worst case; abort if refused.
+        The plan's steering and g follow."""
+        own, p = self.own, self.plan
+        ok, reason, _ = self._lane_change_allowed(own, self.targets.lane, p.steering, coop)
+        p.lane_change = "ok-cooperative" if ok else reason
+        if not ok:          # abort: keep the current lane until the policy asks again
+            t = self.targets = control.Targets(control.follow_road(own.lane, own.x),
+                                               self.targets.speed)
+            p.steering = control.steering_control(t.lane, own.x, own.y, own.heading, own.speed)
+            p.g = course_cos(own.heading, p.steering)
+            me = self._node(own, t.lane)     # the fronts of staying in lane (no target front)
+            p.fronts = self._fronts(own, t, me, topology.parents_of(me, list(p.nodes.values())),
+                                    p.nodes)
 
     # -- the paper profile -------------------------------------------------------------------
     def _prepare_paper(self, own: Observed, t: control.Targets, a: float,
@@ -474,7 +509,10 @@ class VehicleCore:
     def _node(o: Observed, target_lane: int | None) -> topology.Node:
         return topology.Node(o.id, o.x, o.lane, target_lane)
 
-    def _lane_change_allowed(self, own: Observed, target: int, steer: float) -> tuple[bool, str]:
+    def _lane_change_allowed(self, own: Observed, target: int, steer: float,
+                             parents: tuple[int, ...]) -> tuple[bool, str, int | None]:
+        """(allowed, reason, adjacent front id): the permission with the adjacent front worst
+        case unless it is in `parents` with its messages of the tick in."""
         front_lanes = roadmap.DOWNSTREAM[target]
         rear_lanes = frozenset(l for l in range(roadmap.N_LANES) if target in roadmap.DOWNSTREAM[l]
                                and l != own.lane)
@@ -493,14 +531,18 @@ class VehicleCore:
         ego = shield.Ego(own.x, own.y, own.heading, own.speed, course_cos(own.heading, steer),
                          own.length, own.width)
         f = None if adj_front is None else self._front(adj_front, "adjacent", False,
-                                                       shield.STANDSTILL_GAP_M, ())
+                                                       shield.STANDSTILL_GAP_M, parents)
         r = None
         if adj_rear is not None:
             rr = predict_worst_rear(adj_rear, adj_rear.age_ticks) if adj_rear.age_ticks else adj_rear
+            nxt = rr.speed + A_MAX_MPS2 * DT_S
+            st = self.last_state.get(rr.id)
+            if st is not None and st.tick == self.tick and st.speed_cap is not None:
+                nxt = min(nxt, st.speed_cap)        # its yield commitment of this tick
             r = shield.Front(rr.id, rr.x, rr.y, rr.heading, rr.speed, math.cos(rr.course),
-                             rr.speed + A_MAX_MPS2 * DT_S, shield.STANDSTILL_GAP_M, rr.length,
-                             rr.width)
-        return shield.lane_change_allowed(ego, f, r)
+                             nxt, shield.STANDSTILL_GAP_M, rr.length, rr.width)
+        ok, reason = shield.lane_change_allowed(ego, f, r)
+        return ok, reason, None if adj_front is None else adj_front.id
 
     def _fronts(self, own: Observed, t: control.Targets, me: topology.Node,
                 links: topology.Parents, nodes: dict[int, topology.Node]) -> list:
