@@ -379,6 +379,7 @@ class VehicleCore:
             if p.lane_change == "deferred":
                 self._decide_deferred_lane_change(coop)
                 steering, g = p.steering, p.g
+                coop = self._reliable_parents(p.parents)
             ego = shield.Ego(own.x, own.y, own.heading, own.speed, p.g, own.length, own.width)
             fronts = [self._front(o, role, optional, gap, coop)
                       for o, role, optional, gap in p.fronts]
@@ -421,8 +422,9 @@ class VehicleCore:
             p.steering = control.steering_control(t.lane, own.x, own.y, own.heading, own.speed)
             p.g = course_cos(own.heading, p.steering)
             me = self._node(own, t.lane)     # the fronts of staying in lane (no target front)
-            p.fronts = self._fronts(own, t, me, topology.parents_of(me, list(p.nodes.values())),
-                                    p.nodes)
+            links = topology.parents_of(me, list(p.nodes.values()))
+            p.fronts = self._fronts(own, t, me, links, p.nodes)
+            p.parents = tuple(j for j in p.parents if j in links.parents)
 
     # -- the paper profile -------------------------------------------------------------------
     def _prepare_paper(self, own: Observed, t: control.Targets, a: float,
