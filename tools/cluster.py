@@ -14,7 +14,6 @@ node (README, "Beyond one machine").
 from __future__ import annotations
 
 import contextlib
-import multiprocessing as mp
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
 
 TASK_RETRIES = 3
@@ -24,12 +23,10 @@ class ClusterError(RuntimeError):
     """No Ray, or no cluster at the address."""
 
 
-def executor(address: str | None, workers: int, start_method: str | None = None) -> Executor:
-    """A local process pool of `workers` (address None; `start_method` "spawn" for callers
-    that hold torch) or a Ray cluster's executor."""
+def executor(address: str | None, workers: int) -> Executor:
+    """A local process pool of `workers` (address None) or a Ray cluster's executor."""
     if address is None:
-        ctx = mp.get_context(start_method) if start_method else None
-        return ProcessPoolExecutor(workers, ctx)
+        return ProcessPoolExecutor(workers)
     return RayExecutor(address)
 
 
