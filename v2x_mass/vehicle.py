@@ -337,8 +337,8 @@ class VehicleCore:
             return self._prepare_paper(own, t, a, steer)
         me = self._node(own, t.lane)
         lane_change = None
-        nodes = {o.id: self._node(o, self._fresh_intent(o.id)) for o in self.known.values()
-                 if o.id >= 0}
+        nodes = {} if self.shield == "none" else {   # the topology's view (unshielded: unused)
+            o.id: self._node(o, self._fresh_intent(o.id)) for o in self.known.values() if o.id >= 0}
         deferred = False
         if self.shield != "none" and topology.is_changing_lane(me):
             ok, lane_change, adj = self._lane_change_allowed(own, t.lane, steer, ())
