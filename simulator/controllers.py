@@ -38,6 +38,12 @@ CONTROLLERS = {name: Controller(name, shield, reward, row, dict(zip(_PAPER_KEYS,
                for name, shield, reward, row, paper in _TABLE}
 
 
+# the actor files of a trained run folder, by the rule that chose them (simulator.mappo.train)
+CHECKPOINTS = {"best": "actor-best.npz",                # the best evaluation score
+               "best-reward": "actor-best-reward.npz",  # the best mean evaluation reward
+               "last": "actor-last.npz"}                # the latest evaluated
+
+
 def get(name: str) -> Controller:
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")

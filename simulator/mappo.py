@@ -27,6 +27,7 @@ import numpy as np
 from v2x_mass.observation import PERCEPTION_M
 
 from . import controllers
+from .rewards import REWARDS
 
 OBS = 30
 N_ACTIONS = 5
@@ -105,7 +106,8 @@ class RunState:
     ret_mean: float = 0.0
     ret_var: float = 1.0
     ret_count: float = 1e-4
-    best_eval_reward: float = -math.inf
+    best_eval_reward: float = -math.inf      # the best evaluation score (actor-best.npz)
+    best_eval_team_reward: float = -math.inf  # the best mean evaluation reward (actor-best-reward)
     history: list = field(default_factory=list)
 
 
@@ -348,28 +350,31 @@ def load_checkpoint(path: Path) -> dict:
 
 def evaluate_actor(actor_path: Path, shield: str, episodes: int, seed: int, greedy: bool = True,
                    faults: str = "", sensing_range: float = PERCEPTION_M,
-                   profile: str = "provable", pool=None):
+                   profile: str = "provable", pool=None, reward: str | None = None):
     """Per-episode metrics of an exported actor on `episodes` dense episodes from `seed`, under
     the V2V fault spec `faults` with onboard sensing of `sensing_range` m and the shields of
-    `profile` (`pool`: an executor to spread the episodes over)."""
+    `profile` (`pool`: an executor to spread the episodes over; `reward`: a reward name, whose
+    team reward the metrics then carry)."""
     from v2x_mass import channel as chan
     from .runner import EpisodeConfig
 
     config = EpisodeConfig(shield=shield, faults=chan.parse(faults), sensing_range=sensing_range,
                            profile=profile)
-    jobs = [(str(actor_path), greedy, config, seed + k) for k in range(episodes)]
+    weights = None if reward is None else REWARDS[reward]
+    jobs = [(str(actor_path), greedy, config, seed + k, weights) for k in range(episodes)]
     if pool is None:
         return [_eval_episode(j) for j in jobs]
     return list(pool.map(_eval_episode, jobs))
 
 
 def _eval_episode(job):
-    """One evaluation episode of an exported actor: (actor path, greedy, config, seed)."""
+    """One evaluation episode of an exported actor: (actor path, greedy, config, seed, reward
+    weights or None)."""
     from v2x_mass.policy import load_actor
     from .runner import run_episode
 
-    path, greedy, config, seed = job
-    return run_episode(seed, config, load_actor(Path(path), greedy=greedy))
+    path, greedy, config, seed, weights = job
+    return run_episode(seed, config, load_actor(Path(path), greedy=greedy), reward=weights)
 
 
 def train(config: TrainConfig, out: Path, progress=None, on_start=None, workers: int = 1,
@@ -414,8 +419,9 @@ def _train_loop(tr: Trainer, config: TrainConfig, out: Path, metrics: Path, eval
             ms = evaluate_actor(out / "actor-last.npz", config.shield, config.eval_episodes,
                                 seed=10_000_000 + config.seed * 1000, greedy=True,
                                 faults=config.faults, sensing_range=config.sensing_range,
-                                profile=config.profile, pool=tr.pool())
+                                profile=config.profile, pool=tr.pool(), reward=config.reward)
             ev = {"episodes": tr.state.episodes,
+                  "reward": float(np.mean([m.team_reward for m in ms])),
                   "speed": float(np.mean([m.mean_speed_mps for m in ms])),
                   "merge": float(np.mean([m.merge_percent for m in ms])),
                   "collisions": sum(m.collisions for m in ms),
@@ -425,6 +431,9 @@ def _train_loop(tr: Trainer, config: TrainConfig, out: Path, metrics: Path, eval
             if score > tr.state.best_eval_reward:
                 tr.state.best_eval_reward = score
                 export_actor(tr.actor, out / "actor-best.npz")
+            if ev["reward"] > tr.state.best_eval_team_reward:     # the reference's choice
+                tr.state.best_eval_team_reward = ev["reward"]
+                export_actor(tr.actor, out / "actor-best-reward.npz")
         tr.save()
         if progress is not None:
             progress(tr.state.episodes, row)
@@ -444,7 +453,14 @@ def _rewrite(path: Path, rows: list[dict]) -> None:
 
 
 def _append(path: Path, row: dict) -> None:
+    """Append a row; a file whose header lacks some of the row's columns (a run begun by an
+    older version) is rewritten with them first."""
     new = not path.exists()
+    if not new:
+        with path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+        if rows and set(row) - set(rows[0]):
+            _rewrite(path, [{k: r.get(k, "") for k in row} for r in rows])
     with path.open("a", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(row))
         if new:

@@ -72,6 +72,7 @@ class EpisodeMetrics:
     gap_violations: int = 0
     unexplained_violations: int | None = None
     announce_mismatches: int | None = None
+    team_reward: float | None = None     # the episode's team reward (evaluations that ask)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -168,9 +168,13 @@ class Episode:
         return self.metrics.finish()
 
 
-def run_episode(seed: int, config: EpisodeConfig, policy, on_tick=None) -> EpisodeMetrics:
-    """Run one episode with `policy` (a policy object; each CAV gets its own copy)."""
+def run_episode(seed: int, config: EpisodeConfig, policy, on_tick=None,
+                reward=None) -> EpisodeMetrics:
+    """Run one episode with `policy` (a policy object; each CAV gets its own copy). With
+    `reward` (`simulator.rewards.RewardWeights`) the metrics carry the episode's team reward: the
+    sum over decisions of the CAVs' mean regional reward, as training counts it."""
     ep = Episode(seed, config)
+    team = 0.0
     policies = {}
     for i in ep.world.cav_ids:
         p = copy.copy(policy)
@@ -180,4 +184,10 @@ def run_episode(seed: int, config: EpisodeConfig, policy, on_tick=None) -> Episo
         obs = ep.observations()
         actions = {i: policies[i].act(obs[k]) for k, i in enumerate(ep.world.cav_ids)}
         ep.step_decision(actions, on_tick)
-    return ep.finish()
+        if reward is not None:
+            from .rewards import regional_rewards
+            team += float(np.mean(list(regional_rewards(ep.world, reward).values())))
+    m = ep.finish()
+    if reward is not None:
+        m.team_reward = team
+    return m

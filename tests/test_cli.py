@@ -127,6 +127,13 @@ def test_table_of_a_short_training_run(tmp_path):
     p = run("table", "--runs", str(tmp_path), "--episodes", "1", "--workers", "1")
     assert p.returncode == 0, p.stderr
     assert (tmp_path / "learning-over-seeds.png").is_file()
+    p = run("table", "--runs", str(tmp_path), "--episodes", "1", "--workers", "1", "--sample",
+            "--checkpoint", "best-reward", "--json")
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
+    assert doc["actions"] == "sampled" and doc["rows"][0]["controller"] == "marl-mass"
+    p = run("table", "--runs", str(tmp_path), "--checkpoint", "newest")
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
 
 
 def test_record_without_a_router_stops_on_ctrl_c_and_writes_nothing(tmp_path):

@@ -33,6 +33,34 @@ def test_few_episode_training_end_to_end(tmp_path):
     assert doc["actions"] == "greedy" and doc["summary"]["collisions"] == 0
 
 
+def test_the_best_reward_actor_is_the_evaluation_with_the_best_team_reward(tmp_path):
+    """The reference's checkpoint rule: the evaluation reward is the team reward as training
+    counts it (the env's regional rewards), and actor-best-reward.npz is the evaluated actor
+    whose mean evaluation reward was highest."""
+    import csv
+
+    from simulator.env import make_env
+    from simulator.mappo import evaluate_actor
+    cfg = TrainConfig(controller="marl-mass", **dict(SMALL, eval_every=2))
+    train(cfg, tmp_path)
+    rows = list(csv.DictReader((tmp_path / "eval.csv").open()))
+    assert len(rows) == 4
+    best = max(float(r["reward"]) for r in rows)
+    ms = evaluate_actor(tmp_path / "actor-best-reward.npz", "mass", cfg.eval_episodes,
+                        seed=10_000_000, reward="custom")
+    assert np.mean([m.team_reward for m in ms]) == pytest.approx(best, abs=1e-9)
+    # the same episode stepped through the PettingZoo env sums to the same team reward
+    actor = load_actor(tmp_path / "actor-best-reward.npz")
+    env = make_env(shield="mass", reward="custom", seed=10_000_000)
+    obs, _ = env.reset()
+    total = 0.0
+    while env.agents:
+        acts = {a: actor.act(obs[a]) for a in env.agents}
+        obs, rew, *_ = env.step(acts)
+        total += float(np.mean(list(rew.values())))
+    assert total == pytest.approx(ms[0].team_reward, abs=1e-9)
+
+
 def test_the_weights_do_not_depend_on_the_rollout_workers(tmp_path):
     """Each episode of an update is a pure job (its seeds and the nets' weights): one worker or
     two processes give the same trained actor, bit for bit."""

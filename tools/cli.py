@@ -280,10 +280,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     tb = sub.add_parser("table", help="the paper's Table from trained runs",
                         description="Evaluate every run folder RUNS/<controller>-s<seed> "
-                                    "(100 episodes each, greedy) and print mean (standard error "
-                                    "over seeds) beside the paper's numbers.")
+                                    "(100 episodes each, argmax actions unless --sample) and "
+                                    "print mean (standard error over seeds) beside the paper's "
+                                    "numbers.")
     tb.add_argument("--runs", default=None, help="folder of runs (default: the bundled policies)")
     tb.add_argument("--episodes", type=_positive, default=100)
+    tb.add_argument("--sample", action="store_true",
+                    help="sample evaluation actions from the policy (as the reference does; "
+                         "seeded per episode and vehicle) instead of argmax")
+    from simulator.controllers import CHECKPOINTS
+    tb.add_argument("--checkpoint", choices=tuple(CHECKPOINTS), default="best",
+                    help="which actor of each run: best (the best evaluation score, speed/30 + "
+                         "merge/100 - 10 collisions; default), best-reward (the best mean "
+                         "evaluation reward, the reference's choice) or last")
     tb.add_argument("--workers", type=_positive, default=2)
     _add_awareness_args(tb)
     _add_cluster_arg(tb, "one Ray task per trained actor")
@@ -861,8 +870,8 @@ def _seed_list(text: str) -> list[int]:
     return out
 
 
-_RUN_FILES = ("checkpoint.pt", "actor-best.npz", "actor-last.npz", "metrics.csv", "eval.csv",
-              "learning.png", "headway.png")
+_RUN_FILES = ("checkpoint.pt", "actor-best.npz", "actor-best-reward.npz", "actor-last.npz",
+              "metrics.csv", "eval.csv", "learning.png", "headway.png")
 
 
 def cmd_train(args) -> int:
@@ -1034,7 +1043,7 @@ def cmd_table(args) -> int:
     from v2x_mass.policy import BUNDLED_DIR
 
     if args.runs:
-        actors = table.find_actors(Path(args.runs))
+        actors = table.find_actors(Path(args.runs), args.checkpoint)
         if actors:
             table.plot_over_seeds(Path(args.runs))
     else:
@@ -1049,7 +1058,7 @@ def cmd_table(args) -> int:
     from tools import cluster
     try:
         doc = table.build_table(actors, args.episodes, args.workers, faults.text, rng,
-                                _profile(args), args.cluster)
+                                _profile(args), args.cluster, greedy=not args.sample)
     except cluster.ClusterError as e:
         raise CliError(str(e)) from None
     print(json.dumps(doc) if args.json else table.markdown(doc))

@@ -17,8 +17,10 @@ def _evaluate(job):
     import json
 
     from simulator.mappo import evaluate_actor
-    name, seed, path, episodes, faults, sensing_range, profile = job
+    name, seed, path, episodes, faults, sensing_range, profile, greedy = job
     h = hashlib.sha256(Path(path).read_bytes())
+    if not greedy:
+        h.update(b"|sampled")
     if faults or sensing_range != PERCEPTION_M:      # the default setting keeps its old key
         h.update(f"{faults}|{sensing_range!r}".encode())
     if profile != "provable":
@@ -27,7 +29,7 @@ def _evaluate(job):
     cache = Path(path).with_name(f"{Path(path).stem}.eval-{episodes}-{digest}.json")
     if cache.is_file():
         return name, seed, json.loads(cache.read_text())
-    ms = evaluate_actor(Path(path), controllers.get(name).shield, episodes, seed=0,
+    ms = evaluate_actor(Path(path), controllers.get(name).shield, episodes, seed=0, greedy=greedy,
                         faults=faults, sensing_range=sensing_range, profile=profile)
     result = {
         "min_headway_s": min(m.min_headway_s for m in ms),
@@ -42,12 +44,13 @@ def _evaluate(job):
     return name, seed, result
 
 
-def find_actors(runs: Path) -> list[tuple[str, int, Path]]:
-    """(controller, seed, actor) for every finished run folder runs/<controller>-s<seed>."""
+def find_actors(runs: Path, checkpoint: str = "best") -> list[tuple[str, int, Path]]:
+    """(controller, seed, actor) for every finished run folder runs/<controller>-s<seed>;
+    `checkpoint` names the actor (`controllers.CHECKPOINTS`)."""
     out = []
     for name in controllers.CONTROLLERS:
         for d in sorted(runs.glob(f"{name}-s*")):
-            actor = d / "actor-best.npz"
+            actor = d / controllers.CHECKPOINTS[checkpoint]
             tail = d.name[len(name) + 2:]
             if actor.is_file() and tail.isdigit():
                 out.append((name, int(tail), actor))
@@ -56,10 +59,12 @@ def find_actors(runs: Path) -> list[tuple[str, int, Path]]:
 
 def build_table(actors, episodes: int = 100, workers: int = 2, faults: str = "",
                 sensing_range: float = PERCEPTION_M, profile: str = "provable",
-                cluster: str | None = None) -> dict:
+                cluster: str | None = None, greedy: bool = True) -> dict:
     """Every actor evaluated on `episodes` dense episodes (seeds 0..) under the V2V fault spec
-    `faults` with onboard sensing of `sensing_range` m and the shields of `profile`."""
-    jobs = [(n, s, str(p), episodes, faults, sensing_range, profile) for n, s, p in actors]
+    `faults` with onboard sensing of `sensing_range` m and the shields of `profile`, with argmax
+    actions (`greedy`) or sampled ones."""
+    jobs = [(n, s, str(p), episodes, faults, sensing_range, profile, greedy)
+            for n, s, p in actors]
     from tools.cluster import executor
     with executor(cluster, workers) as pool:
         results = list(pool.map(_evaluate, jobs))
@@ -78,7 +83,7 @@ def build_table(actors, episodes: int = 100, workers: int = 2, faults: str = "",
         row["collisions"] = int(sum(r["collisions"] for r in per_seed.values()))
         rows[name] = row
     return {"episodes_per_seed": episodes, "faults": faults, "sensing_range_m": sensing_range,
-            "profile": profile,
+            "profile": profile, "actions": "greedy" if greedy else "sampled",
             "rows": list(rows.values())}
 
 
