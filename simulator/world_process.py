@@ -54,7 +54,10 @@ def dead_vehicle_command(world, i: int) -> tuple[float, float]:
 
 class WorldServer:
     def __init__(self, bus, run: str, config: EpisodeConfig, policy: str, timeout_s: float = 10.0,
-                 realtime: bool = False):
+                 realtime: bool = False, access=None):
+        """`access` (`v2x_mass.access.Access`): which vehicles each agent identity may command
+        (None: any; an unauthenticated run)."""
+        self.access = access
         self.on_tick = None      # optional callable after every tick (progress)
         self.current = None      # the episode being run
         self.bus = bus
@@ -102,7 +105,11 @@ class WorldServer:
         if getattr(msg, "sender", None) is None or str(msg.sender) != sender:
             return self.mail.reject("sender-mismatch", key)
         if isinstance(msg, m.CommandBatch):
+            hosted = None if self.access is None else self.access.hosts(msg.sender)
             for c in msg.commands:
+                if hosted is not None and c.sender not in hosted:
+                    self.mail.reject("not-hosted", key)    # speaks for another's vehicle
+                    continue
                 self.commands[(c.tick, c.sender)] = c
             self.published[msg.tick] = max(self.published.get(msg.tick, 0.0), msg.published_unix)
         elif isinstance(msg, m.Ready):
@@ -243,7 +250,8 @@ class WorldServer:
                 "fallbacks": dict(fb), "rejected": dict(rej), "channel": dict(chan),
                 "transport_faults": faults, "dead_vehicle_ticks": self.dead_rule_ticks,
                 "late_commands": self.late_commands, "overruns": self.overruns,
-                "security": security[0] if len(security) == 1 else security}
+                "security": security[0] if len(security) == 1 else security,
+                "access": "off" if self.access is None else "zenoh-usrpwd-acl"}
 
     def shutdown(self, reason: str = "done") -> None:
         self._control(m.Shutdown(reason=reason))

@@ -94,7 +94,7 @@ def test_video_is_rendered(tmp_path):
 def test_timeouts_must_be_positive():
     for cmd in (["run", "--timeout", "0"], ["run", "--timeout", "-1"],
                 ["spawn", "--run", "r", "--connect", "tcp/127.0.0.1:1", "--vehicles", "0",
-                 "--timeout", "0"]):
+                 "--timeout", "0", "--insecure"]):
         p = run(*cmd)
         assert p.returncode == 2 and "positive number of seconds" in p.stderr
         assert len(p.stderr.strip().splitlines()) == 1
@@ -142,7 +142,8 @@ def test_record_without_a_router_stops_on_ctrl_c_and_writes_nothing(tmp_path):
     import signal
     import time
     out = tmp_path / "r.mcap"
-    p = subprocess.Popen(CLI + ["record", "--run", "x", "--connect", "tcp/127.0.0.1:1", str(out)],
+    p = subprocess.Popen(CLI + ["record", "--run", "x", "--connect", "tcp/127.0.0.1:1", "--insecure",
+                                str(out)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(1.5)
     t0 = time.monotonic()

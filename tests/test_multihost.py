@@ -56,17 +56,18 @@ def _in(ns, *args, **kw):
 
 
 def test_run_across_two_namespaces(two_hosts, tmp_path):
-    """The README's recipe: a world and a router per host, agents with signed V2V (`--keys`)."""
+    """The README's recipe: a world and a router per host, the routers admitting only the run's
+    identities (the relay logs in to the world's router), agents with signed V2V (`--keys`)."""
     a, b = ADDR
     keys = tmp_path / "keys"
     made = subprocess.run(CLI + ["keys", "create", "--out", str(keys), "--run", "mh",
-                                 "--vehicles", "0-8"], capture_output=True, text=True, timeout=60)
+                                 "--vehicles", "0-8", "--groups", "0-3;4-8"], capture_output=True, text=True, timeout=60)
     assert made.returncode == 0, made.stderr
     world = _in(NS[0], "world", "--run", "mh", "--listen", f"tcp/{a}:7471", "--vehicles", "0-8",
-                "--seed", "3", "--shield", "mass", "--json", stdout=subprocess.PIPE,
+                "--seed", "3", "--shield", "mass", "--keys", str(keys), "--json", stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE, text=True)
     router = _in(NS[1], "router", "--listen", f"tcp/{b}:7472", "--connect", f"tcp/{a}:7471",
-                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                 "--keys", str(keys), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(1.0)
     agents = [_in(NS[0], "spawn", "--run", "mh", "--connect", f"tcp/{a}:7471", "--vehicles", "0-3",
                   "--keys", str(keys)),
@@ -90,3 +91,4 @@ def test_run_across_two_namespaces(two_hosts, tmp_path):
     assert doc["episodes"][0]["digest"] == json.loads(local.stdout)["episodes"][0]["digest"]
     assert doc["runtime"]["transport_faults"] == 0
     assert doc["runtime"]["security"] == "ecdsa-p256" and doc["runtime"]["rejected"] == {}
+    assert doc["runtime"]["access"] == "zenoh-usrpwd-acl"

@@ -86,7 +86,7 @@ def test_replay_republishes_onto_zenoh(recordings, tmp_path):
     run = json.loads(_run(["inspect", str(recordings["clean"]), "--json"]).stdout)["metadata"]["run"]["run"]
     copy = tmp_path / "copy.mcap"
     # the recorder first: a client retries until the replay's router listens
-    rec = subprocess.Popen(CLI + ["record", "--run", run, "--connect", ep, str(copy)],
+    rec = subprocess.Popen(CLI + ["record", "--run", run, "--connect", ep, "--insecure", str(copy)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(1.0)
     replay = subprocess.run(CLI + ["replay", str(recordings["clean"]), "--listen", ep, "--rate",
@@ -125,13 +125,15 @@ def test_recorder_killed_mid_run_leaves_a_readable_file(tmp_path):
         port = s.getsockname()[1]
     ep = f"tcp/127.0.0.1:{port}"
     world = subprocess.Popen(CLI + ["world", "--run", "killrec", "--listen", ep, "--vehicles",
-                                    "0-8", "--seed", "3", "--episodes", "30", "--json"],
+                                    "0-8", "--seed", "3", "--episodes", "30", "--insecure",
+                                    "--json"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(0.5)
     path = tmp_path / "killed.mcap"
-    rec = subprocess.Popen(CLI + ["record", "--run", "killrec", "--connect", ep, str(path)])
+    rec = subprocess.Popen(CLI + ["record", "--run", "killrec", "--connect", ep, "--insecure",
+                                  str(path)])
     agents = subprocess.Popen(CLI + ["spawn", "--run", "killrec", "--connect", ep,
-                                     "--vehicles", "0-8"])
+                                     "--vehicles", "0-8", "--insecure"])
     deadline = time.monotonic() + 60.0        # kill once a few chunks are on disk
     while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 1 << 20):
         time.sleep(0.1)

@@ -117,11 +117,11 @@ def test_one_process_per_cav_and_nothing_left_behind():
 def _world_and_agents(run, port, vehicles, extra=()):
     world = subprocess.Popen(CLI + ["world", "--run", run, "--listen", f"tcp/127.0.0.1:{port}",
                                     "--vehicles", f"0-{vehicles - 1}", "--seed", "3", "--json",
-                                    "--timeout", "3", *extra],
+                                    "--timeout", "3", "--insecure", *extra],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(0.5)
     agents = [subprocess.Popen(CLI + ["spawn", "--run", run, "--connect", f"tcp/127.0.0.1:{port}",
-                                      "--vehicles", str(v), "--timeout", "3"],
+                                      "--vehicles", str(v), "--timeout", "3", "--insecure"],
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
               for v in range(vehicles)]
     return world, agents

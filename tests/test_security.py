@@ -26,16 +26,23 @@ def _run(args, timeout=300):
     return subprocess.run(CLI + args, capture_output=True, text=True, timeout=timeout)
 
 
-def test_attacks_are_rejected_and_change_nothing(tmp_path):
+def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
+    """A live run with access control and signed V2V, attacked from outside (no or wrong
+    credentials: no session) and from inside (a compromised agent process holding agent-0's
+    identity, so vehicles 0-4's keys): whatever the router lets through is rejected and counted
+    by the receivers; the router refuses the rest; the digests equal the unattacked run's."""
+    from v2x_mass import access
     run, port = "atk", _free_port()
     keys, rogue = tmp_path / "keys", tmp_path / "rogue"
-    assert _run(["keys", "create", "--out", str(keys), "--run", run, "--vehicles", "0-10"]).returncode == 0
-    assert _run(["keys", "create", "--out", str(rogue), "--run", run, "--vehicles", "0-10"]).returncode == 0
+    for folder in (keys, rogue):
+        assert _run(["keys", "create", "--out", str(folder), "--run", run, "--vehicles", "0-10",
+                     "--groups", "0-4;5-10"]).returncode == 0
     ep = f"tcp/127.0.0.1:{port}"
     # several episodes: the attack starts as soon as there is traffic and lands inside one of
     # them, however fast the runtime has become
     world = subprocess.Popen(CLI + ["world", "--run", run, "--listen", ep, "--vehicles", "0-10",
-                                    "--seed", "3", "--episodes", "4", "--json"],
+                                    "--seed", "3", "--episodes", "4", "--keys", str(keys),
+                                    "--json"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(0.5)
     agents = [subprocess.Popen(CLI + ["spawn", "--run", run, "--connect", ep, "--vehicles", g,
@@ -44,35 +51,66 @@ def test_attacks_are_rejected_and_change_nothing(tmp_path):
     async def attack():
         from cryptography.hazmat.primitives import serialization
         from v2x_mass.transport import ZenohBus
-        bus = ZenohBus(connect=[ep], mode="client")
-        captured = []
+        # outsiders: no credentials, another run's credentials, a wrong password
+        for ident in (None, access.load_identity(rogue, "agent-0"),
+                      access.Identity("agent-0", "not-the-password")):
+            with pytest.raises(ConnectionError, match="no Zenoh router reachable"):
+                await ZenohBus.open(connect=[ep], mode="client", identity=ident,
+                                    connect_timeout_s=1.0)
+        bus = ZenohBus(connect=[ep], mode="client", identity=access.load_identity(keys, "agent-0"))
+        spy = ZenohBus(connect=[ep], mode="client", identity=access.load_identity(keys, "recorder"))
+        captured, seen = [], set()
         bus.subscribe(v2x_key(run, 3, "state"), lambda k, p: captured.append(p))
+        spy.subscribe(v2x_key(run, "**"), lambda k, p: seen.add(p))
         try:
             deadline = time.monotonic() + 60.0
             while len(captured) < 5 and time.monotonic() < deadline:
                 await asyncio.sleep(0.02)
             assert captured, "no traffic to capture"
             insider = security.load_signer(keys, run, 0)           # a compromised vehicle 0
-            outsider = security.load_signer(rogue, run, 5)         # a key outside the run
+            outsider = security.load_signer(rogue, run, 3)         # a key outside the run
             auth = serialization.load_pem_private_key((keys / "authority.key").read_bytes(), None)
             k_old = security.new_key()
             old_run = security.Signer("old-run", k_old, security.issue(auth, "old-run", 3, k_old))
-            forged = m.encode(m.SafeInput(sender=5, tick=10**6, seq=10**9, send_time=1.0,
+            forged = m.encode(m.SafeInput(sender=3, tick=10**6, seq=10**9, send_time=1.0,
                                           accel=6.0, next_speed=40.0, steering=0.0))
             env = security._dec_signed.decode(captured[-1])
             tampered = security._enc.encode(security.Signed(
                 env.cert, env.episode, env.payload[:-1] + bytes([env.payload[-1] ^ 1]),
                 env.signature))
+            # what the router must refuse: another process's vehicles, the world's keys
+            refused = {
+                v2x_key(run, 5, "safe_input"): insider.wrap(0, m.encode(m.SafeInput(
+                    sender=5, tick=10**6, seq=10**9, send_time=1.0, accel=6.0, next_speed=40.0,
+                    steering=0.0))),
+                v2x_key(run, "world", "sense"): m.encode(m.SenseBatch(tick=0, vehicles=[],
+                                                                      senses=[])),
+                v2x_key(run, "world", "control"): m.encode(m.Shutdown(reason="forged")),
+                v2x_key(run, "world", "command", 5): m.encode(m.CommandBatch(
+                    sender=5, tick=0, commands=[m.Command(sender=5, tick=0, accel=4.0,
+                                                          steering=0.0)])),
+            }
+            token = bus.session.liveliness().declare_token(v2x_key(run, "alive", 7))
             for _ in range(10):
-                bus.publish(v2x_key(run, 5, "safe_input"), insider.wrap(0, forged))
+                bus.publish(v2x_key(run, 3, "safe_input"), insider.wrap(0, forged))
                 bus.publish(v2x_key(run, 3, "state"), captured[0])              # replay
                 bus.publish(v2x_key(run, 3, "state"), tampered)
-                bus.publish(v2x_key(run, 5, "safe_input"), outsider.wrap(0, forged))
+                bus.publish(v2x_key(run, 3, "safe_input"), outsider.wrap(0, forged))
                 bus.publish(v2x_key(run, 3, "state"), old_run.wrap(0, env.payload))
                 bus.publish(v2x_key(run, 3, "state"), env.payload)              # unsigned
+                for key, payload in refused.items():
+                    bus.publish(key, payload)
+                # its own command key, but a command for another process's vehicle
+                bus.publish(v2x_key(run, "world", "command", 0), m.encode(m.CommandBatch(
+                    sender=0, tick=60, commands=[m.Command(sender=7, tick=60, accel=4.0,
+                                                           steering=0.0)])))
                 await asyncio.sleep(0.02)
+            await asyncio.sleep(0.3)
+            token.undeclare()
+            assert not set(refused.values()) & seen       # the router dropped every one
         finally:
             bus.close()
+            spy.close()
     asyncio.run(attack())
     out, err = world.communicate(timeout=240)
     for a in agents:
@@ -81,10 +119,11 @@ def test_attacks_are_rejected_and_change_nothing(tmp_path):
     doc = json.loads(out)
     rej = doc["runtime"]["rejected"]
     for reason in ("sender-not-certified", "bad-signature", "bad-certificate", "wrong-run",
-                   "unsigned"):
+                   "unsigned", "not-hosted"):
         assert rej.get(reason, 0) > 0, rej
     assert rej.get("replay", 0) + rej.get("stale-seq", 0) > 0, rej
     assert doc["runtime"]["security"] == "ecdsa-p256"
+    assert doc["runtime"]["access"] == "zenoh-usrpwd-acl"
     assert all(e["collisions"] == 0 for e in doc["episodes"])
     assert doc["runtime"]["dead_vehicle_ticks"] == 0 and doc["runtime"]["transport_faults"] == 0
     ref = json.loads(_run(["simulate", "--seed", "3", "--episodes", "4", "--shield", "mass",

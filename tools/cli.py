@@ -60,6 +60,17 @@ def _add_live_arg(p: argparse.ArgumentParser) -> None:
                         "key as `export` writes it; HOST defaults to 127.0.0.1, PORT to 8765")
 
 
+def _add_keys_args(p: argparse.ArgumentParser, what: str) -> None:
+    """--keys DIR or --insecure, one of them required: a run's router admits only its
+    identities, and an open one must be asked for."""
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--keys", default=None, metavar="DIR",
+                   help=f"the run's key folder from `v2x-mass keys create`: {what}")
+    g.add_argument("--insecure", action="store_true",
+                   help="no authentication: an open Zenoh session (anyone on the network may "
+                        "publish as anyone) and unsigned messages; for experiments")
+
+
 def _live(args) -> tuple[str, int] | None:
     if getattr(args, "live", None) is None:
         return None
@@ -163,13 +174,18 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--record", metavar="FILE.mcap", help="record every message of the run (MCAP)")
     _add_live_arg(run)
     run.add_argument("--insecure", action="store_true",
-                     help="unsigned V2V messages (default: every message signed, ECDSA P-256)")
+                     help="no authentication: an open router and unsigned V2V messages "
+                          "(default: fresh keys for the run; the router admits only the run's "
+                          "identities, each agent process publishing only its own vehicles' "
+                          "keys, and every V2V message signed, ECDSA P-256)")
 
     rc = sub.add_parser("record", help="record a run's messages to MCAP (a Zenoh subscriber)",
                         description="Subscribe to v2x/<run>/** and write MCAP until the world "
                                     "shuts down or SIGINT.")
     rc.add_argument("--run", required=True)
     rc.add_argument("--connect", action="append", required=True, metavar="ENDPOINT")
+    _add_keys_args(rc, "the recorder logs in as the run's read-only identity "
+                       "(identity-recorder.json)")
     rc.add_argument("file")
 
     rp = sub.add_parser("replay", help="re-publish a recording, or verify it bit for bit",
@@ -207,8 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--vehicles", required=True, help="vehicle ids, e.g. 0,1,2 or 0-5")
     sp.add_argument("--timeout", type=_seconds, default=10.0,
                     help="seconds before a missing message is a transport fault (default 10)")
-    sp.add_argument("--keys", default=None, metavar="DIR",
-                    help="key folder from `v2x-mass keys create` (signed V2V); default unsigned")
+    _add_keys_args(sp, "the agents log in as their process's identity (identity-agent-<first "
+                       "vehicle>.json) and sign V2V with their vehicles' keys")
 
     ks = sub.add_parser("keys", help="create and inspect run keys and vehicle certificates",
                         description="A run authority key signs one certificate per vehicle.")
@@ -217,6 +233,10 @@ def build_parser() -> argparse.ArgumentParser:
     kc.add_argument("--out", required=True)
     kc.add_argument("--run", required=True)
     kc.add_argument("--vehicles", required=True, help="e.g. 0-10")
+    kc.add_argument("--groups", default=None, metavar="LIST",
+                    help="the agent processes' vehicles, e.g. '0-4;5-10' (one Zenoh identity "
+                         "per process, allowed to publish only its vehicles' keys; default: one "
+                         "process per vehicle)")
     kc.add_argument("--validity", type=_seconds, default=24 * 3600.0,
                     help="certificate validity in seconds (default 86400, one day)")
     kc.add_argument("--force", action="store_true",
@@ -234,6 +254,9 @@ def build_parser() -> argparse.ArgumentParser:
     wd.add_argument("--vehicles", required=True, help="vehicle ids the agents host, e.g. 0-10")
     wd.add_argument("--episodes", type=_positive, default=1)
     wd.add_argument("--seed", type=int, default=0)
+    _add_keys_args(wd, "the world's router admits only the run's identities (access.json, "
+                       "zenoh-users.txt) and takes commands only for each agent process's own "
+                       "vehicles")
     wd.add_argument("--timeout", type=_seconds, default=10.0,
                     help="seconds before a missing message is a transport fault (default 10)")
     _add_live_arg(wd)
@@ -244,6 +267,9 @@ def build_parser() -> argparse.ArgumentParser:
                                     "several hosts to each other. Stops on SIGINT/SIGTERM.")
     rt.add_argument("--listen", action="append", required=True, metavar="ENDPOINT")
     rt.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    _add_keys_args(rt, "the router admits only the run's identities (access.json, "
+                       "zenoh-users.txt) and logs in to the routers it connects to as the relay "
+                       "router (identity-router.json)")
 
     tr = sub.add_parser("train", help="train a MAPPO lane-change policy (resumable)",
                         description="Train one controller's MAPPO policy; kill it and start it "
@@ -713,6 +739,16 @@ def cmd_falsify(args) -> int:
     return 3 if found else 0
 
 
+def _access(args):
+    """The run's access rules of `--keys` (None with --insecure)."""
+    if not getattr(args, "keys", None):
+        return None
+    from v2x_mass import access
+    a = access.load_access(args.keys, args.run)
+    a.router_identity()
+    return a
+
+
 def _vehicles(text: str) -> list[int]:
     out: list[int] = []
     try:
@@ -813,10 +849,11 @@ def cmd_spawn(args) -> int:
     if args.keys:             # fail here, in one line, before any session opens
         from pathlib import Path
 
-        from v2x_mass import security
+        from v2x_mass import access, security
         security.load_authority_public(Path(args.keys) / "authority.pub")
         for v in vehicles:
             security.load_signer(Path(args.keys), args.run, v)
+        access.load_identity(Path(args.keys), access.agent_name(vehicles))
     asyncio.run(rt.agents_main(args.run, vehicles, [], args.connect, args.timeout, args.keys))
     return 0
 
@@ -829,9 +866,18 @@ def cmd_keys(args) -> int:
         if (Path(args.out) / "authority.key").exists() and not args.force:
             raise CliError(f"{args.out} already holds an authority key; certificates issued by "
                            "it would stop verifying. Use another --out, or --force to replace it")
-        security.write_keys(Path(args.out), args.run, _vehicles(args.vehicles), args.validity)
-        print(f"wrote the authority key and {len(_vehicles(args.vehicles))} vehicle keys and "
-              f"certificates to {args.out}")
+        from v2x_mass import access
+        vehicles = _vehicles(args.vehicles)
+        groups = ([_vehicles(g) for g in args.groups.split(";") if g.strip()] if args.groups
+                  else [[v] for v in vehicles])
+        if sorted(v for g in groups for v in g) != vehicles:
+            raise CliError(f"--groups {args.groups!r} must hold each of --vehicles "
+                           f"{args.vehicles!r} exactly once")
+        security.write_keys(Path(args.out), args.run, vehicles, args.validity)
+        access.write_access(Path(args.out), args.run, groups)
+        print(f"wrote the authority key, {len(vehicles)} vehicle keys and certificates and "
+              f"{len(groups) + 2} Zenoh identities ({len(groups)} agent processes, the recorder, "
+              f"the relay router) to {args.out}")
         return 0
     if args.keys_command == "inspect":
         docs = [security.describe(Path(f)) for f in args.files]
@@ -849,9 +895,10 @@ def cmd_world(args) -> int:
     config = _config(args)
     _check_policy(args.policy)
     seeds = [args.seed + k for k in range(args.episodes)]
+    access = _access(args)
     doc = asyncio.run(rt.world_main(config, args.policy, seeds, args.run, args.listen,
                                     args.connect, _vehicles(args.vehicles), args.timeout,
-                                    live=_live(args)))
+                                    live=_live(args), access=access))
     _emit(doc, args, f"world run={args.run}")
     return 0
 
@@ -1128,7 +1175,11 @@ def cmd_faults(args) -> int:
 def cmd_record(args) -> int:
     import asyncio
     from tools import run as rt
-    n = asyncio.run(rt.record_main(args.run, args.connect, args.file))
+    identity = None
+    if args.keys:
+        from v2x_mass import access
+        identity = access.load_identity(args.keys, access.RECORDER)
+    n = asyncio.run(rt.record_main(args.run, args.connect, args.file, identity))
     print(f"recorded {n} messages to {args.file}")
     return 0
 
@@ -1196,7 +1247,13 @@ def cmd_router(args) -> int:
     import asyncio
 
     from tools import run as rt
-    asyncio.run(rt.router_main(args.listen, args.connect))
+    access = None
+    if args.keys:
+        from v2x_mass import access as acc
+        import dataclasses
+        access = dataclasses.replace(acc.load_access(args.keys), relay=True)
+        access.router_identity()           # present: fail here, in one line
+    asyncio.run(rt.router_main(args.listen, args.connect, access))
     return 0
 
 
@@ -1221,9 +1278,10 @@ def user_errors() -> tuple[type[BaseException], ...]:
     from tools.run import StartError
     from v2x_mass.channel import FaultSpecError
     from v2x_mass.policy import PolicyError
+    from v2x_mass.access import AccessError
     from v2x_mass.security import SecurityError
     return (CliError, ConfigError, ScenarioError, FaultSpecError, PolicyError, CheckpointError,
-            FalsifyError, GridError, RecordingError, SecurityError, StartError,
+            FalsifyError, GridError, RecordingError, SecurityError, AccessError, StartError,
             FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError,
             NotADirectoryError, ConnectionError)
 

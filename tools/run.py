@@ -47,12 +47,16 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
                      connect: list[str], vehicles: list[int], timeout_s: float,
                      start_agents=None, progress=None, realtime: bool = False,
                      record: str | None = None, tick_progress=None,
-                     live: tuple[str, int] | None = None) -> dict:
-    """`live`: (host, port) of a Foxglove WebSocket server showing the run (`tools.live`)."""
+                     live: tuple[str, int] | None = None, access=None) -> dict:
+    """`live`: (host, port) of a Foxglove WebSocket server showing the run (`tools.live`);
+    `access` (`v2x_mass.access.Access`): the run's identities and rules, enforced by the world's
+    router (None: an open router, `--insecure`)."""
     from simulator.world_process import WorldServer
+    from v2x_mass.access import RECORDER, load_identity
     from v2x_mass.transport import ZenohBus
 
-    bus = ZenohBus(listen=listen, connect=connect, mode="router")
+    bus = ZenohBus(listen=listen, connect=connect, mode="router", access=access,
+                   identity=access.router_identity() if access and connect else None)
     procs = []
     rec_bus = recorder = view = None
     try:
@@ -69,10 +73,11 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
                 "mode": "realtime" if realtime else "lockstep"})
         taps = [t.on_sample for t in (recorder, view) if t is not None]
         if taps:
-            rec_bus = ZenohBus(connect=listen, mode="client")
+            rec_bus = ZenohBus(connect=listen, mode="client", identity=None if access is None
+                               else load_identity(access.folder, RECORDER))
             rec_bus.subscribe(keyspace.everything(run_id),
                               lambda key, payload: [tap(key, payload) for tap in taps])
-        server = WorldServer(bus, run_id, config, policy, timeout_s, realtime)
+        server = WorldServer(bus, run_id, config, policy, timeout_s, realtime, access)
 
         def on_tick():
             if tick_progress is not None:
@@ -120,26 +125,31 @@ def local_run(config, policy: str, seeds: list[int], processes: int | None = Non
               tick_progress=None, live: tuple[str, int] | None = None) -> dict:
     """A distributed run on this host: the world here, the agents in processes of their own
     (`groups_of`), on a fresh loopback endpoint; with `secure`, V2V signed with fresh keys of
-    this run (removed afterwards). Returns the run document (`runtime.processes` included)."""
+    this run (removed afterwards) and the world's router admitting only the run's identities
+    (`v2x_mass.access`). Returns the run document (`runtime.processes` included)."""
     import shutil
     import tempfile
     from pathlib import Path
+
+    from v2x_mass import access as acc
 
     vehicles = list(range(max_cavs(config, seeds)))
     groups = groups_of(vehicles, processes, per_process)
     run_id = os.urandom(4).hex()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    keys = None
+    keys = access = None
     if secure:
         from v2x_mass import security
         keys = tempfile.mkdtemp(prefix="v2x-mass-keys-")
         security.write_keys(Path(keys), run_id, vehicles)
+        acc.write_access(Path(keys), run_id, groups)
+        access = acc.load_access(Path(keys), run_id)
     try:
         doc = asyncio.run(world_main(
             config, policy, seeds, run_id, [endpoint], [], vehicles, timeout_s,
             start_agents=lambda: spawn_agents(run_id, endpoint, groups, timeout_s, keys),
             progress=progress, realtime=realtime, record=record, tick_progress=tick_progress,
-            live=live))
+            live=live, access=access))
     finally:
         if keys:
             shutil.rmtree(keys, ignore_errors=True)
@@ -167,7 +177,7 @@ def _reap(procs) -> None:
 def spawn_agents(run_id: str, connect: str, groups: list[list[int]], timeout_s: float,
                  keys: str | None = None) -> list:
     env = dict(os.environ)
-    extra = ["--keys", keys] if keys else []
+    extra = ["--keys", keys] if keys else ["--insecure"]
     return [subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "spawn", "--run", run_id, "--connect", connect,
          "--vehicles", ",".join(map(str, g)), "--timeout", str(timeout_s)] + extra,
@@ -176,10 +186,14 @@ def spawn_agents(run_id: str, connect: str, groups: list[list[int]], timeout_s: 
 
 async def agents_main(run_id: str, vehicles: list[int], listen: list[str], connect: list[str],
                       timeout_s: float, keys: str | None = None) -> None:
+    """The agents of `vehicles` in this process; with `keys`, under the identity of their group
+    (`access.agent_name`) and with signed V2V."""
+    from v2x_mass.access import agent_name, load_identity
     from v2x_mass.agent import AgentProcess
     from v2x_mass.transport import ZenohBus
 
-    bus = await ZenohBus.open(listen=listen, connect=connect, mode="client")
+    identity = load_identity(keys, agent_name(vehicles)) if keys else None
+    bus = await ZenohBus.open(listen=listen, connect=connect, mode="client", identity=identity)
     try:
         agent = AgentProcess(bus, run_id, vehicles, timeout_s, keys)
         await agent.serve()
@@ -187,13 +201,16 @@ async def agents_main(run_id: str, vehicles: list[int], listen: list[str], conne
         bus.close()
 
 
-async def router_main(listen: list[str], connect: list[str]) -> None:
-    """A plain Zenoh router (one per host) until SIGINT/SIGTERM."""
+async def router_main(listen: list[str], connect: list[str], access=None) -> None:
+    """A Zenoh router (one per host) until SIGINT/SIGTERM; with `access`, it presents the relay
+    router's identity to the routers it connects to and enforces the run's rules on its own
+    clients."""
     import signal
 
     from v2x_mass.transport import ZenohBus
 
-    bus = ZenohBus(listen=listen, connect=connect, mode="router")
+    bus = ZenohBus(listen=listen, connect=connect, mode="router", access=access,
+                   identity=access.router_identity() if access else None)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -204,14 +221,16 @@ async def router_main(listen: list[str], connect: list[str]) -> None:
         bus.close()
 
 
-async def record_main(run_id: str, connect: list[str], path: str) -> int:
-    """A standalone recorder until the world says Shutdown (or SIGINT/SIGTERM)."""
+async def record_main(run_id: str, connect: list[str], path: str, identity=None) -> int:
+    """A standalone recorder until the world says Shutdown (or SIGINT/SIGTERM); `identity`:
+    the run's read-only recorder identity (None: an open router)."""
     import signal
 
     from tools.record import Recorder, classify
     from v2x_mass.transport import ZenohBus
 
-    bus = await ZenohBus.open(connect=connect, mode="client")   # before any file is written
+    # before any file is written
+    bus = await ZenohBus.open(connect=connect, mode="client", identity=identity)
     recorder = Recorder(path, {"run": run_id})
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()

@@ -54,17 +54,24 @@ def key_matches(keyexpr: str, key: str) -> bool:
     return match(0, 0)
 
 
-def _session_error(mode: str, listen, connect, error, waited_s: float) -> str:
+def _session_error(mode: str, listen, connect, error, waited_s: float,
+                   identity=None) -> str:
     """One line for a session that would not open (Zenoh's text without its Rust source path)."""
     if mode == "client":
+        who = (f", or it refused the credentials of {identity.user!r} (another run's keys?)"
+               if identity is not None else "")
         return (f"no Zenoh router reachable at {', '.join(connect) or '(no --connect)'} within "
-                f"{waited_s:g} s (start the world or `v2x-mass router` first, or check --connect)")
+                f"{waited_s:g} s (start the world or `v2x-mass router` first, or check "
+                f"--connect{who})")
     why = str(error).split(" at /")[0].strip().rstrip("!")
     return f"cannot open a Zenoh {mode} session on {', '.join(listen) or '(no endpoint)'}: {why}"
 
 
-def zenoh_config(listen=(), connect=(), mode: str = "peer"):
+def zenoh_config(listen=(), connect=(), mode: str = "peer", identity=None, access=None):
+    """A session's configuration; `identity` (`access.Identity`): the credentials it presents;
+    `access` (`access.Access`): a router's dictionary and the run's access rules."""
     import zenoh
+    from .access import zenoh_auth
 
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
@@ -72,6 +79,7 @@ def zenoh_config(listen=(), connect=(), mode: str = "peer"):
     c.insert_json5("scouting/gossip/enabled", "true")
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    zenoh_auth(c, identity, access)
     return c
 
 
@@ -79,7 +87,8 @@ class ZenohBus:
     """A Zenoh session bridged to one asyncio loop."""
 
     def __init__(self, listen=(), connect=(), mode: str = "peer", express: bool = True,
-                 connect_timeout_s: float = 30.0):
+                 connect_timeout_s: float = 30.0, identity=None, access=None):
+        """`identity`, `access`: as `zenoh_config` (None: an unauthenticated session)."""
         import zenoh
 
         self._zenoh = zenoh
@@ -87,12 +96,12 @@ class ZenohBus:
         deadline = time.monotonic() + connect_timeout_s
         while True:               # a client fails at once while its router is not up yet
             try:
-                self.session = zenoh.open(zenoh_config(listen, connect, mode))
+                self.session = zenoh.open(zenoh_config(listen, connect, mode, identity, access))
                 break
             except zenoh.ZError as e:
                 if mode != "client" or time.monotonic() > deadline:
                     raise ConnectionError(_session_error(mode, listen, connect, e,
-                                                         connect_timeout_s)) from None
+                                                         connect_timeout_s, identity)) from None
                 time.sleep(0.2)
         self._pubs: dict[str, object] = {}
         self.express = express          # no batching: a tick's messages are latency-bound
@@ -113,7 +122,8 @@ class ZenohBus:
                     raise                      # a router or peer: Zenoh's reason, no retry
                 if time.monotonic() > deadline:
                     raise ConnectionError(_session_error(mode, listen, connect, None,
-                                                         connect_timeout_s)) from None
+                                                         connect_timeout_s,
+                                                         kwargs.get("identity"))) from None
                 await asyncio.sleep(0.2)
 
     def _publisher(self, key: str):
