@@ -17,7 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from v2x_mass import control, roadmap
-from v2x_mass.dynamics import DT_S, LENGTH_M, WIDTH_M, bicycle_step, slip_angle
+from v2x_mass.dynamics import (A_MAX_MPS2, A_MIN_MPS2, DT_S, LENGTH_M, MAX_STEERING_RAD, WIDTH_M,
+                               bicycle_step, slip_angle)
 from v2x_mass.geometry import rectangles_overlap
 from v2x_mass.messages import Observed
 from v2x_mass.observation import PERCEPTION_M
@@ -26,6 +27,15 @@ from v2x_mass.vehicle import OBSTACLE_ID
 from . import hdv, scenario
 
 _COLLISION_PRECHECK_M = math.hypot(LENGTH_M, WIDTH_M)   # two footprints' half diagonals
+
+
+def actuate(accel: float, steering: float) -> tuple[float, float]:
+    """What a CAV's actuators do with a command: saturate at their limits; a non-finite command
+    brakes at the maximum, straight ahead."""
+    if not (math.isfinite(accel) and math.isfinite(steering)):
+        return A_MIN_MPS2, 0.0
+    return (min(max(accel, A_MIN_MPS2), A_MAX_MPS2),
+            min(max(steering, -MAX_STEERING_RAD), MAX_STEERING_RAD))
 
 
 @dataclass
@@ -74,7 +84,7 @@ class World:
         a = self.accel
         d = self.steering
         for i in self.cav_ids:
-            a[i], d[i] = commands[i]
+            a[i], d[i] = actuate(*commands[i])
         if len(self.hdv_targets):
             self._hdv_commands()
         crashed = self.crashed

@@ -105,6 +105,11 @@ class WorldServer:
         if getattr(msg, "sender", None) is None or str(msg.sender) != sender:
             return self.mail.reject("sender-mismatch", key)
         if isinstance(msg, m.CommandBatch):
+            now = self.current.world.tick if self.current is not None else 0
+            if msg.tick > now + 1:        # no agent is ahead of the world's sensing
+                return self.mail.reject("tick-ahead", key)
+            if msg.tick < now:            # late: its tick has been integrated
+                return
             hosted = None if self.access is None else self.access.hosts(msg.sender)
             for c in msg.commands:
                 if hosted is not None and c.sender not in hosted:
@@ -115,6 +120,11 @@ class WorldServer:
         elif isinstance(msg, m.Ready):
             self.ready.add((msg.episode, msg.sender))
         elif isinstance(msg, m.Report):
+            hosted = None if self.access is None else self.access.hosts(msg.sender)
+            if hosted is not None and not set(msg.vehicles) <= set(hosted):
+                return self.mail.reject("not-hosted", key)
+            if any(r.sender == msg.sender for r in self.reports.get(msg.episode, [])):
+                return self.mail.reject("duplicate-report", key)
             self.reports.setdefault(msg.episode, []).append(msg)
         self.mail.notify()
 

@@ -172,3 +172,77 @@ def test_verifier_unit_rejections():
         v.unwrap(signer.wrap(0, b"hello"), 1)
     with pytest.raises(security.RejectedMessage, match="expired"):
         v.unwrap(signer.wrap(0, b"hello"), 0, now=time.time() + 10 * 24 * 3600)
+
+
+def test_bad_world_messages_are_rejected_whoever_sends_them(tmp_path):
+    """On an open router (`--insecure`: anyone may publish anywhere) the contents are still
+    checked: a sensing on an unknown lane or from a billion ticks ahead, an episode start with
+    a fault spec nobody can parse, a command outside the actuators' limits or for a tick far
+    ahead, a report with negative counters are rejected and counted; no agent exits, the
+    digests equal the unattacked run's."""
+    run, port = "bad", _free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    world = subprocess.Popen(CLI + ["world", "--run", run, "--listen", ep, "--vehicles", "0-10",
+                                    "--seed", "5", "--episodes", "3", "--insecure", "--json"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(0.5)
+    agents = [subprocess.Popen(CLI + ["spawn", "--run", run, "--connect", ep, "--vehicles", g,
+                                      "--insecure"]) for g in ("0-4", "5-10")]
+    me = m.Observed(id=0, x=10.0, y=0.0, heading=0.0, speed=20.0, course=0.0, lane=1)
+    forged = {
+        "world/sense": [
+            None,                                    # lane 99: encoded by hand below
+            m.encode(m.SenseBatch(tick=10**9, vehicles=[me], senses=[m.Sensed(0, 0, [])])),
+        ],
+        "world/control": [m.encode(m.EpisodeStart(run=run, episode=1, seed=1, cavs=[0],
+                                                  shield="mass", faults="drop=banana",
+                                                  sensing_range=180.0, policy="rule"))],
+        "world/command/0": [m.encode(m.CommandBatch(sender=0, tick=10**6, commands=[
+            m.Command(sender=0, tick=10**6, accel=1.0, steering=0.0)]))],
+        "world/report/0": [m.encode(m.Report(sender=0, episode=0, vehicles=[0],
+                                             rejected={"unsigned": -993353}, channel={},
+                                             fallbacks={}, transport_faults=0))],
+    }
+    # a command outside the actuators' limits, and a sensing on lane 99 (encoded by hand: the
+    # message types would not let us build them)
+    import msgspec
+    raw = msgspec.msgpack.Encoder()
+    forged["world/command/0"].append(raw.encode({
+        "kind": "command_batch", "v": m.SCHEMA_VERSION, "sender": 0, "tick": 1, "commands": [
+            {"kind": "command", "v": m.SCHEMA_VERSION, "sender": 0, "tick": 1, "accel": 1e300,
+             "steering": 0.0}]}))
+    forged["world/sense"][0] = raw.encode({
+        "kind": "sense_batch", "v": m.SCHEMA_VERSION, "tick": 1,
+        "vehicles": [[0, 10.0, 0.0, 0.0, 20.0, 0.0, 99]], "senses": [[0, 0, []]]})
+
+    async def attack():
+        from v2x_mass.transport import ZenohBus
+        bus = ZenohBus(connect=[ep], mode="client")
+        seen = []
+        bus.subscribe(v2x_key(run, 3, "state"), lambda k, p: seen.append(p))
+        try:
+            deadline = time.monotonic() + 60.0
+            while len(seen) < 5 and time.monotonic() < deadline:
+                await asyncio.sleep(0.02)
+            assert seen, "no traffic"
+            for _ in range(5):
+                for key, payloads in forged.items():
+                    for p in payloads:
+                        bus.publish(v2x_key(run, *key.split("/")), p)
+                await asyncio.sleep(0.05)
+        finally:
+            bus.close()
+    asyncio.run(attack())
+    out, err = world.communicate(timeout=240)
+    for a in agents:
+        assert a.wait(timeout=30) == 0
+    assert world.returncode == 0, err[-2000:]
+    doc = json.loads(out)
+    rej = doc["runtime"]["rejected"]
+    for reason in ("range", "tick-ahead", "bad-episode"):
+        assert rej.get(reason, 0) > 0, rej
+    assert all(v >= 0 for v in rej.values()), rej
+    assert doc["runtime"]["access"] == "off"
+    ref = json.loads(_run(["simulate", "--seed", "5", "--episodes", "3", "--shield", "mass",
+                           "--policy", "best", "--json"]).stdout)
+    assert [e["digest"] for e in doc["episodes"]] == [e["digest"] for e in ref["episodes"]]

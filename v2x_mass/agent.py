@@ -34,9 +34,26 @@ from . import messages as m
 from .dynamics import DT_S
 from .mailbox import Mailbox
 from .policy import make_policy
+from .shield import ShieldInputError
 from .vehicle import VehicleCore
 
 log = logging.getLogger("v2x_mass.agent")
+
+
+def start_problem(start: m.EpisodeStart) -> str | None:
+    """What an EpisodeStart asks that the agents cannot do, in words (None: nothing)."""
+    from .paper_shield import ProfileError, parse_profile
+    from .policy import PolicyError
+    from .vehicle import SHIELDS
+    if start.shield not in SHIELDS:
+        return f"unknown shield {start.shield!r}"
+    try:
+        chan.parse(start.faults)
+        parse_profile(start.profile)
+        make_policy(start.policy)
+    except (chan.FaultSpecError, ProfileError, PolicyError) as e:
+        return str(e)
+    return None
 
 
 class AgentProcess:
@@ -61,6 +78,7 @@ class AgentProcess:
             self.signers = {v: security.load_signer(keys, run, v) for v in vehicles}
         self.security = "ecdsa-p256" if keys is not None else "off"
         self.mail = Mailbox(run, frozenset(vehicles), verifier)
+        self.mail.start_problem = start_problem
         self.transport_faults = 0
         self._channel_counts: Counter = Counter()
         self._fallbacks: Counter = Counter()
@@ -182,56 +200,68 @@ class AgentProcess:
                 if not got:
                     self.transport_faults += 1
                 break
-            state = core.sense(tick, sense.own, sense.seen)
-            self._publish_v2v("state", state)
-            live = set(sense.live)          # a CAV without a live agent sends nothing
-            others = [j for j in sense.live if j != vid]
-            realtime = sense.deadline_unix > 0.0
-            wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
-            if not await mail.wait_messages([("state", j, tick) for j in others], wait_s) \
-                    and not realtime:
-                self.transport_faults += 1
-                missing = [j for j in others if ("state", j, tick) not in mail.v2v
-                           and j not in mail.dead]
-                log.error("vehicle %d: State of tick %d missing from %s", vid, tick, missing)
-            if realtime:
-                for st, arrival in await self._realtime_usable(core.inbox, "state", others, tick,
-                                                               sense):
-                    core.on_message(st, arrival)
-            else:
-                for j in others:
-                    st = mail.v2v.get(("state", j, tick))
-                    if st is not None:
-                        core.hear(st)
-            core.states_in()
-            if core.decision_due:
-                core.decide(policy.act(core.observation()))
-            parents = core.prepare()
-            wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
-            if parents and not await mail.wait_messages(
-                    [(kind, p, tick) for p in parents if p in live for kind in m.PARENT_KINDS],
-                    wait_s) and not realtime:
-                self.transport_faults += 1
-                log.error("vehicle %d: parent inputs of tick %d missing", vid, tick)
-            for kind in m.PARENT_KINDS:
-                if realtime:
-                    for msg, arrival in await self._realtime_usable(core.inbox, kind, parents,
-                                                                    tick, sense):
-                        core.on_message(msg, arrival)
-                    continue
-                for p in parents:
-                    msg = mail.v2v.get((kind, p, tick))
-                    if msg is not None:
-                        core.hear(msg)
-            (accel, steer), si, gp = core.resolve()
-            self._publish_v2v("safe_input", si)
-            self._publish_v2v("gparam", gp)
-            d = core.diagnostics
-            if d.fallback:
-                self._fallbacks[d.fallback] += 1
-            self._send_command(m.Command(sender=vid, tick=tick, accel=accel, steering=steer,
-                                         fallback=d.fallback, slack=d.slack,
-                                         next_speed=si.next_speed if core.shield != "none"
-                                         else None), sense)
+            try:
+                await self._tick(core, policy, vid, tick, sense)
+            except ShieldInputError as e:      # this vehicle brakes in lane; the agent lives
+                log.error("vehicle %d, tick %d: %s; braking in lane", vid, tick, e)
+                accel, steer = core.fail_safe("bad-input")
+                self._fallbacks["bad-input"] += 1
+                self._send_command(m.Command(sender=vid, tick=tick, accel=accel, steering=steer,
+                                             fallback="bad-input"), sense)
             tick += 1
         self._channel_counts.update(core.inbox.counts)
+
+    async def _tick(self, core, policy, vid: int, tick: int, sense) -> None:
+        """One vehicle through one tick (the core's events in order, messages in between)."""
+        mail, to = self.mail, self.timeout_s
+        state = core.sense(tick, sense.own, sense.seen)
+        self._publish_v2v("state", state)
+        live = set(sense.live)          # a CAV without a live agent sends nothing
+        others = [j for j in sense.live if j != vid]
+        realtime = sense.deadline_unix > 0.0
+        wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
+        if not await mail.wait_messages([("state", j, tick) for j in others], wait_s) \
+                and not realtime:
+            self.transport_faults += 1
+            missing = [j for j in others if ("state", j, tick) not in mail.v2v
+                       and j not in mail.dead]
+            log.error("vehicle %d: State of tick %d missing from %s", vid, tick, missing)
+        if realtime:
+            for st, arrival in await self._realtime_usable(core.inbox, "state", others, tick,
+                                                           sense):
+                core.on_message(st, arrival)
+        else:
+            for j in others:
+                st = mail.v2v.get(("state", j, tick))
+                if st is not None:
+                    core.hear(st)
+        core.states_in()
+        if core.decision_due:
+            core.decide(policy.act(core.observation()))
+        parents = core.prepare()
+        wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
+        if parents and not await mail.wait_messages(
+                [(kind, p, tick) for p in parents if p in live for kind in m.PARENT_KINDS],
+                wait_s) and not realtime:
+            self.transport_faults += 1
+            log.error("vehicle %d: parent inputs of tick %d missing", vid, tick)
+        for kind in m.PARENT_KINDS:
+            if realtime:
+                for msg, arrival in await self._realtime_usable(core.inbox, kind, parents,
+                                                                tick, sense):
+                    core.on_message(msg, arrival)
+                continue
+            for p in parents:
+                msg = mail.v2v.get((kind, p, tick))
+                if msg is not None:
+                    core.hear(msg)
+        (accel, steer), si, gp = core.resolve()
+        self._publish_v2v("safe_input", si)
+        self._publish_v2v("gparam", gp)
+        d = core.diagnostics
+        if d.fallback:
+            self._fallbacks[d.fallback] += 1
+        self._send_command(m.Command(sender=vid, tick=tick, accel=accel, steering=steer,
+                                     fallback=d.fallback, slack=d.slack,
+                                     next_speed=si.next_speed if core.shield != "none"
+                                     else None), sense)

@@ -48,6 +48,9 @@ class Mailbox:
         self._logged: set[str] = set()
         self._waiters: list[tuple] = []
         self._by_key: dict[tuple[str, int, int], list] = {}   # key -> [(pending keys, future)]
+        # an episode start's problem in words, or None (the agents' check: shield, faults,
+        # profile, policy); a start with a problem is rejected, not obeyed
+        self.start_problem = None
 
     def reject(self, reason: str, detail: str = "") -> None:
         self.rejected[reason] += 1
@@ -113,10 +116,22 @@ class Mailbox:
         except m.MessageError as e:
             return self.reject(e.reason, key)
         if isinstance(msg, m.SenseBatch):
-            self.tick = max(self.tick, msg.tick)
+            # the world senses tick after tick: a batch from far ahead would age every message
+            # out of the replay window, one from the past is a replay
+            if msg.tick > self.tick + 1:
+                return self.reject("tick-ahead", key)
+            if msg.tick < self.tick:
+                return self.reject("replay", key)
+            self.tick = msg.tick
             for sense in m.senses_of(msg, self.local):
                 self.world[("sense", sense.vehicle, sense.tick)] = sense
         elif isinstance(msg, (m.EpisodeStart, m.EpisodeEnd, m.Shutdown)):
+            if isinstance(msg, m.EpisodeStart) and msg.run != self.run:
+                return self.reject("wrong-run", key)
+            problem = (self.start_problem(msg) if isinstance(msg, m.EpisodeStart)
+                       and self.start_problem is not None else None)
+            if problem is not None:
+                return self.reject("bad-episode", f"{key}: {problem}")
             if isinstance(msg, m.EpisodeStart):    # a new episode: ticks and seqs restart
                 self.episode = msg.episode
                 self.tick = 0

@@ -17,7 +17,7 @@ from typing import Annotated, Union
 import msgspec
 from msgspec import Meta
 
-from .dynamics import LENGTH_M, WIDTH_M
+from .dynamics import A_MAX_MPS2, A_MIN_MPS2, LENGTH_M, MAX_STEERING_RAD, WIDTH_M
 
 SCHEMA_VERSION = 5      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only;
                         # 4: EpisodeStart.profile; 5: State.speed_cap (yield commitments)
@@ -34,6 +34,10 @@ Cosine = Annotated[float, Meta(ge=-1.0 - 1e-9, le=1.0 + 1e-9)]    # g = cos(psi 
 Lane = Annotated[int, Meta(ge=0, le=5)]                           # roadmap lane index
 MetaAction = Annotated[int, Meta(ge=-1, le=4)]                    # -1: none yet
 Slack = Annotated[float, Meta(ge=0.0, le=1e6)]
+# what the world applies: within the actuators' limits (a command outside them is rejected)
+Actuation = Annotated[float, Meta(ge=A_MIN_MPS2 - 1e-9, le=A_MAX_MPS2 + 1e-9)]       # [m/s^2]
+Steering = Annotated[float, Meta(ge=-MAX_STEERING_RAD - 1e-9, le=MAX_STEERING_RAD + 1e-9)]
+Name = Annotated[str, Meta(max_length=64)]                        # a counter's name
 
 
 class _V2V(msgspec.Struct, tag_field="kind", frozen=True, kw_only=True):
@@ -126,7 +130,7 @@ class Observed(msgspec.Struct, array_like=True, frozen=True):
     heading: Radians
     speed: Speed
     course: Radians          # heading + slip angle of its command in effect
-    lane: int                # roadmap lane (the obstacle's is outside the lanes)
+    lane: Lane               # roadmap lane (the obstacle's: the merge lane it ends)
     length: Size = LENGTH_M
     width: Size = WIDTH_M
     is_cav: bool = True
@@ -195,9 +199,9 @@ class Command(_World, tag="command"):
 
     sender: Count
     tick: Count
-    accel: Accel
-    steering: Radians
-    fallback: Union[str, None] = None
+    accel: Actuation
+    steering: Steering
+    fallback: Union[Name, None] = None
     slack: Slack = 0.0
     next_speed: Union[Speed, None] = None   # the announced next speed (None: no shield)
 
@@ -221,12 +225,12 @@ class Ready(_World, tag="ready"):
 class Report(_World, tag="report"):
     sender: int
     episode: int
-    vehicles: list[int]
-    rejected: dict[str, int]
-    channel: dict[str, int]
-    fallbacks: dict[str, int]
-    transport_faults: int
-    security: str = "off"
+    vehicles: list[Count]
+    rejected: dict[Name, Count]
+    channel: dict[Name, Count]
+    fallbacks: dict[Name, Count]
+    transport_faults: Count
+    security: Name = "off"
 
 
 class EpisodeEnd(_World, tag="episode_end"):
@@ -249,6 +253,8 @@ def decode_world(data: bytes):
         for s in msg.senses:
             if not (0 <= s.own < n and all(0 <= k < n for k in s.seen)):
                 raise MessageError("range", "sense index outside the batch")
+            if msg.vehicles[s.own].id != s.vehicle:
+                raise MessageError("range", "a sensing whose own state is another vehicle's")
     if isinstance(msg, CommandBatch):
         for c in msg.commands:
             if c.tick != msg.tick:

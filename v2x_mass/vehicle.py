@@ -37,7 +37,7 @@ from msgspec.structs import replace
 
 from . import channel as chan
 from . import control, paper_shield, roadmap, shield, topology
-from .dynamics import A_MAX_MPS2, DT_S, LENGTH_M, TICKS_PER_DECISION, course_cos, slip_angle
+from .dynamics import A_MAX_MPS2, A_MIN_MPS2, DT_S, LENGTH_M, TICKS_PER_DECISION, course_cos, slip_angle
 from .geometry import half_extent_y
 from .messages import GParam, Observed, SafeInput, State
 from .observation import PERCEPTION_M, observe
@@ -225,6 +225,19 @@ class VehicleCore:
                      x=own.x, y=own.y, heading=own.heading, speed=own.speed, course=own.course,
                      lane=own.lane, hl_action=self.hl_action, target_lane=self._announced_lane(),
                      speed_cap=self.speed_cap)
+
+    def fail_safe(self, reason: str) -> tuple[float, float]:
+        """The tick's input could not be shielded (a `ShieldInputError` from any event): the
+        strongest braking, keeping the current lane (straight ahead if even that is unknown);
+        accepted in every phase, it ends the tick (`Diagnostics.fallback` = reason)."""
+        own = self.own if self.phase is not Phase.IDLE else None
+        steer = 0.0
+        if own is not None and 0 <= own.lane < roadmap.N_LANES:
+            steer = control.steering_control(own.lane, own.x, own.y, own.heading, own.speed)
+        self.phase = Phase.RESOLVED
+        self.plan = self.paper_plan = None
+        self.diagnostics = Diagnostics(fallback=reason)
+        return A_MIN_MPS2, steer
 
     def hear(self, msg) -> None:
         """A validated V2V message of this tick physically received (lockstep and in-process:
