@@ -36,13 +36,24 @@ from .runner import Episode, EpisodeConfig
 
 
 class _Gone:
-    """Vehicles without a live agent: dead (liveliness lost) or never hosted by any agent."""
+    """Vehicles without a live agent: dead (liveliness lost) or never hosted by any agent. A
+    vehicle that died stays gone for the rest of its episode (an agent that comes back, e.g.
+    after a pause longer than the session lease, rejoins at the next episode: its core cannot
+    skip the ticks it missed)."""
 
     def __init__(self, server):
         self.server = server
+        self.this_episode: set[int] = set()       # died during the current episode
 
     def __contains__(self, vid: int) -> bool:
-        return vid in self.server.mail.dead or vid not in self.server.alive
+        s = self.server
+        if vid in self.this_episode:
+            return True
+        if vid in s.mail.dead or vid not in s.alive:
+            if s.current is not None and not s.current.done:
+                self.this_episode.add(vid)
+            return True
+        return False
 
 
 def dead_vehicle_command(world, i: int) -> tuple[float, float]:
@@ -60,6 +71,7 @@ class WorldServer:
         self.access = access
         self.on_tick = None      # optional callable after every tick (progress)
         self.current = None      # the episode being run
+        self.index = -1          # and its index
         self.bus = bus
         self.run = run
         self.config = config
@@ -86,6 +98,7 @@ class WorldServer:
         bus.subscribe(keyspace.world(run, "ready", keyspace.ANY), self._on_world)
         bus.subscribe(keyspace.world(run, "report", keyspace.ANY), self._on_world)
         bus.watch_liveliness(keyspace.alive(run, keyspace.ANY), self._on_alive)
+        bus.liveliness(keyspace.alive(run, keyspace.WORLD))    # its loss ends the agents
         self._sense_key = keyspace.world(run, "sense")
         bus.prepare([self._sense_key, keyspace.world(run, "control")])
 
@@ -105,6 +118,8 @@ class WorldServer:
         if getattr(msg, "sender", None) is None or str(msg.sender) != sender:
             return self.mail.reject("sender-mismatch", key)
         if isinstance(msg, m.CommandBatch):
+            if msg.episode != self.index:      # late, of an episode that is over
+                return
             now = self.current.world.tick if self.current is not None else 0
             if msg.tick > now + 1:        # no agent is ahead of the world's sensing
                 return self.mail.reject("tick-ahead", key)
@@ -136,6 +151,8 @@ class WorldServer:
 
     async def episode(self, index: int, seed: int):
         ep = self.current = Episode(seed, self.config)
+        self.index = index
+        self.gone.this_episode.clear()
         w = ep.world
         spec = self.config.faults
         self.commands.clear()         # late ones of the last episode
@@ -146,6 +163,9 @@ class WorldServer:
                                      profile=self.config.profile))
         await self.mail.wait(lambda: all((index, i) in self.ready or i in self.gone
                                          for i in w.cav_ids), self.timeout_s)
+        # an agent that did not say ready (still busy with an episode it fell behind in) sits
+        # this one out: its vehicles brake, and it rejoins at the next
+        self.gone.this_episode.update(i for i in w.cav_ids if (index, i) not in self.ready)
         gc.collect()
         gc.disable()          # no collector pauses inside a tick; collect between episodes
         try:
@@ -179,7 +199,8 @@ class WorldServer:
             if i in self.gone:
                 continue
             senses.append(m.Sensed(i, at(w.observed(i)), [at(s) for s in sensed[i]]))
-        return m.encode(m.SenseBatch(tick=w.tick, vehicles=table, senses=senses, live=live,
+        return m.encode(m.SenseBatch(tick=w.tick, episode=self.index, vehicles=table,
+                                     senses=senses, live=live,
                                      deadline_unix=deadline,
                                      tick_start_unix=t0 if self.realtime else 0.0)), live
 

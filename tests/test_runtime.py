@@ -127,7 +127,9 @@ def _world_and_agents(run, port, vehicles, extra=()):
     return world, agents
 
 
-def _finish(world, agents, timeout=240):
+def _finish(world, agents, timeout=240, code=0):
+    """The world's document once every process has ended; `code`: the world's exit code (3: a
+    degraded run, said on stderr)."""
     out, err = world.communicate(timeout=timeout)
     for a in agents:
         try:
@@ -135,7 +137,9 @@ def _finish(world, agents, timeout=240):
         except subprocess.TimeoutExpired:
             a.kill()
             raise AssertionError("an agent did not exit")
-    assert world.returncode == 0, err[-2000:]
+    assert world.returncode == code, err[-2000:]
+    if code == 3:
+        assert "degraded run:" in err and "--allow-degraded" in err, err[-2000:]
     return json.loads(out)
 
 
@@ -144,7 +148,7 @@ def test_killed_agent_is_noticed_and_the_episode_completes():
     world, agents = _world_and_agents("killtest", port, 9)   # seed 3: 9 CAVs
     time.sleep(4.0)                                           # mid-episode
     agents[4].send_signal(signal.SIGKILL)
-    doc = _finish(world, agents)
+    doc = _finish(world, agents, code=3)
     ep = doc["episodes"][0]
     assert ep["ticks"] == 300 and ep["collisions"] == 0
     assert doc["runtime"]["dead_vehicle_ticks"] > 0
@@ -184,7 +188,7 @@ def test_fuzzed_messages_are_rejected_and_change_nothing():
             bus.close()
     time.sleep(1.0)
     asyncio.run(fuzz())
-    doc = _finish(world, agents)
+    doc = _finish(world, agents, code=3)
     rej = doc["runtime"]["rejected"]
     for reason in ("garbage", "version", "range", "sender-mismatch"):
         assert rej.get(reason, 0) > 0, rej
@@ -219,3 +223,79 @@ def test_asyncio_shell_over_the_in_memory_bus_equals_simulate(simulated_20):
         assert digests == simulated_20[(faults, sensing)]
         assert summary["transport_faults"] == 0 and summary["dead_vehicle_ticks"] == 0
         assert (summary["channel"].get("lost", 0) > 0) == bool(faults)
+
+
+def _spawned(parent: subprocess.Popen) -> list:
+    return [c for c in psutil.Process(parent.pid).children(recursive=True)
+            if "spawn" in c.cmdline()]
+
+
+def test_failures_are_reported_as_failures():
+    """A SIGKILLed agent of `run` makes a degraded run (exit 3, the agent named); SIGTERM of
+    `run` is handled like Ctrl-C (exit 143, children reaped, temporary keys removed); the loss of
+    the world ends its agents promptly with one line (exit 4)."""
+    import glob
+    import tempfile
+    keys_before = set(glob.glob(f"{tempfile.gettempdir()}/v2x-mass-keys-*"))
+    before = {c.pid for c in psutil.Process().children(recursive=True)}
+    p = subprocess.Popen(CLI + ["run", "--seed", "3", "--episodes", "2", "--processes", "3",
+                                "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    deadline = time.monotonic() + 60
+    while len(_spawned(p)) < 3 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(3.0)
+    _spawned(p)[1].send_signal(signal.SIGKILL)
+    out, err = p.communicate(timeout=240)
+    assert p.returncode == 3, err[-2000:]
+    assert "degraded run:" in err and "exited with -9" in err
+    assert -9 in json.loads(out)["runtime"]["agent_exits"].values()
+
+    p = subprocess.Popen(CLI + ["run", "--seed", "3", "--episodes", "5"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while len(_spawned(p)) < 9 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(2.0)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == 143 and err.strip().splitlines()[-1] == "v2x-mass: terminated"
+    assert _children_gone(before)
+    assert set(glob.glob(f"{tempfile.gettempdir()}/v2x-mass-keys-*")) == keys_before
+
+    world, agents = _world_and_agents("lost", _free_port(), 9)
+    time.sleep(4.0)
+    world.send_signal(signal.SIGKILL)
+    world.wait(timeout=10)
+    t0 = time.monotonic()
+    for a in agents:
+        assert a.wait(timeout=30) == 4
+        lines = a.stderr.read().decode().strip().splitlines()
+        assert "lost the world" in lines[-1], lines
+    assert time.monotonic() - t0 < 30
+
+
+def test_a_paused_agent_rejoins_and_the_signed_run_recovers():
+    """SIGSTOP an agent process for 2x --timeout (past the Zenoh session lease, 10 s), then
+    SIGCONT: the run completes; the vehicles of the paused process brake meanwhile, come back
+    at the next episode, and the last episodes' digests equal the in-process ones."""
+    p = subprocess.Popen(CLI + ["run", "--seed", "3", "--episodes", "8", "--processes", "3",
+                                "--timeout", "6", "--allow-degraded", "--json"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while len(_spawned(p)) < 3 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(2.0)
+    paused = _spawned(p)[1]
+    paused.send_signal(signal.SIGSTOP)
+    time.sleep(12.0)
+    paused.send_signal(signal.SIGCONT)
+    out, err = p.communicate(timeout=400)
+    assert p.returncode == 0, err[-2000:]
+    doc = json.loads(out)
+    assert doc["runtime"]["security"] == "ecdsa-p256"
+    assert doc["runtime"]["dead_vehicle_ticks"] > 0 and doc["runtime"]["degraded"]
+    assert all(e["collisions"] == 0 and e["min_headway_tick_s"] >= 0.5 for e in doc["episodes"])
+    local = _json(["simulate", "--seed", "9", "--episodes", "2", "--shield", "mass", "--policy",
+                   "best"])
+    assert [e["digest"] for e in doc["episodes"][-2:]] == [e["digest"] for e in local["episodes"]]

@@ -42,7 +42,7 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
     # them, however fast the runtime has become
     world = subprocess.Popen(CLI + ["world", "--run", run, "--listen", ep, "--vehicles", "0-10",
                                     "--seed", "3", "--episodes", "4", "--keys", str(keys),
-                                    "--json"],
+                                    "--allow-degraded", "--json"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(0.5)
     agents = [subprocess.Popen(CLI + ["spawn", "--run", run, "--connect", ep, "--vehicles", g,
@@ -100,10 +100,12 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
                 bus.publish(v2x_key(run, 3, "state"), env.payload)              # unsigned
                 for key, payload in refused.items():
                     bus.publish(key, payload)
-                # its own command key, but a command for another process's vehicle
-                bus.publish(v2x_key(run, "world", "command", 0), m.encode(m.CommandBatch(
-                    sender=0, tick=60, commands=[m.Command(sender=7, tick=60, accel=4.0,
-                                                           steering=0.0)])))
+                # its own command key, but a command for another process's vehicle (in
+                # whichever episode the run is)
+                for e in range(4):
+                    bus.publish(v2x_key(run, "world", "command", 0), m.encode(m.CommandBatch(
+                        sender=0, tick=60, episode=e, commands=[m.Command(
+                            sender=7, tick=60, accel=4.0, steering=0.0)])))
                 await asyncio.sleep(0.02)
             await asyncio.sleep(0.3)
             token.undeclare()
@@ -192,7 +194,8 @@ def test_bad_world_messages_are_rejected_whoever_sends_them(tmp_path):
     forged = {
         "world/sense": [
             None,                                    # lane 99: encoded by hand below
-            m.encode(m.SenseBatch(tick=10**9, vehicles=[me], senses=[m.Sensed(0, 0, [])])),
+            *(m.encode(m.SenseBatch(tick=10**9, episode=e, vehicles=[me],
+                                    senses=[m.Sensed(0, 0, [])])) for e in range(3)),
         ],
         "world/control": [m.encode(m.EpisodeStart(run=run, episode=1, seed=1, cavs=[0],
                                                   shield="mass", faults="drop=banana",
@@ -236,8 +239,9 @@ def test_bad_world_messages_are_rejected_whoever_sends_them(tmp_path):
     out, err = world.communicate(timeout=240)
     for a in agents:
         assert a.wait(timeout=30) == 0
-    assert world.returncode == 0, err[-2000:]
+    assert world.returncode == 3 and "rejected messages" in err, err[-2000:]
     doc = json.loads(out)
+    assert doc["runtime"]["degraded"]
     rej = doc["runtime"]["rejected"]
     for reason in ("range", "tick-ahead", "bad-episode"):
         assert rej.get(reason, 0) > 0, rej

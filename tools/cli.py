@@ -71,6 +71,14 @@ def _add_keys_args(p: argparse.ArgumentParser, what: str) -> None:
                         "publish as anyone) and unsigned messages; for experiments")
 
 
+def _add_degraded_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--allow-degraded", action="store_true",
+                   help="exit 0 even if the run was degraded (vehicles without commands, "
+                        "transport faults, late commands or tick starts, rejected messages, an "
+                        "agent process that died); by default such a run says what happened "
+                        "and exits 3")
+
+
 def _live(args) -> tuple[str, int] | None:
     if getattr(args, "live", None) is None:
         return None
@@ -171,6 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--timeout", type=_seconds, default=10.0, help="seconds before a missing "
                      "message is a transport fault (default 10)")
     run.add_argument("--json", action="store_true")
+    _add_degraded_arg(run)
     run.add_argument("--record", metavar="FILE.mcap", help="record every message of the run (MCAP)")
     _add_live_arg(run)
     run.add_argument("--insecure", action="store_true",
@@ -194,7 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
                                     "compare every V2V message bit for bit.")
     rp.add_argument("file")
     rp.add_argument("--verify", action="store_true")
-    rp.add_argument("--rate", type=float, default=1.0, help="1 = recorded pace, 0 = as fast as possible")
+    rp.add_argument("--rate", type=_rate, default=1.0,
+                    help="1 = recorded pace, 0 = as fast as possible, else 0.001 to 1000 "
+                         "(default 1)")
     rp.add_argument("--from", dest="t_from", type=int, default=None, metavar="TICK")
     rp.add_argument("--to", dest="t_to", type=int, default=None, metavar="TICK")
     rp.add_argument("--only", default=None, help="a message kind (state, ...) or a vehicle id")
@@ -260,6 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
     wd.add_argument("--timeout", type=_seconds, default=10.0,
                     help="seconds before a missing message is a transport fault (default 10)")
     _add_live_arg(wd)
+    _add_degraded_arg(wd)
     wd.add_argument("--json", action="store_true")
 
     rt = sub.add_parser("router", help="a Zenoh router for one host of a multi-host run",
@@ -749,19 +761,43 @@ def _access(args):
     return a
 
 
+MAX_VEHICLES = 1000     # vehicle ids of one run (keys, agents, the world): 0 .. 999
+MAX_SEEDS = 10_000      # runs of one `train --seeds`
+
+
+def _rate(text: str) -> float:
+    try:
+        r = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (r == 0.0 or 1e-3 <= r <= 1e3):
+        raise argparse.ArgumentTypeError(f"{text!r}: give 0 (as fast as possible) or a rate "
+                                         "from 0.001 to 1000")
+    return r
+
+
+def _span(a: int, b: int, limit: int, what: str) -> range:
+    """range(a, b + 1), refused (one line) if it would hold more than `limit` values."""
+    if b - a + 1 > limit:
+        raise CliError(f"{what} {a}-{b} holds {b - a + 1} values (at most {limit})")
+    return range(a, b + 1)
+
+
 def _vehicles(text: str) -> list[int]:
     out: list[int] = []
     try:
         for part in text.split(","):
             if "-" in part:
                 a, b = part.split("-")
-                out += list(range(int(a), int(b) + 1))
+                out += list(_span(int(a), int(b), MAX_VEHICLES, "--vehicles"))
             elif part.strip():
                 out.append(int(part))
     except ValueError:
         raise CliError(f"bad --vehicles {text!r} (use e.g. 0,1,2 or 0-5)") from None
     if not out or min(out) < 0:
         raise CliError(f"bad --vehicles {text!r}")
+    if max(out) >= MAX_VEHICLES:
+        raise CliError(f"--vehicles {text!r}: vehicle ids go up to {MAX_VEHICLES - 1}")
     return sorted(set(out))
 
 
@@ -799,12 +835,45 @@ def cmd_run(args) -> int:
                            progress=episode_done, tick_progress=lambda: prog.advance(task),
                            live=_live(args))
     rtm = doc["runtime"]
+    rtm["degraded"] = degradations(rtm)
     doc["files"] = [args.record] if args.record else []
     _emit(doc, args, f"run {_what(args)} mode={args.mode} agents={rtm['agents']} "
                      f"processes={rtm['processes']}")
     if args.record and not args.json:
         print(f"wrote {args.record} (every message of the run; `v2x-mass inspect` it)")
-    return 0
+    return _exit_code(rtm, args)
+
+
+def degradations(rt: dict) -> list[str]:
+    """What made a distributed run degraded, in words: anything the runtime had to work around
+    (the shield's own fallbacks are not: they are the promise at work)."""
+    out = []
+    for key, what in (("dead_vehicle_ticks", "vehicle-ticks without a command"),
+                      ("late_commands", "late commands"),
+                      ("transport_faults", "transport faults"),
+                      ("overruns", "late tick starts")):
+        if rt.get(key):
+            out.append(f"{rt[key]} {what}")
+    if rt.get("rejected"):
+        out.append(f"{sum(rt['rejected'].values())} rejected messages")
+    for group, code in sorted(rt.get("agent_exits", {}).items()):
+        out.append(f"the agent process of vehicles {group} exited with {code}")
+    return out
+
+
+EXIT_DEGRADED = 3       # the run finished, but degraded (see `degradations`)
+EXIT_LOST = 4           # an agent lost its run: the world or the router went away
+
+
+def _exit_code(rt: dict, args) -> int:
+    """0, or EXIT_DEGRADED (said on stderr) unless --allow-degraded."""
+    problems = rt["degraded"]
+    if not problems:
+        return 0
+    print(f"v2x-mass: degraded run: {'; '.join(problems)}"
+          + ("" if args.allow_degraded else " (exit 3; --allow-degraded accepts it)"),
+          file=sys.stderr)
+    return 0 if args.allow_degraded else EXIT_DEGRADED
 
 
 def runtime_problems(rt: dict) -> str:
@@ -899,8 +968,9 @@ def cmd_world(args) -> int:
     doc = asyncio.run(rt.world_main(config, args.policy, seeds, args.run, args.listen,
                                     args.connect, _vehicles(args.vehicles), args.timeout,
                                     live=_live(args), access=access))
+    doc["runtime"]["degraded"] = degradations(doc["runtime"])
     _emit(doc, args, f"world run={args.run}")
-    return 0
+    return _exit_code(doc["runtime"], args)
 
 
 def _seed_list(text: str) -> list[int]:
@@ -909,11 +979,14 @@ def _seed_list(text: str) -> list[int]:
     try:
         for part in filter(None, text.split(",")):
             lo, sep, hi = part.partition("-")
-            out += list(range(int(lo), int(hi) + 1)) if sep and lo else [int(part)]
+            out += (list(_span(int(lo), int(hi), MAX_SEEDS, "--seeds")) if sep and lo
+                    else [int(part)])
     except ValueError:
         raise CliError(f"bad --seeds {text!r}: give e.g. 0,2000,2024 or 0-4") from None
     if not out:
         raise CliError("--seeds is empty")
+    if len(out) > MAX_SEEDS:
+        raise CliError(f"--seeds lists {len(out)} seeds (at most {MAX_SEEDS})")
     return out
 
 
@@ -1200,7 +1273,7 @@ def cmd_replay(args) -> int:
         return 0 if result["identical"] else 1
     if not args.listen and not args.connect:
         raise CliError("replay needs --listen ENDPOINT or --connect ENDPOINT (or --verify)")
-    _, records, complete = record.read(args.file)
+    _, records, complete, _ = record.read(args.file)
     n = asyncio.run(rt.replay_main(records, args.listen, args.connect, args.rate, args.t_from,
                                    args.t_to, args.only))
     print(json.dumps({"published": n, "complete": complete}) if args.json else f"published {n} messages")
@@ -1214,7 +1287,9 @@ def cmd_inspect(args) -> int:
         print(json.dumps(doc))
         return 0
     print(f"{doc['file']}: {doc['messages']} messages over {doc['log_span_s']:.1f} s of virtual "
-          f"time{'' if doc['complete'] else ' (TRUNCATED: read up to the last complete chunk)'}")
+          f"time{'' if doc['complete'] else ' (INCOMPLETE: read up to the first bad chunk)'}")
+    if doc["problem"]:
+        print(f"problem:     {doc['problem']}")
     print("per kind:    " + ", ".join(f"{k} {v}" for k, v in sorted(doc["per_kind"].items())))
     print("per vehicle: " + ", ".join(f"{k} {v}" for k, v in sorted(doc["per_vehicle"].items(),
                                                                    key=lambda kv: int(kv[0]))))
@@ -1286,8 +1361,19 @@ def user_errors() -> tuple[type[BaseException], ...]:
             NotADirectoryError, ConnectionError)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as Ctrl-C is: children reaped, temporary keys removed."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
 def main(argv=None) -> int:
+    import signal
     ap = build_parser()
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         args = ap.parse_args(argv)
         if args.command is None:
@@ -1297,9 +1383,17 @@ def main(argv=None) -> int:
     except CliError as e:
         print(f"v2x-mass: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("v2x-mass: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        term = isinstance(e, Terminated)
+        print(f"v2x-mass: {'terminated' if term else 'interrupted'}", file=sys.stderr)
+        return 143 if term else 130
+    except ConnectionError as e:
+        from v2x_mass.agent import WorldLost
+        if not isinstance(e, WorldLost):
+            print(f"v2x-mass: error: {e}", file=sys.stderr)
+            return 2
+        print(f"v2x-mass: {e}", file=sys.stderr)
+        return EXIT_LOST
     except Exception as e:          # noqa: BLE001 - sorted below: user errors vs bugs
         if not isinstance(e, user_errors()):
             raise

@@ -120,8 +120,9 @@ def _as_msgpack(channel, data: bytes) -> bytes:
 
 
 def read(path: str | Path):
-    """(metadata, [(key, kind, log_ns, bytes)], complete). A truncated or corrupt file is read
-    up to its last complete chunk (complete=False); a file that is not MCAP raises."""
+    """(metadata, [(key, kind, log_ns, bytes)], complete, problem). Chunk CRCs are checked; a
+    truncated or corrupt file is read up to its first bad chunk (complete=False, `problem` says
+    what and where); a file that is not MCAP raises."""
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
     from mcap.stream_reader import StreamReader
@@ -133,10 +134,10 @@ def read(path: str | Path):
     with path.open("rb") as fh:
         if fh.read(8) != b"\x89MCAP0\r\n":
             raise RecordingError(f"{path}: not an MCAP file")
-    meta, out = {}, []
+    meta, out, problem = {}, [], None
     try:
         with path.open("rb") as fh:
-            r = make_reader(fh)
+            r = make_reader(fh, validate_crcs=True)
             for rec in r.iter_metadata():
                 meta[rec.name] = dict(rec.metadata)
             for _schema, ch, msg in r.iter_messages(log_time_order=True):
@@ -146,8 +147,8 @@ def read(path: str | Path):
     except (McapError, EOFError, ValueError, Exception):   # noqa: BLE001 - fall back to streaming
         meta, out, channels = {}, [], {}
         complete = False
-        try:
-            with path.open("rb") as fh:
+        with path.open("rb") as fh:
+            try:
                 for rec in StreamReader(fh, validate_crcs=True).records:
                     if isinstance(rec, Metadata):
                         meta[rec.name] = dict(rec.metadata)
@@ -157,14 +158,16 @@ def read(path: str | Path):
                         ch = channels[rec.channel_id]
                         out.append((ch.topic, ch.metadata.get("kind", ""), rec.log_time,
                                     _as_msgpack(ch, rec.data)))
-        except Exception:   # noqa: BLE001 - the truncated tail
-            pass
+            except Exception as e:   # noqa: BLE001 - the first bad chunk, or the truncated tail
+                problem = (f"{e.__class__.__name__}: {str(e)[:120] or 'truncated'} (the chunk "
+                           f"ending near byte {fh.tell()} of {path.stat().st_size})")
+        problem = problem or "no summary section (the recorder did not close the file)"
         out.sort(key=lambda r: r[2])
     v = meta.get("versions", {}).get("schema_version")
     if v is not None and v != str(m.SCHEMA_VERSION):
         raise RecordingError(f"{path}: recorded with message schema {v}, this v2x-mass reads "
                              f"{m.SCHEMA_VERSION} ({len(out)} messages not interpreted)")
-    return meta, out, complete
+    return meta, out, complete, problem
 
 
 def v2v_messages(records) -> dict[tuple[int, str, int, int], bytes]:
@@ -200,11 +203,18 @@ def resimulate(meta: dict) -> dict[tuple[int, str, int, int], bytes]:
         from simulator import falsify
         falsify.run_scenario(falsify.Scenario.from_json(run["scenario"]), collect(0))
         return out
-    config = EpisodeConfig(traffic=run.get("traffic", "dense"), shield=run["shield"],
-                           faults=channel.parse(run.get("faults", "")),
-                           sensing_range=float(run.get("sensing_range", PERCEPTION_M)),
-                           profile=run.get("profile", "provable"))
-    seeds = json.loads(run["seeds"])
+    seeds = _recorded_seeds(run)
+    for k in ("shield", "policy"):
+        if k not in run:
+            raise RecordingError(f"the recording's run metadata has no {k!r}: nothing to "
+                                 "re-simulate from")
+    try:
+        config = EpisodeConfig(traffic=run.get("traffic", "dense"), shield=run["shield"],
+                               faults=channel.parse(run.get("faults", "")),
+                               sensing_range=float(run.get("sensing_range", PERCEPTION_M)),
+                               profile=run.get("profile", "provable"))
+    except ValueError as e:     # ConfigError, FaultSpecError, ProfileError, a bad number
+        raise RecordingError(f"the recording's run metadata: {e}") from None
     base = make_policy(run["policy"])
     for e, seed in enumerate(seeds):
         ep = Episode(seed, config)
@@ -217,6 +227,24 @@ def resimulate(meta: dict) -> dict[tuple[int, str, int, int], bytes]:
             obs = ep.observations()
             ep.step_decision({i: pols[i].act(obs[k]) for k, i in enumerate(ep.world.cav_ids)})
     return out
+
+
+MAX_RECORDED_SEEDS = 10_000      # episodes a recording's metadata may ask to re-simulate
+
+
+def _recorded_seeds(run: dict) -> list[int]:
+    """The recorded episodes' seeds: a JSON list of at most MAX_RECORDED_SEEDS integers."""
+    try:
+        seeds = json.loads(run["seeds"])
+    except (KeyError, ValueError):
+        raise RecordingError("the recording's run metadata has no readable seeds") from None
+    if not isinstance(seeds, list) or not all(type(s) is int for s in seeds):
+        raise RecordingError(f"the recording's seeds are not a list of integers: "
+                             f"{str(run['seeds'])[:60]}")
+    if len(seeds) > MAX_RECORDED_SEEDS:
+        raise RecordingError(f"the recording's metadata lists {len(seeds)} seeds (at most "
+                             f"{MAX_RECORDED_SEEDS})")
+    return seeds
 
 
 def first_divergence(a: dict, b: dict, name_a: str, name_b: str) -> dict | None:
@@ -242,7 +270,7 @@ def diff(path_a: str | Path, path_b: str | Path) -> dict:
 
 def verify(path: str | Path) -> dict:
     """Re-simulate from the recorded settings; compare every V2V message bit for bit."""
-    meta, records, complete = read(path)
+    meta, records, complete, _ = read(path)
     if "run" not in meta:
         raise RecordingError(f"{path}: no run metadata to re-simulate from")
     rec = v2v_messages(records)
@@ -284,7 +312,7 @@ def export_json(src: str | Path, dst: str | Path) -> int:
     `jsonschema`; it does not decode msgpack). Undecodable samples are left out."""
     from mcap.writer import CompressionType, Writer
 
-    meta, records, _ = read(src)
+    meta, records, _, _ = read(src)
     n = 0
     with Path(dst).open("wb") as fh:
         w = Writer(fh, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
@@ -313,7 +341,7 @@ def inspect(path: str | Path) -> dict:
     """Counts per kind and vehicle, drop/late statistics, and events."""
     from collections import Counter
 
-    meta, records, complete = read(path)
+    meta, records, complete, problem = read(path)
     kinds, vehicles = Counter(), Counter()
     events = {"fallback": [], "slack": [], "raw": 0}
     channel_counts = Counter()
@@ -334,7 +362,8 @@ def inspect(path: str | Path) -> dict:
             channel_counts.update(m.decode_world(data).channel)
     span = (records[-1][2] - records[0][2]) / 1e9 if records else 0.0
     low = headway_events(records)
-    return {"file": str(path), "complete": complete, "messages": len(records),
+    return {"file": str(path), "complete": complete, "problem": problem,
+            "messages": len(records),
             "log_span_s": span, "per_kind": dict(kinds), "per_vehicle": dict(vehicles),
             "channel": dict(channel_counts), "metadata": meta,
             "events": {"fallback": events["fallback"][:50], "fallback_count": len(events["fallback"]),

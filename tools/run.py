@@ -107,6 +107,11 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
         await asyncio.sleep(0.3 if recorder else 0.05)     # let the last samples arrive
         if recorder is not None:
             doc["runtime"]["recorded_messages"] = recorder.count
+        if procs:
+            codes = _reap(procs)
+            doc["runtime"]["agent_exits"] = {
+                ",".join(map(str, p.vehicles)): c for p, c in zip(procs, codes) if c != 0}
+            procs = []
         return doc
     finally:
         _reap(procs)
@@ -157,7 +162,7 @@ def local_run(config, policy: str, seeds: list[int], processes: int | None = Non
     return doc
 
 
-def _reap(procs) -> None:
+def _reap(procs) -> list[int]:
     """Wait for the agent processes (they stop at the world's Shutdown); when the world stops on
     an error or an interrupt, end them first (they run in their own sessions: a terminal's
     Ctrl-C reaches the world only, which says "interrupted" once)."""
@@ -166,22 +171,30 @@ def _reap(procs) -> None:
             if p.poll() is None:
                 p.terminate()
     deadline = time.monotonic() + 10.0
+    codes = []
     for p in procs:
         try:
             p.wait(timeout=max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
+        codes.append(p.returncode)
+    return codes
 
 
 def spawn_agents(run_id: str, connect: str, groups: list[list[int]], timeout_s: float,
                  keys: str | None = None) -> list:
     env = dict(os.environ)
     extra = ["--keys", keys] if keys else ["--insecure"]
-    return [subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "spawn", "--run", run_id, "--connect", connect,
-         "--vehicles", ",".join(map(str, g)), "--timeout", str(timeout_s)] + extra,
-        env=env, stdin=subprocess.DEVNULL, start_new_session=True) for g in groups]
+    procs = []
+    for g in groups:
+        p = subprocess.Popen(
+            [sys.executable, "-m", "tools.cli", "spawn", "--run", run_id, "--connect", connect,
+             "--vehicles", ",".join(map(str, g)), "--timeout", str(timeout_s)] + extra,
+            env=env, stdin=subprocess.DEVNULL, start_new_session=True)
+        p.vehicles = list(g)          # for the run's report of agents that died
+        procs.append(p)
+    return procs
 
 
 async def agents_main(run_id: str, vehicles: list[int], listen: list[str], connect: list[str],

@@ -56,6 +56,10 @@ def start_problem(start: m.EpisodeStart) -> str | None:
     return None
 
 
+class WorldLost(ConnectionError):
+    """The world's liveliness token went away: the world process or the router is gone."""
+
+
 class AgentProcess:
     """The agents of one OS process: one Zenoh session, one loop, the given vehicle ids."""
 
@@ -99,8 +103,12 @@ class AgentProcess:
         """Run episodes until the world says Shutdown (or goes quiet for long)."""
         seen = 0
         while True:
-            ok = await self.mail.wait(lambda: len(self.mail.world.get(("controls",), [])) > seen,
-                                      timeout=max(self.timeout_s, 60.0))
+            ok = await self.mail.wait(lambda: len(self.mail.world.get(("controls",), [])) > seen
+                                      or self.mail.world_lost, timeout=max(self.timeout_s, 60.0))
+            if self.mail.world_lost:
+                raise WorldLost(f"lost the world of run {self.run!r} (its process or the "
+                                "router is gone); vehicles " + ",".join(map(str, self.vehicles))
+                                + " stop")
             if not ok:
                 log.error("no word from the world for %.0f s; exiting", max(self.timeout_s, 60.0))
                 return
@@ -143,7 +151,7 @@ class AgentProcess:
             del self._outbox[command.tick]
             self.bus.publish(self._command_key, m.encode(
                 m.CommandBatch(sender=self.vehicles[0], tick=command.tick, commands=batch,
-                               published_unix=time.time())))
+                               published_unix=time.time(), episode=self.mail.episode)))
             if command.tick % 30 == 0:      # housekeeping once per process, after the tick's work
                 self.mail.forget_before(command.tick)
 
@@ -192,10 +200,13 @@ class AgentProcess:
                          m.encode(m.Ready(sender=vid, episode=start.episode)))
         tick = 0
         while True:
-            got = await mail.wait(lambda: ("sense", vid, tick) in mail.world
+            got = await mail.wait(lambda: ("sense", vid, tick) in mail.world or mail.world_lost
+                                  or mail.episode != start.episode
                                   or isinstance(mail.world.get(("control",)), (m.EpisodeEnd, m.Shutdown)),
                                   timeout=to * 3)
-            sense = mail.world.get(("sense", vid, tick))
+            # a newer episode began (this process fell behind, e.g. paused): this one is over
+            sense = (mail.world.get(("sense", vid, tick)) if mail.episode == start.episode
+                     else None)
             if sense is None:
                 if not got:
                     self.transport_faults += 1

@@ -83,12 +83,19 @@ class FaultSpec:
 _DUR = re.compile(r"^([0-9]*\.?[0-9]+(?:e-?[0-9]+)?)(us|ms|s)$")
 
 
+MAX_DURATION_S = 3600.0      # a latency, deadline or compute time longer than this is a typo
+MAX_SPEC_CHARS = 4096        # a fault spec longer than this is refused (parsing stays cheap)
+
+
 def parse_duration(text: str) -> float:
-    """'10ms' -> 0.01 s."""
+    """'10ms' -> 0.01 s (finite, at most MAX_DURATION_S)."""
     m = _DUR.match(text.strip())
     if not m:
         raise FaultSpecError(f"bad duration {text!r} (use e.g. 10ms, 0.5s, 200us)")
-    return float(m.group(1)) * {"us": 1e-6, "ms": 1e-3, "s": 1.0}[m.group(2)]
+    s = float(m.group(1)) * {"us": 1e-6, "ms": 1e-3, "s": 1.0}[m.group(2)]
+    if not s <= MAX_DURATION_S:          # also inf (1e400s)
+        raise FaultSpecError(f"duration {text!r} longer than {MAX_DURATION_S:g} s")
+    return s
 
 
 def _prob(text: str, what: str) -> float:
@@ -124,8 +131,8 @@ def _apply(m: LinkModel, key: str, value: str) -> LinkModel:
                 k = float(parts[1])
             except ValueError:
                 raise FaultSpecError(f"gamma shape {parts[1]!r} is not a number") from None
-            if k <= 0:
-                raise FaultSpecError("gamma shape must be > 0")
+            if not 0 < k < 1e6:                    # also NaN and inf
+                raise FaultSpecError("gamma shape must be a number in (0, 1e6)")
             return replace(m, latency=("gamma", k, parse_duration(parts[2])))
         if len(parts) == 1:
             return replace(m, latency=("const", parse_duration(parts[0])))
@@ -138,6 +145,8 @@ def _apply(m: LinkModel, key: str, value: str) -> LinkModel:
 def parse(text: str | None) -> FaultSpec:
     """Parse a fault spec (see the module docstring); raises FaultSpecError."""
     text = (text or "").strip()
+    if len(text) > MAX_SPEC_CHARS:
+        raise FaultSpecError(f"fault spec of {len(text)} characters (at most {MAX_SPEC_CHARS})")
     spec = FaultSpec(text=text)
     if not text:
         return spec

@@ -20,6 +20,9 @@ from .security import TICK_WINDOW
 log = logging.getLogger("v2x_mass.mailbox")
 
 
+WORLD_GRACE_S = 5.0     # the world's liveliness token gone this long: the world is lost
+
+
 def _expire(fut: asyncio.Future) -> None:
     if not fut.done():
         fut.set_result(False)
@@ -51,6 +54,8 @@ class Mailbox:
         # an episode start's problem in words, or None (the agents' check: shield, faults,
         # profile, policy); a start with a problem is rejected, not obeyed
         self.start_problem = None
+        self.world_seen = False   # the world's liveliness token was seen ...
+        self._world_gone_since = None   # ... and went away then (monotonic s)
 
     def reject(self, reason: str, detail: str = "") -> None:
         self.rejected[reason] += 1
@@ -118,6 +123,8 @@ class Mailbox:
         if isinstance(msg, m.SenseBatch):
             # the world senses tick after tick: a batch from far ahead would age every message
             # out of the replay window, one from the past is a replay
+            if msg.episode != self.episode:
+                return self.reject("replay", key)
             if msg.tick > self.tick + 1:
                 return self.reject("tick-ahead", key)
             if msg.tick < self.tick:
@@ -144,6 +151,15 @@ class Mailbox:
         self.notify()
 
     def on_liveliness(self, key: str, alive: bool) -> None:
+        if keyspace.last_chunk(key) == keyspace.WORLD:     # the world's token
+            self.world_seen = self.world_seen or alive
+            self._world_gone_since = None if alive else time.monotonic()
+            if not alive:            # a session that lapsed (a pause) gets it back at once
+                try:
+                    asyncio.get_running_loop().call_later(WORLD_GRACE_S + 0.01, self.notify)
+                except RuntimeError:
+                    pass
+            return self.notify()
         vid = keyspace.vehicle_of_token(key)
         if vid is None:
             return
@@ -154,6 +170,12 @@ class Mailbox:
             for k in [k for k in self._by_key if k[1] == vid]:    # a dead sender: wait no more
                 self._arrived(k)
         self.notify()
+
+    @property
+    def world_lost(self) -> bool:
+        """The world's token has been gone for WORLD_GRACE_S: its process or the router is."""
+        since = self._world_gone_since
+        return self.world_seen and since is not None and time.monotonic() - since >= WORLD_GRACE_S
 
     def notify(self) -> None:
         """Re-check the predicate waits (after a change they may depend on)."""

@@ -19,8 +19,9 @@ from msgspec import Meta
 
 from .dynamics import A_MAX_MPS2, A_MIN_MPS2, LENGTH_M, MAX_STEERING_RAD, WIDTH_M
 
-SCHEMA_VERSION = 5      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only;
-                        # 4: EpisodeStart.profile; 5: State.speed_cap (yield commitments)
+SCHEMA_VERSION = 6      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only;
+                        # 4: EpisodeStart.profile; 5: State.speed_cap (yield commitments);
+                        # 6: SenseBatch.episode, CommandBatch.episode
 
 # constrained numbers (a bound also rejects NaN; a finite bound rejects inf)
 Count = Annotated[int, Meta(ge=0)]
@@ -169,6 +170,7 @@ class SenseBatch(_World, tag="sense_batch"):
     tick: Count
     vehicles: list[Observed]
     senses: list[Sensed]
+    episode: Count = 0                        # the episode this tick belongs to
     live: list[int] = []                      # CAVs whose messages to expect this tick
     deadline_unix: Seconds = 0.0              # real-time: the tick's wall deadline; 0: lockstep
     tick_start_unix: Seconds = 0.0
@@ -215,6 +217,7 @@ class CommandBatch(_World, tag="command_batch"):
     tick: Count
     commands: list[Command]
     published_unix: Seconds = 0.0     # wall time [s] the batch (so the last safe input) went out
+    episode: Count = 0                # the episode of its tick (a late one of another is stale)
 
 
 class Ready(_World, tag="ready"):
