@@ -118,6 +118,9 @@ class WorldServer:
         if getattr(msg, "sender", None) is None or str(msg.sender) != sender:
             return self.mail.reject("sender-mismatch", key)
         if isinstance(msg, m.CommandBatch):
+            hosted = None if self.access is None else self.access.hosts(msg.sender)
+            if hosted is not None and any(c.sender not in hosted for c in msg.commands):
+                return self.mail.reject("not-hosted", key)    # speaks for another's vehicle
             if msg.episode != self.index:      # late, of an episode that is over
                 return
             now = self.current.world.tick if self.current is not None else 0
@@ -125,11 +128,7 @@ class WorldServer:
                 return self.mail.reject("tick-ahead", key)
             if msg.tick < now:            # late: its tick has been integrated
                 return
-            hosted = None if self.access is None else self.access.hosts(msg.sender)
             for c in msg.commands:
-                if hosted is not None and c.sender not in hosted:
-                    self.mail.reject("not-hosted", key)    # speaks for another's vehicle
-                    continue
                 self.commands[(c.tick, c.sender)] = c
             self.published[msg.tick] = max(self.published.get(msg.tick, 0.0), msg.published_unix)
         elif isinstance(msg, m.Ready):

@@ -125,7 +125,7 @@ def test_recorder_killed_mid_run_leaves_a_readable_file(tmp_path):
         port = s.getsockname()[1]
     ep = f"tcp/127.0.0.1:{port}"
     world = subprocess.Popen(CLI + ["world", "--run", "killrec", "--listen", ep, "--vehicles",
-                                    "0-8", "--seed", "3", "--episodes", "30", "--insecure",
+                                    "0-10", "--seed", "3", "--episodes", "30", "--insecure",
                                     "--json"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(0.5)
@@ -133,7 +133,7 @@ def test_recorder_killed_mid_run_leaves_a_readable_file(tmp_path):
     rec = subprocess.Popen(CLI + ["record", "--run", "killrec", "--connect", ep, "--insecure",
                                   str(path)])
     agents = subprocess.Popen(CLI + ["spawn", "--run", "killrec", "--connect", ep,
-                                     "--vehicles", "0-8", "--insecure"])
+                                     "--vehicles", "0-10", "--insecure"])
     deadline = time.monotonic() + 60.0        # kill once a few chunks are on disk
     while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 1 << 20):
         time.sleep(0.1)

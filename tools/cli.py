@@ -854,14 +854,18 @@ def degradations(rt: dict) -> list[str]:
                       ("overruns", "late tick starts")):
         if rt.get(key):
             out.append(f"{rt[key]} {what}")
-    if rt.get("rejected"):
-        out.append(f"{sum(rt['rejected'].values())} rejected messages")
+    bad = {k: n for k, n in rt.get("rejected", {}).items() if k not in STALE_REASONS}
+    if bad:
+        out.append(f"{sum(bad.values())} rejected messages")
     for group, code in sorted(rt.get("agent_exits", {}).items()):
         out.append(f"the agent process of vehicles {group} exited with {code}")
     return out
 
 
 EXIT_DEGRADED = 3       # the run finished, but degraded (see `degradations`)
+# rejections of messages that are merely old (a replay, or an authentic one that came late):
+# counted, dropped, harmless, and no degradation by themselves
+STALE_REASONS = frozenset({"replay", "stale-seq"})
 EXIT_LOST = 4           # an agent lost its run: the world or the router went away
 
 

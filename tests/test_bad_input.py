@@ -1,0 +1,106 @@
+"""Bounds on input: oversized ranges, hostile recordings and key files get one line and exit 2
+(or, for a damaged recording, what is intact and where it broke), never a hang or a traceback."""
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+
+CLI = [sys.executable, "-m", "tools.cli"]
+
+
+def _run(*args, timeout=60):
+    return subprocess.run(CLI + list(args), capture_output=True, text=True, timeout=timeout)
+
+
+def _one_line_exit_2(p, needle):
+    assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
+    assert len(p.stderr.strip().splitlines()) == 1 and needle in p.stderr, p.stderr[-2000:]
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["keys", "create", "--out", "OUT", "--run", "r", "--vehicles", "0-99999999999"],
+     "at most 1000"),
+    (["keys", "create", "--out", "OUT", "--run", "r", "--vehicles", "0-10000000"], "at most 1000"),
+    (["spawn", "--run", "r", "--connect", "tcp/127.0.0.1:9", "--vehicles", "5000",
+      "--insecure"], "go up to 999"),
+    (["train", "--controller", "marl-mass", "--seeds", "0-99999999"], "at most 10000"),
+    (["simulate", "--faults", "compute=1e400s"], "longer than 3600 s"),
+    (["simulate", "--faults", "latency=gamma:nan:10ms"], "gamma shape"),
+    (["simulate", "--faults", "drop=0.1," * 8000], "at most 4096"),
+    (["replay", "x.mcap", "--rate", "1e-300", "--connect", "tcp/127.0.0.1:9"], "0.001 to 1000"),
+])
+def test_oversized_or_non_finite_input_is_refused_at_once(args, needle, tmp_path):
+    t0 = time.monotonic()
+    p = _run(*[str(tmp_path / "k") if a == "OUT" else a for a in args])
+    _one_line_exit_2(p, needle)
+    assert time.monotonic() - t0 < 30          # (the 80 KB fault spec once took 16 s to parse)
+    assert not (tmp_path / "k").exists()       # nothing written
+
+
+def _recording(path, **metadata):
+    from tools.record import Recorder
+    r = Recorder(path, metadata)
+    r.close()
+    return path
+
+
+@pytest.mark.parametrize("metadata, needle", [
+    ({"run": "x", "seeds": "[0]", "policy": "idle"}, "no 'shield'"),
+    ({"run": "x", "seeds": "[1.5]", "shield": "mass", "policy": "idle"}, "not a list of integers"),
+    ({"run": "x", "seeds": json.dumps(list(range(100_000))), "shield": "mass", "policy": "idle"},
+     "at most 10000"),
+    ({"run": "x", "seeds": "[0]", "shield": "mass", "policy": "idle", "faults": "drop=2"},
+     "probability"),
+])
+def test_hostile_recording_metadata_is_one_line(metadata, needle, tmp_path):
+    p = _run("replay", "--verify", str(_recording(tmp_path / "r.mcap", **metadata)))
+    _one_line_exit_2(p, needle)
+
+
+def test_flipped_bytes_in_a_recording_are_found_and_the_rest_is_read(tmp_path):
+    rec = tmp_path / "a.mcap"
+    p = _run("run", "--processes", "2", "--policy", "random", "--record", str(rec),
+             timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    whole = json.loads(_run("inspect", str(rec), "--json").stdout)
+    assert whole["complete"] and whole["problem"] is None
+    data = bytearray(rec.read_bytes())
+    mid = len(data) // 2
+    for k in range(8):
+        data[mid + k] ^= 0xFF
+    bad = tmp_path / "b.mcap"
+    bad.write_bytes(bytes(data))
+    p = _run("inspect", str(bad), "--json")
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
+    assert not doc["complete"] and "near byte" in doc["problem"]
+    assert 0 < doc["messages"] < whole["messages"]          # what is intact before it
+    text = _run("inspect", str(bad)).stdout
+    assert "INCOMPLETE" in text and "problem:" in text
+
+
+def test_key_files_are_checked_against_the_authority_and_the_curve(tmp_path):
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric import ed25519, rsa
+    keys, other = tmp_path / "keys", tmp_path / "other"
+    for d in (keys, other):
+        assert _run("keys", "create", "--out", str(d), "--run", "r", "--vehicles",
+                    "0-1").returncode == 0
+    spawn = ["spawn", "--run", "r", "--connect", "tcp/127.0.0.1:9", "--vehicles", "0",
+             "--keys", str(keys)]
+    # a certificate (and its key) from another authority
+    for f in ("vehicle-0.cert", "vehicle-0.key"):
+        (keys / f).write_bytes((other / f).read_bytes())
+    _one_line_exit_2(_run(*spawn), "not issued by this run's authority")
+    # keys of another kind than ECDSA P-256
+    pem = serialization.Encoding.PEM
+    for name, key in (("RSA", rsa.generate_private_key(65537, 2048)),
+                      ("Ed25519", ed25519.Ed25519PrivateKey.generate())):
+        (keys / "vehicle-0.key").write_bytes(key.private_bytes(
+            pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
+        _one_line_exit_2(_run(*spawn), f"{name} key, not ECDSA P-256")
+        p = _run("keys", "inspect", str(keys / "vehicle-0.key"), "--json")
+        assert p.returncode == 0 and json.loads(p.stdout)[0]["curve"] == name, p.stdout
