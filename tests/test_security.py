@@ -75,9 +75,13 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
             forged = m.encode(m.SafeInput(sender=3, tick=10**6, seq=10**9, send_time=1.0,
                                           accel=6.0, next_speed=40.0, steering=0.0))
             env = security._dec_signed.decode(captured[-1])
-            tampered = security._enc.encode(security.Signed(
-                env.cert, env.episode, env.payload[:-1] + bytes([env.payload[-1] ^ 1]),
-                env.signature))
+            # vehicle 3's signature over another message: passes the cheap checks (this
+            # episode, a tick and sequence number ahead), fails the signature
+            ahead = m.encode(m.State(sender=3, tick=10**6, seq=10**9, send_time=1.0, x=1.0,
+                                     y=0.0, heading=0.0, speed=20.0, course=0.0, lane=1,
+                                     hl_action=1, target_lane=1))
+            tampered = security._enc.encode(security.Signed(env.cert, env.episode, ahead,
+                                                            env.signature))
             # what the router must refuse: another process's vehicles, the world's keys
             refused = {
                 v2x_key(run, 5, "safe_input"): insider.wrap(0, m.encode(m.SafeInput(
@@ -92,11 +96,11 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
             }
             token = bus.session.liveliness().declare_token(v2x_key(run, "alive", 7))
             for _ in range(10):
-                bus.publish(v2x_key(run, 3, "safe_input"), insider.wrap(0, forged))
+                bus.publish(v2x_key(run, 3, "safe_input"), insider.wrap(env.episode, forged))
                 bus.publish(v2x_key(run, 3, "state"), captured[0])              # replay
                 bus.publish(v2x_key(run, 3, "state"), tampered)
-                bus.publish(v2x_key(run, 3, "safe_input"), outsider.wrap(0, forged))
-                bus.publish(v2x_key(run, 3, "state"), old_run.wrap(0, env.payload))
+                bus.publish(v2x_key(run, 3, "safe_input"), outsider.wrap(env.episode, forged))
+                bus.publish(v2x_key(run, 3, "state"), old_run.wrap(env.episode, ahead))
                 bus.publish(v2x_key(run, 3, "state"), env.payload)              # unsigned
                 for key, payload in refused.items():
                     bus.publish(key, payload)
@@ -134,8 +138,9 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
 
 
 def test_run_is_secure_by_default_and_says_so():
-    on = json.loads(_run(["run", "--seed", "4", "--processes", "2", "--policy", "random",
-                          "--json"]).stdout)
+    p = _run(["run", "--seed", "4", "--processes", "2", "--policy", "random", "--json"])
+    assert p.returncode == 0, p.stderr[-2000:]
+    on = json.loads(p.stdout)
     off = json.loads(_run(["run", "--seed", "4", "--processes", "2", "--policy", "random",
                            "--insecure", "--json"]).stdout)
     assert on["runtime"]["security"] == "ecdsa-p256" and off["runtime"]["security"] == "off"
@@ -250,3 +255,29 @@ def test_bad_world_messages_are_rejected_whoever_sends_them(tmp_path):
     ref = json.loads(_run(["simulate", "--seed", "5", "--episodes", "3", "--shield", "mass",
                            "--policy", "best", "--json"]).stdout)
     assert [e["digest"] for e in doc["episodes"]] == [e["digest"] for e in ref["episodes"]]
+
+
+def test_cheap_checks_come_before_the_signature_and_bad_certificates_are_remembered():
+    """A message outside the tick window or of another episode is rejected as a replay without
+    its (here forged) signature being checked; a rejected certificate is not verified again."""
+    from v2x_mass.mailbox import Mailbox
+    auth, k = security.new_key(), security.new_key()
+    signer = security.Signer("r", k, security.issue(auth, "r", 2, k))
+    mail = Mailbox("r", frozenset({0}), security.Verifier("r", auth.public_key()))
+    mail.episode, mail.tick = 0, 50
+    old = m.encode(m.State(sender=2, tick=10, seq=1, send_time=0.6, x=1.0, y=0.0, heading=0.0,
+                           speed=20.0, course=0.0, lane=1, hl_action=1, target_lane=1))
+    env = security._dec_signed.decode(signer.wrap(0, old))
+    forged = security._enc.encode(security.Signed(env.cert, 0, env.payload, b"\x00" * 64))
+    mail.on_bus(v2x_key("r", 2, "state"), forged)
+    assert mail.rejected == {"replay": 1}
+    mail.on_bus(v2x_key("r", 2, "state"), signer.wrap(3, old))        # another episode
+    assert mail.rejected == {"replay": 2}
+    rogue = security.new_key()
+    bad_cert = security.issue(rogue, "r", 2, k)                       # not the run's authority
+    fresh = m.encode(m.State(sender=2, tick=50, seq=2, send_time=3.3, x=1.0, y=0.0, heading=0.0,
+                             speed=20.0, course=0.0, lane=1, hl_action=1, target_lane=1))
+    mail.on_bus(v2x_key("r", 2, "state"), security.Signer("r", k, bad_cert).wrap(0, fresh))
+    assert mail.rejected["bad-certificate"] == 1 and bad_cert in mail.verifier._bad
+    mail.on_bus(v2x_key("r", 2, "state"), signer.wrap(0, fresh))       # the real one passes
+    assert ("state", 2, 50) in mail.v2v

@@ -131,7 +131,7 @@ def write_access(out: Path, run: str, groups: list[list[int]]) -> None:
         raise AccessError("agent groups overlap: each vehicle belongs to one group")
     users = {name: secrets.token_hex(16) for name in (*names, RECORDER, ROUTER)}
     _private(out / ACCESS_FILE, json.dumps(
-        {"run": run, "world_zid": secrets.token_hex(8),
+        {"run": run, "world_zid": f"{secrets.randbits(62) | 1 << 62:x}",   # no leading 0
          "agents": {n: sorted(g) for n, g in zip(names, groups)}}, indent=1))
     _private(out / USERS_FILE, "".join(f"{u}:{p}\n" for u, p in users.items()))
     for u, p in users.items():
@@ -153,7 +153,8 @@ def load_access(folder: Path, run: str | None = None) -> Access:
         agents = {str(n): tuple(int(v) for v in vs) for n, vs in d["agents"].items()}
         file_run = str(d["run"])
         zid = str(d["world_zid"])
-        int(zid, 16)
+        if zid.startswith("0") or int(zid, 16) <= 0:       # Zenoh refuses leading zeros
+            raise ValueError(zid)
     except FileNotFoundError:
         raise AccessError(f"{p} not found (create the run's keys with `v2x-mass keys "
                           f"create`)") from None

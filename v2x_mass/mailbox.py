@@ -64,20 +64,41 @@ class Mailbox:
             log.warning("rejected message (%s) %s", reason, detail)
 
     def on_bus(self, key: str, payload: bytes) -> None:
-        """A V2V sample from the bus; our own vehicles' messages are handed over in memory."""
+        """A V2V sample from the bus; our own vehicles' messages are handed over in memory.
+        Signed runs: the cheap checks (envelope, episode, key, sender, tick window, sequence)
+        before the certificate and the signature, which are the costly ones."""
         v2v = keyspace.v2v_parts(key)
         if v2v is not None and v2v[0] in self.local:
             return
-        certified = None
-        if self.verifier is not None:
-            from .security import RejectedMessage
-            try:
-                certified, payload = self.verifier.unwrap(payload, self.episode)
-            except RejectedMessage as e:
-                return self.reject(e.reason, key)
-        self.on_v2v(key, payload, certified)
+        if self.verifier is None:
+            return self.on_v2v(key, payload)
+        from .security import RejectedMessage
+        try:
+            env = self.verifier.envelope(payload)
+        except RejectedMessage as e:
+            return self.reject(e.reason, key)
+        if env.episode != self.episode:
+            return self.reject("replay", key)
+        checked = self._checked(key, env.payload)
+        if checked is None:
+            return
+        kind, msg = checked
+        try:
+            certified = self.verifier.check(env)
+        except RejectedMessage as e:
+            return self.reject(e.reason, key)
+        if certified != msg.sender:
+            return self.reject("sender-not-certified", key)
+        self._accept(kind, msg)
 
-    def on_v2v(self, key: str, payload: bytes, certified: int | None = None) -> None:
+    def on_v2v(self, key: str, payload: bytes) -> None:
+        """An unsigned V2V message (an unauthenticated run)."""
+        checked = self._checked(key, payload)
+        if checked is not None:
+            self._accept(*checked)
+
+    def _checked(self, key: str, payload: bytes):
+        """(kind, message) if the message passes the cheap checks, else None (rejected)."""
         v2v = keyspace.v2v_parts(key)
         cls = None if v2v is None else m.V2V_KINDS.get(v2v[1])
         if cls is None:
@@ -91,14 +112,14 @@ class Mailbox:
             return self.reject("kind-mismatch", key)
         if msg.sender != sender:
             return self.reject("sender-mismatch", key)
-        if certified is not None and certified != msg.sender:
-            return self.reject("sender-not-certified", key)
         if self.verifier is not None and msg.tick < self.tick - TICK_WINDOW:
             return self.reject("replay", key)
-        last = self._last_seq.get((kind, sender), -1)
-        if msg.seq <= last:
+        if msg.seq <= self._last_seq.get((kind, sender), -1):
             return self.reject("stale-seq", key)
-        self._last_seq[(kind, sender)] = msg.seq
+        return kind, msg
+
+    def _accept(self, kind: str, msg) -> None:
+        self._last_seq[(kind, msg.sender)] = msg.seq
         self.store(kind, msg)
 
     def store(self, kind: str, msg) -> None:

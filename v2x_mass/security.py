@@ -90,36 +90,52 @@ class Signer:
         return _enc.encode(Signed(self.cert, episode, payload, sig))
 
 
+_CACHE = 4096          # certificates remembered, good and bad (a flood of new ones: cleared)
+
+
 class Verifier:
-    """Verifies envelopes of one run against its authority's public key."""
+    """Verifies envelopes of one run against its authority's public key. The cheap checks come
+    first (`envelope`, then the caller's own on the message), the certificate (cached, rejected
+    ones too) and the signature last (`check`)."""
 
     def __init__(self, run: str, authority_public):
         self.run = run
         self.authority = authority_public
         self._certs: dict[bytes, tuple[CertBody, object]] = {}
+        self._bad: set[bytes] = set()
 
     def _cert(self, raw: bytes) -> tuple[CertBody, object]:
         hit = self._certs.get(raw)
         if hit is not None:
             return hit
+        if raw in self._bad:
+            raise RejectedMessage("bad-certificate")
         try:
             cert = _dec_cert.decode(raw)
             self.authority.verify(cert.signature, cert.body, _ECDSA)
             body = _dec_body.decode(cert.body)
             pub = serialization.load_der_public_key(body.public_key)
         except (msgspec.DecodeError, InvalidSignature, ValueError, TypeError):
+            if len(self._bad) > _CACHE:
+                self._bad.clear()
+            self._bad.add(raw)
             raise RejectedMessage("bad-certificate") from None
-        if len(self._certs) > 4096:
+        if len(self._certs) > _CACHE:
             self._certs.clear()
         self._certs[raw] = (body, pub)
         return body, pub
 
-    def unwrap(self, data: bytes, episode: int, now: float | None = None) -> tuple[int, bytes]:
-        """(certified vehicle, message bytes); raises RejectedMessage(reason)."""
+    @staticmethod
+    def envelope(data: bytes) -> Signed:
+        """The envelope, decoded but not verified; raises RejectedMessage("unsigned")."""
         try:
-            env = _dec_signed.decode(data)
+            return _dec_signed.decode(data)
         except msgspec.DecodeError:
             raise RejectedMessage("unsigned") from None
+
+    def check(self, env: Signed, now: float | None = None) -> int:
+        """The vehicle the envelope's certificate certifies, once certificate and signature
+        verify; raises RejectedMessage(reason)."""
         body, pub = self._cert(env.cert)
         now = time.time() if now is None else now
         if body.run != self.run:
@@ -130,9 +146,15 @@ class Verifier:
             pub.verify(env.signature, _signed_bytes(self.run, env.episode, env.payload), _ECDSA)
         except InvalidSignature:
             raise RejectedMessage("bad-signature") from None
-        if env.episode != episode:
+        return body.vehicle
+
+    def unwrap(self, data: bytes, episode: int, now: float | None = None) -> tuple[int, bytes]:
+        """(certified vehicle, message bytes) of an envelope of `episode`; raises
+        RejectedMessage(reason)."""
+        env = self.envelope(data)
+        if env.episode != episode:             # cheap: before any signature
             raise RejectedMessage("replay")
-        return body.vehicle, env.payload
+        return self.check(env, now), env.payload
 
 
 def inner_payload(data: bytes) -> bytes:
@@ -171,16 +193,42 @@ def _write_key(path: Path, key) -> None:
     path.chmod(0o600)
 
 
+def key_kind(key) -> str:
+    """'P-256', 'RSA', 'Ed25519', 'EC <curve>' or the class name: what a key is."""
+    from cryptography.hazmat.primitives.asymmetric import ed448, ed25519, rsa
+    if isinstance(key, (ec.EllipticCurvePrivateKey, ec.EllipticCurvePublicKey)):
+        return "P-256" if isinstance(key.curve, ec.SECP256R1) else f"EC {key.curve.name}"
+    for name, types in (("RSA", (rsa.RSAPrivateKey, rsa.RSAPublicKey)),
+                        ("Ed25519", (ed25519.Ed25519PrivateKey, ed25519.Ed25519PublicKey)),
+                        ("Ed448", (ed448.Ed448PrivateKey, ed448.Ed448PublicKey))):
+        if isinstance(key, types):
+            return name
+    return type(key).__name__
+
+
+def _p256(key, path: Path):
+    """`key`, if it is an ECDSA P-256 key; SecurityError naming the file otherwise."""
+    kind = key_kind(key)
+    if kind != "P-256":
+        raise SecurityError(f"{path}: {kind} key, not ECDSA P-256 (v2x-mass signs with P-256; "
+                            "`v2x-mass keys create` makes such keys)")
+    return key
+
+
 def load_authority_public(path: Path):
     try:
-        return serialization.load_pem_public_key(Path(path).read_bytes())
+        key = serialization.load_pem_public_key(Path(path).read_bytes())
     except FileNotFoundError:
         raise SecurityError(f"authority public key {path} not found") from None
     except (ValueError, TypeError):
         raise SecurityError(f"{path}: corrupt authority public key") from None
+    return _p256(key, Path(path))
 
 
 def load_signer(keys: Path, run: str, vehicle: int) -> Signer:
+    """A vehicle's key and certificate from a keys folder, checked: an ECDSA P-256 key, a
+    certificate issued by the folder's authority.pub for this run and vehicle, valid now, for
+    this key."""
     kp, cp = Path(keys) / f"vehicle-{vehicle}.key", Path(keys) / f"vehicle-{vehicle}.cert"
     try:
         key = serialization.load_pem_private_key(kp.read_bytes(), password=None)
@@ -188,6 +236,8 @@ def load_signer(keys: Path, run: str, vehicle: int) -> Signer:
         raise SecurityError(f"key {kp} not found") from None
     except (ValueError, TypeError):
         raise SecurityError(f"{kp}: corrupt private key") from None
+    _p256(key, kp)
+    authority = load_authority_public(Path(keys) / "authority.pub")
     try:
         raw = cp.read_bytes()
         cert = _dec_cert.decode(raw)
@@ -196,6 +246,11 @@ def load_signer(keys: Path, run: str, vehicle: int) -> Signer:
         raise SecurityError(f"certificate {cp} not found") from None
     except msgspec.DecodeError:
         raise SecurityError(f"{cp}: corrupt certificate") from None
+    try:
+        authority.verify(cert.signature, cert.body, _ECDSA)
+    except InvalidSignature:
+        raise SecurityError(f"{cp}: not issued by this run's authority "
+                            f"({Path(keys) / 'authority.pub'})") from None
     now = time.time()
     if not body.not_before <= now <= body.not_after:
         raise SecurityError(f"{cp}: certificate expired or not yet valid "
@@ -225,9 +280,10 @@ def describe(path: Path) -> dict:
                 "expired": not body.not_before <= time.time() <= body.not_after}
     try:
         if b"PRIVATE" in data:
-            serialization.load_pem_private_key(data, password=None)
-            return {"file": str(p), "type": "private key", "curve": "P-256"}
-        serialization.load_pem_public_key(data)
-        return {"file": str(p), "type": "public key", "curve": "P-256"}
+            kind, key = "private key", serialization.load_pem_private_key(data, password=None)
+        else:
+            kind, key = "public key", serialization.load_pem_public_key(data)
     except (ValueError, TypeError):
         raise SecurityError(f"{p}: corrupt key file") from None
+    curve = key_kind(key)
+    return {"file": str(p), "type": kind, "curve": curve, "usable": curve == "P-256"}
