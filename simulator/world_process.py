@@ -22,6 +22,7 @@ import asyncio
 import gc
 import time
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 
@@ -65,10 +66,18 @@ def dead_vehicle_command(world, i: int) -> tuple[float, float]:
 
 class WorldServer:
     def __init__(self, bus, run: str, config: EpisodeConfig, policy: str, timeout_s: float = 10.0,
-                 realtime: bool = False, access=None):
+                 realtime: bool = False, access=None, keys=None):
         """`access` (`v2x_mass.access.Access`): which vehicles each agent identity may command
-        (None: any; an unauthenticated run)."""
+        (None: any; an unauthenticated run). `keys`: the run's key folder; the world then signs
+        its sensing and episode control with world.key and takes only agents' messages signed
+        by the vehicle they name (None: unsigned world links)."""
         self.access = access
+        self.signer = self.verifier = None
+        if keys is not None:
+            from v2x_mass import security
+            self.signer = security.load_signer(keys, run, security.WORLD)
+            self.verifier = security.Verifier(
+                run, security.load_authority_public(Path(keys) / "authority.pub"))
         self.on_tick = None      # optional callable after every tick (progress)
         self.current = None      # the episode being run
         self.index = -1          # and its index
@@ -110,6 +119,13 @@ class WorldServer:
         self.mail.on_liveliness(key, alive)
 
     def _on_world(self, key: str, payload: bytes) -> None:
+        certified = None
+        if self.verifier is not None:
+            from v2x_mass.security import RejectedMessage
+            try:
+                certified, payload = self.verifier.open(payload)
+            except RejectedMessage as e:
+                return self.mail.reject(e.reason, key)
         try:
             msg = m.decode_world(payload)
         except m.MessageError as e:
@@ -117,6 +133,8 @@ class WorldServer:
         sender = keyspace.last_chunk(key)
         if getattr(msg, "sender", None) is None or str(msg.sender) != sender:
             return self.mail.reject("sender-mismatch", key)
+        if certified is not None and certified != msg.sender:
+            return self.mail.reject("sender-not-certified", key)
         if isinstance(msg, m.CommandBatch):
             hosted = None if self.access is None else self.access.hosts(msg.sender)
             if hosted is not None and any(c.sender not in hosted for c in msg.commands):
@@ -145,8 +163,11 @@ class WorldServer:
     async def wait_for_agents(self, vehicles: list[int], timeout: float) -> bool:
         return await self.mail.wait(lambda: all(v in self.alive for v in vehicles), timeout)
 
+    def _signed(self, payload: bytes) -> bytes:
+        return payload if self.signer is None else self.signer.wrap(self.index, payload)
+
     def _control(self, msg) -> None:
-        self.bus.publish(keyspace.world(self.run, "control"), m.encode(msg))
+        self.bus.publish(keyspace.world(self.run, "control"), self._signed(m.encode(msg)))
 
     async def episode(self, index: int, seed: int):
         ep = self.current = Episode(seed, self.config)
@@ -225,7 +246,7 @@ class WorldServer:
                 await self._until(t0)
                 if live != [i for i in w.cav_ids if i not in self.gone]:    # an agent died
                     batch, live = self._sense_batch(ep, t0, deadline)
-            self.bus.publish(self._sense_key, batch)
+            self.bus.publish(self._sense_key, self._signed(batch))
             self.sense_latency_ms.append((time.time() - t0) * 1000.0)
             wait_s = max(0.0, deadline - time.time()) if self.realtime else self.timeout_s
             ok = await self.mail.wait(lambda: all((tick, i) in self.commands or i in self.gone

@@ -107,11 +107,29 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
                 # its own command key, but a command for another process's vehicle (in
                 # whichever episode the run is)
                 for e in range(4):
-                    bus.publish(v2x_key(run, "world", "command", 0), m.encode(m.CommandBatch(
-                        sender=0, tick=60, episode=e, commands=[m.Command(
-                            sender=7, tick=60, accel=4.0, steering=0.0)])))
+                    bus.publish(v2x_key(run, "world", "command", 0), insider.wrap(e, m.encode(
+                        m.CommandBatch(sender=0, tick=60, episode=e, commands=[m.Command(
+                            sender=7, tick=60, accel=4.0, steering=0.0)]))))
+                await asyncio.sleep(0.02)
+            # a process holding the relay router's credentials may publish anything: the
+            # signed world links stop it (and vehicle 0's stolen key does not make it the world)
+            relay = ZenohBus(connect=[ep], mode="client",
+                             identity=access.load_identity(keys, "router"))
+            shutdown = m.encode(m.Shutdown(reason="forged by a relay"))
+            me = m.Observed(id=3, x=10.0, y=0.0, heading=0.0, speed=20.0, course=0.0, lane=1)
+            for _ in range(5):
+                for e in range(4):
+                    sense = m.encode(m.SenseBatch(tick=5, episode=e, vehicles=[me],
+                                                  senses=[m.Sensed(3, 0, [])]))
+                    relay.publish(v2x_key(run, "world", "sense"), insider.wrap(e, sense))
+                    relay.publish(v2x_key(run, "world", "command", 5), insider.wrap(
+                        e, m.encode(m.CommandBatch(sender=5, tick=5, episode=e, commands=[
+                            m.Command(sender=5, tick=5, accel=4.0, steering=0.0)]))))
+                relay.publish(v2x_key(run, "world", "control"), shutdown)
+                relay.publish(v2x_key(run, "world", "control"), insider.wrap(0, shutdown))
                 await asyncio.sleep(0.02)
             await asyncio.sleep(0.3)
+            relay.close()
             token.undeclare()
             assert not set(refused.values()) & seen       # the router dropped every one
         finally:
@@ -125,7 +143,7 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
     doc = json.loads(out)
     rej = doc["runtime"]["rejected"]
     for reason in ("sender-not-certified", "bad-signature", "bad-certificate", "wrong-run",
-                   "unsigned", "not-hosted"):
+                   "unsigned", "not-hosted", "not-the-world"):
         assert rej.get(reason, 0) > 0, rej
     assert rej.get("replay", 0) + rej.get("stale-seq", 0) > 0, rej
     assert doc["runtime"]["security"] == "ecdsa-p256"

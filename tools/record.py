@@ -353,13 +353,13 @@ def inspect(path: str | Path) -> dict:
         if kind == "raw":
             events["raw"] += 1
         elif kind == "command_batch":
-            for c in m.decode_world(data).commands:
+            for c in m.decode_world(inner_payload(data)).commands:
                 if c.fallback:
                     events["fallback"].append({"vehicle": c.sender, "tick": c.tick, "why": c.fallback})
                 if c.slack > 1e-9:
                     events["slack"].append({"vehicle": c.sender, "tick": c.tick, "slack": c.slack})
         elif kind == "report":
-            channel_counts.update(m.decode_world(data).channel)
+            channel_counts.update(m.decode_world(inner_payload(data)).channel)
     span = (records[-1][2] - records[0][2]) / 1e9 if records else 0.0
     low = headway_events(records)
     return {"file": str(path), "complete": complete, "problem": problem,

@@ -77,7 +77,8 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
                                else load_identity(access.folder, RECORDER))
             rec_bus.subscribe(keyspace.everything(run_id),
                               lambda key, payload: [tap(key, payload) for tap in taps])
-        server = WorldServer(bus, run_id, config, policy, timeout_s, realtime, access)
+        server = WorldServer(bus, run_id, config, policy, timeout_s, realtime, access,
+                             keys=None if access is None else access.folder)
 
         def on_tick():
             if tick_progress is not None:

@@ -127,7 +127,11 @@ class AgentProcess:
                 finally:
                     gc.enable()
                 self.bus.publish(keyspace.world(self.run, "report", self.vehicles[0]),
-                                 m.encode(self._report(msg.episode)))
+                                 self._signed(self.vehicles[0], m.encode(self._report(msg.episode))))
+
+    def _signed(self, vid: int, payload: bytes) -> bytes:
+        """A world-link message signed by vehicle `vid`'s key (signed runs)."""
+        return self.signers[vid].wrap(self.mail.episode, payload) if self.signers else payload
 
     def _publish_v2v(self, kind: str, msg) -> None:
         """Straight into our own mailbox (co-hosted vehicles share a process: no encoding, no
@@ -149,9 +153,9 @@ class AgentProcess:
         batch.append(command)
         if len(batch) == sum(1 for j in sense.live if j in self.mail.local):
             del self._outbox[command.tick]
-            self.bus.publish(self._command_key, m.encode(
+            self.bus.publish(self._command_key, self._signed(self.vehicles[0], m.encode(
                 m.CommandBatch(sender=self.vehicles[0], tick=command.tick, commands=batch,
-                               published_unix=time.time(), episode=self.mail.episode)))
+                               published_unix=time.time(), episode=self.mail.episode))))
             if command.tick % 30 == 0:      # housekeeping once per process, after the tick's work
                 self.mail.forget_before(command.tick)
 
@@ -197,7 +201,7 @@ class AgentProcess:
         policy.reset(start.seed, vid)
         mail, run, to = self.mail, self.run, self.timeout_s
         self.bus.publish(keyspace.world(run, "ready", vid),
-                         m.encode(m.Ready(sender=vid, episode=start.episode)))
+                         self._signed(vid, m.encode(m.Ready(sender=vid, episode=start.episode))))
         tick = 0
         while True:
             got = await mail.wait(lambda: ("sense", vid, tick) in mail.world or mail.world_lost

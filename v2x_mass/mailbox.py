@@ -137,6 +137,16 @@ class Mailbox:
                 fut.set_result(True)
 
     def on_world(self, key: str, payload: bytes) -> None:
+        """Sensing and episode control; in a signed run only what the world's certificate
+        signed."""
+        if self.verifier is not None:
+            from .security import WORLD, RejectedMessage
+            try:
+                holder, payload = self.verifier.open(payload)
+            except RejectedMessage as e:
+                return self.reject(e.reason, key)
+            if holder != WORLD:
+                return self.reject("not-the-world", key)
         try:
             msg = m.decode_world(payload)
         except m.MessageError as e:
@@ -156,6 +166,10 @@ class Mailbox:
         elif isinstance(msg, (m.EpisodeStart, m.EpisodeEnd, m.Shutdown)):
             if isinstance(msg, m.EpisodeStart) and msg.run != self.run:
                 return self.reject("wrong-run", key)
+            if isinstance(msg, m.EpisodeStart) and msg.episode <= self.episode:
+                return self.reject("replay", key)      # episodes only move forward
+            if isinstance(msg, m.EpisodeEnd) and msg.episode != self.episode:
+                return self.reject("replay", key)
             problem = (self.start_problem(msg) if isinstance(msg, m.EpisodeStart)
                        and self.start_problem is not None else None)
             if problem is not None:

@@ -28,6 +28,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 
 _ECDSA = ec.ECDSA(hashes.SHA256())
 TICK_WINDOW = 3            # a message older than this many ticks is a replay
+WORLD = -1                 # the certificate holder id of the world (world.key, world.cert)
 
 
 class SecurityError(ValueError):
@@ -148,6 +149,12 @@ class Verifier:
             raise RejectedMessage("bad-signature") from None
         return body.vehicle
 
+    def open(self, data: bytes, now: float | None = None) -> tuple[int, bytes]:
+        """(certified holder, message bytes) of a world-link envelope (its episode and tick are
+        the message's own, checked by the receiver); raises RejectedMessage(reason)."""
+        env = self.envelope(data)
+        return self.check(env, now), env.payload
+
     def unwrap(self, data: bytes, episode: int, now: float | None = None) -> tuple[int, bytes]:
         """(certified vehicle, message bytes) of an envelope of `episode`; raises
         RejectedMessage(reason)."""
@@ -173,20 +180,30 @@ class RejectedMessage(Exception):
 
 # -- key files ---------------------------------------------------------------------------------
 
+def _files(keys: Path, holder: int) -> tuple[Path, Path]:
+    """(key, certificate) files of a vehicle, or of the world (holder WORLD)."""
+    stem = "world" if holder == WORLD else f"vehicle-{holder}"
+    return Path(keys) / f"{stem}.key", Path(keys) / f"{stem}.cert"
+
+
 def write_keys(out: Path, run: str, vehicles: list[int], validity_s: float = 24 * 3600.0) -> None:
-    """authority.key/.pub and vehicle-<id>.key/.cert in `out` (keys PEM, PKCS#8, unencrypted)."""
+    """authority.key/.pub, world.key/.cert and vehicle-<id>.key/.cert in `out` (keys PEM,
+    PKCS#8, unencrypted, mode 0600)."""
     out.mkdir(parents=True, exist_ok=True)
     auth = new_key()
     _write_key(out / "authority.key", auth)
     (out / "authority.pub").write_bytes(auth.public_key().public_bytes(
         serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
-    for v in vehicles:
+    for v in (WORLD, *vehicles):
         k = new_key()
-        _write_key(out / f"vehicle-{v}.key", k)
-        (out / f"vehicle-{v}.cert").write_bytes(issue(auth, run, v, k, validity_s))
+        kp, cp = _files(out, v)
+        _write_key(kp, k)
+        cp.write_bytes(issue(auth, run, v, k, validity_s))
 
 
 def _write_key(path: Path, key) -> None:
+    path.touch(mode=0o600, exist_ok=True)
+    path.chmod(0o600)
     path.write_bytes(key.private_bytes(serialization.Encoding.PEM,
                                        serialization.PrivateFormat.PKCS8,
                                        serialization.NoEncryption()))
@@ -229,7 +246,7 @@ def load_signer(keys: Path, run: str, vehicle: int) -> Signer:
     """A vehicle's key and certificate from a keys folder, checked: an ECDSA P-256 key, a
     certificate issued by the folder's authority.pub for this run and vehicle, valid now, for
     this key."""
-    kp, cp = Path(keys) / f"vehicle-{vehicle}.key", Path(keys) / f"vehicle-{vehicle}.cert"
+    kp, cp = _files(keys, vehicle)
     try:
         key = serialization.load_pem_private_key(kp.read_bytes(), password=None)
     except FileNotFoundError:
