@@ -105,8 +105,9 @@ def bench_runtime(episodes: int = 3) -> dict:
     command is in at the world (`command_latency_*`, one transport leg more), over `episodes`
     episodes (300 ticks each, every tick counted, the first ones of a fresh Zenoh session
     included), with the agents in one process, in two (6 + 5: V2V crosses processes, so
-    signatures are really made and checked), and one process per agent (1 episode), each with
-    and without signed messages. Lockstep: episode wall time against the in-process runner, same
+    signatures are really made and checked), and one process per agent (1 episode), each plain
+    (an open router, nothing signed), signed (an open router, signed V2V and world links) and
+    secure (signed, and the router's access rules: the default of `run`). Lockstep: episode wall time against the in-process runner, same
     seeds. Also the cost of one signature and one verification."""
     from simulator.runner import EpisodeConfig, run_episode
     from simulator.scenario import generate
@@ -122,20 +123,23 @@ def bench_runtime(episodes: int = 3) -> dict:
     inproc = (time.perf_counter() - t0) / len(seeds)
     out["inprocess_episode_s"] = inproc
 
-    def once(processes, realtime, secure, run_seeds):
+    def once(processes, realtime, secure, run_seeds, access_control=True):
         return rt.local_run(config, "rule", run_seeds, processes, secure=secure,
-                            realtime=realtime)["runtime"]
+                            realtime=realtime, access_control=access_control)["runtime"]
 
     keep = ("tick_latency_p50_ms", "tick_latency_p99_ms", "tick_latency_max_ms",
             "command_latency_p50_ms", "command_latency_p99_ms", "sense_published_p50_ms",
-            "late_commands", "overruns", "transport_faults", "security")
+            "late_commands", "overruns", "transport_faults", "security", "access")
     layouts = (("one_process", 1, seeds), ("two_processes", 2, seeds),
                ("process_per_agent", 11, seeds[:1]))
+    # plain (open router, nothing signed); signed (open router); secure (signed, and the
+    # router's access rules: the default)
+    variants = (("", False, False), ("_signed", True, False), ("_secure", True, True))
     for label, processes, run_seeds in layouts:
-        for secure in (False, True):
-            r = once(processes, True, secure, run_seeds)
-            out[f"realtime_{label}" + ("_secure" if secure else "")] = {
-                "episodes": len(run_seeds), **{k: r[k] for k in keep}}
+        for suffix, secure, access_control in variants:
+            r = once(processes, True, secure, run_seeds, access_control)
+            out[f"realtime_{label}{suffix}"] = {"episodes": len(run_seeds),
+                                                **{k: r[k] for k in keep}}
     for label, processes, _ in layouts[::2]:
         r = once(processes, False, False, seeds)
         out[f"lockstep_{label}"] = {"episode_s": r["wall_s"] / len(seeds),
@@ -145,9 +149,13 @@ def bench_runtime(episodes: int = 3) -> dict:
     out.update(crypto_costs())
     for k in ("tick_latency_p50_ms", "tick_latency_p99_ms", "command_latency_p99_ms"):
         out[k] = out["realtime_one_process"][k]
-    out["secure_over_plain_two_processes_p99"] = (
-        out["realtime_two_processes_secure"]["tick_latency_p99_ms"]
-        / out["realtime_two_processes"]["tick_latency_p99_ms"])
+    for label, _, _ in layouts:
+        base = out[f"realtime_{label}"]["tick_latency_p99_ms"]
+        out[f"signed_over_plain_{label}_p99"] = (
+            out[f"realtime_{label}_signed"]["tick_latency_p99_ms"] / base)
+        out[f"access_over_signed_{label}_p99"] = (
+            out[f"realtime_{label}_secure"]["tick_latency_p99_ms"]
+            / out[f"realtime_{label}_signed"]["tick_latency_p99_ms"])
     return out
 
 

@@ -926,7 +926,8 @@ def cmd_spawn(args) -> int:
         security.load_authority_public(Path(args.keys) / "authority.pub")
         for v in vehicles:
             security.load_signer(Path(args.keys), args.run, v)
-        access.load_identity(Path(args.keys), access.agent_name(vehicles))
+        if (Path(args.keys) / access.ACCESS_FILE).is_file():   # else: signing keys only
+            access.load_identity(Path(args.keys), access.agent_name(vehicles))
     asyncio.run(rt.agents_main(args.run, vehicles, [], args.connect, args.timeout, args.keys))
     return 0
 
@@ -1185,7 +1186,9 @@ def cmd_table(args) -> int:
                                 _profile(args), args.cluster, greedy=not args.sample)
     except cluster.ClusterError as e:
         raise CliError(str(e)) from None
-    print(json.dumps(doc) if args.json else table.markdown(doc))
+    print(json.dumps(doc) if args.json else
+          table.markdown(doc) + "\n\npaired by training seed (better - worse, SE):\n"
+          + table.markdown_pairs(doc))
     return 0
 
 

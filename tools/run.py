@@ -47,10 +47,12 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
                      connect: list[str], vehicles: list[int], timeout_s: float,
                      start_agents=None, progress=None, realtime: bool = False,
                      record: str | None = None, tick_progress=None,
-                     live: tuple[str, int] | None = None, access=None) -> dict:
+                     live: tuple[str, int] | None = None, access=None,
+                     keys: str | None = None) -> dict:
     """`live`: (host, port) of a Foxglove WebSocket server showing the run (`tools.live`);
     `access` (`v2x_mass.access.Access`): the run's identities and rules, enforced by the world's
-    router (None: an open router, `--insecure`)."""
+    router (None: an open router, `--insecure`); `keys`: the run's key folder, for the signed
+    world links (default: the access rules' folder; None without access rules: unsigned)."""
     from simulator.world_process import WorldServer
     from v2x_mass.access import RECORDER, load_identity
     from v2x_mass.transport import ZenohBus
@@ -77,8 +79,9 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
                                else load_identity(access.folder, RECORDER))
             rec_bus.subscribe(keyspace.everything(run_id),
                               lambda key, payload: [tap(key, payload) for tap in taps])
-        server = WorldServer(bus, run_id, config, policy, timeout_s, realtime, access,
-                             keys=None if access is None else access.folder)
+        if keys is None and access is not None:
+            keys = access.folder
+        server = WorldServer(bus, run_id, config, policy, timeout_s, realtime, access, keys)
 
         def on_tick():
             if tick_progress is not None:
@@ -128,11 +131,13 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
 def local_run(config, policy: str, seeds: list[int], processes: int | None = None,
               per_process: int | None = None, *, timeout_s: float = 10.0, secure: bool = True,
               realtime: bool = False, record: str | None = None, progress=None,
-              tick_progress=None, live: tuple[str, int] | None = None) -> dict:
+              tick_progress=None, live: tuple[str, int] | None = None,
+              access_control: bool = True) -> dict:
     """A distributed run on this host: the world here, the agents in processes of their own
     (`groups_of`), on a fresh loopback endpoint; with `secure`, V2V signed with fresh keys of
     this run (removed afterwards) and the world's router admitting only the run's identities
-    (`v2x_mass.access`). Returns the run document (`runtime.processes` included)."""
+    (`v2x_mass.access`; `access_control=False`: an open router, signatures only, for measuring
+    what the access rules cost). Returns the run document (`runtime.processes` included)."""
     import shutil
     import tempfile
     from pathlib import Path
@@ -148,14 +153,15 @@ def local_run(config, policy: str, seeds: list[int], processes: int | None = Non
         from v2x_mass import security
         keys = tempfile.mkdtemp(prefix="v2x-mass-keys-")
         security.write_keys(Path(keys), run_id, vehicles)
-        acc.write_access(Path(keys), run_id, groups)
-        access = acc.load_access(Path(keys), run_id)
+        if access_control:
+            acc.write_access(Path(keys), run_id, groups)
+            access = acc.load_access(Path(keys), run_id)
     try:
         doc = asyncio.run(world_main(
             config, policy, seeds, run_id, [endpoint], [], vehicles, timeout_s,
             start_agents=lambda: spawn_agents(run_id, endpoint, groups, timeout_s, keys),
             progress=progress, realtime=realtime, record=record, tick_progress=tick_progress,
-            live=live, access=access))
+            live=live, access=access, keys=keys))
     finally:
         if keys:
             shutil.rmtree(keys, ignore_errors=True)
@@ -202,11 +208,15 @@ async def agents_main(run_id: str, vehicles: list[int], listen: list[str], conne
                       timeout_s: float, keys: str | None = None) -> None:
     """The agents of `vehicles` in this process; with `keys`, under the identity of their group
     (`access.agent_name`) and with signed V2V."""
-    from v2x_mass.access import agent_name, load_identity
+    from pathlib import Path
+
+    from v2x_mass.access import ACCESS_FILE, agent_name, load_identity
     from v2x_mass.agent import AgentProcess
     from v2x_mass.transport import ZenohBus
 
-    identity = load_identity(keys, agent_name(vehicles)) if keys else None
+    # a keys folder without identities (signing keys only) logs in to an open router
+    identity = (load_identity(keys, agent_name(vehicles))
+                if keys and (Path(keys) / ACCESS_FILE).is_file() else None)
     bus = await ZenohBus.open(listen=listen, connect=connect, mode="client", identity=identity)
     try:
         agent = AgentProcess(bus, run_id, vehicles, timeout_s, keys)

@@ -82,9 +82,54 @@ def build_table(actors, episodes: int = 100, workers: int = 2, faults: str = "",
             row[k + "_se"] = standard_error(v)
         row["collisions"] = int(sum(r["collisions"] for r in per_seed.values()))
         rows[name] = row
+    doc_rows = list(rows.values())
+    doc = {"rows": doc_rows}
+    pairs = paired(doc)
     return {"episodes_per_seed": episodes, "faults": faults, "sensing_range_m": sensing_range,
             "profile": profile, "actions": "greedy" if greedy else "sampled",
-            "rows": list(rows.values())}
+            "rows": doc_rows, "paired": pairs}
+
+
+# the paper's claims on speed and merging: each pair (better, worse)
+ORDER = (("marl-mass", "marl-mass-wdr"), ("marl-mass", "marl-hss-wcr"),
+         ("marl-mass-wdr", "marl-hss"), ("marl-hss-wcr", "marl-hss"), ("marl-mass", "marl-hss"))
+
+
+def paired(doc: dict) -> list[dict]:
+    """For each claim of ORDER whose two rows exist: the difference (better - worse) of mean
+    speed and merging, paired by training seed (the same seed's two runs; every run is evaluated
+    on the same episodes), its mean and standard error over the shared seeds, and whether the
+    claim holds (the mean difference > 0)."""
+    rows = {r["controller"]: r for r in doc["rows"]}
+    out = []
+    for a, b in ORDER:
+        if a not in rows or b not in rows:
+            continue
+        seeds = sorted(set(rows[a]["per_seed"]) & set(rows[b]["per_seed"]))
+        if not seeds:
+            continue
+        d = {"better": a, "worse": b, "seeds": seeds}
+        for k in ("mean_speed_mps", "merge_percent"):
+            v = np.array([rows[a]["per_seed"][s][k] - rows[b]["per_seed"][s][k] for s in seeds])
+            d[k] = float(v.mean())
+            d[k + "_se"] = standard_error(v)
+            d[k + "_holds"] = bool(v.mean() > 0)
+        out.append(d)
+    return out
+
+
+def markdown_pairs(doc: dict) -> str:
+    lines = ["| claim | seeds | speed difference m/s | merging difference % | holds |",
+             "|---|---|---|---|---|"]
+    names = {n: controllers.get(n).paper_row for n in controllers.CONTROLLERS}
+    for d in paired(doc):
+        holds = ("both" if d["mean_speed_mps_holds"] and d["merge_percent_holds"] else
+                 "speed" if d["mean_speed_mps_holds"] else
+                 "merging" if d["merge_percent_holds"] else "no")
+        lines.append(f"| {names[d['better']]} > {names[d['worse']]} | {len(d['seeds'])} | "
+                     f"{d['mean_speed_mps']:+.2f} ({d['mean_speed_mps_se']:.2f}) | "
+                     f"{d['merge_percent']:+.2f} ({d['merge_percent_se']:.2f}) | {holds} |")
+    return "\n".join(lines)
 
 
 def markdown(doc: dict) -> str:
