@@ -104,3 +104,13 @@ def test_key_files_are_checked_against_the_authority_and_the_curve(tmp_path):
         _one_line_exit_2(_run(*spawn), f"{name} key, not ECDSA P-256")
         p = _run("keys", "inspect", str(keys / "vehicle-0.key"), "--json")
         assert p.returncode == 0 and json.loads(p.stdout)[0]["curve"] == name, p.stdout
+
+
+def test_keys_with_digits_that_int_cannot_read_are_not_vehicles():
+    """'²' and '٣' pass str.isdigit but not int(): a garbage liveliness key once gave the world a
+    traceback."""
+    from v2x_mass import keyspace
+    for chunk in ("²", "٣", "1" * 30, "-1", "x"):
+        assert keyspace.vehicle_of_token(f"v2x/r/alive/{chunk}") is None
+        assert keyspace.v2v_parts(f"v2x/r/{chunk}/state") is None
+    assert keyspace.vehicle_of_token("v2x/r/alive/7") == 7

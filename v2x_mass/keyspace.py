@@ -54,7 +54,7 @@ def area(k: str) -> str:
 def v2v_parts(k: str) -> tuple[int, str] | None:
     """(sender, kind) of a V2V key, or None if `k` is not one (the kind is not checked)."""
     parts = k.split("/")
-    if len(parts) != 4 or parts[0] != ROOT or not parts[2].isdigit():
+    if len(parts) != 4 or parts[0] != ROOT or not _is_id(parts[2]):
         return None
     return int(parts[2]), parts[3]
 
@@ -67,4 +67,9 @@ def last_chunk(k: str) -> str:
 def vehicle_of_token(k: str) -> int | None:
     """The vehicle of a liveliness token key, or None."""
     last = last_chunk(k)
-    return int(last) if last.isdigit() else None
+    return int(last) if _is_id(last) else None
+
+
+def _is_id(chunk: str) -> bool:
+    """A vehicle id: ASCII digits only ('²' and '٣' are digits to str.isdigit, not to int)."""
+    return chunk.isascii() and chunk.isdigit() and len(chunk) <= 9
