@@ -909,7 +909,8 @@ def _emit(doc: dict, args, title: str) -> None:
     if rt:
         print(f"tick resolution latency: p50 {rt['tick_latency_p50_ms']:.2f} ms, "
               f"p99 {rt['tick_latency_p99_ms']:.2f} ms (commands in at the world: p99 "
-              f"{rt['command_latency_p99_ms']:.2f} ms); security {rt.get('security', 'off')}")
+              f"{rt['command_latency_p99_ms']:.2f} ms); security {rt.get('security', 'off')}, "
+              f"access {rt.get('access', 'off')}")
         print(runtime_problems(rt))
 
 
