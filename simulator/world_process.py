@@ -119,13 +119,16 @@ class WorldServer:
         self.mail.on_liveliness(key, alive)
 
     def _on_world(self, key: str, payload: bytes) -> None:
-        certified = None
+        """An agent's ready, command batch or report: the cheap checks on its content first,
+        then (signed runs) its certificate and signature."""
+        env = None
         if self.verifier is not None:
             from v2x_mass.security import RejectedMessage
             try:
-                certified, payload = self.verifier.open(payload)
+                env = self.verifier.envelope(payload)
             except RejectedMessage as e:
                 return self.mail.reject(e.reason, key)
+            payload = env.payload
         try:
             msg = m.decode_world(payload)
         except m.MessageError as e:
@@ -133,10 +136,8 @@ class WorldServer:
         sender = keyspace.last_chunk(key)
         if getattr(msg, "sender", None) is None or str(msg.sender) != sender:
             return self.mail.reject("sender-mismatch", key)
-        if certified is not None and certified != msg.sender:
-            return self.mail.reject("sender-not-certified", key)
+        hosted = None if self.access is None else self.access.hosts(msg.sender)
         if isinstance(msg, m.CommandBatch):
-            hosted = None if self.access is None else self.access.hosts(msg.sender)
             if hosted is not None and any(c.sender not in hosted for c in msg.commands):
                 return self.mail.reject("not-hosted", key)    # speaks for another's vehicle
             if msg.episode != self.index:      # late, of an episode that is over
@@ -146,17 +147,26 @@ class WorldServer:
                 return self.mail.reject("tick-ahead", key)
             if msg.tick < now:            # late: its tick has been integrated
                 return
+        elif isinstance(msg, m.Report):
+            if hosted is not None and not set(msg.vehicles) <= set(hosted):
+                return self.mail.reject("not-hosted", key)
+            if any(r.sender == msg.sender for r in self.reports.get(msg.episode, [])):
+                return self.mail.reject("duplicate-report", key)
+        if env is not None:
+            from v2x_mass.security import RejectedMessage
+            try:
+                certified = self.verifier.check(env)
+            except RejectedMessage as e:
+                return self.mail.reject(e.reason, key)
+            if certified != msg.sender:
+                return self.mail.reject("sender-not-certified", key)
+        if isinstance(msg, m.CommandBatch):
             for c in msg.commands:
                 self.commands[(c.tick, c.sender)] = c
             self.published[msg.tick] = max(self.published.get(msg.tick, 0.0), msg.published_unix)
         elif isinstance(msg, m.Ready):
             self.ready.add((msg.episode, msg.sender))
         elif isinstance(msg, m.Report):
-            hosted = None if self.access is None else self.access.hosts(msg.sender)
-            if hosted is not None and not set(msg.vehicles) <= set(hosted):
-                return self.mail.reject("not-hosted", key)
-            if any(r.sender == msg.sender for r in self.reports.get(msg.episode, [])):
-                return self.mail.reject("duplicate-report", key)
             self.reports.setdefault(msg.episode, []).append(msg)
         self.mail.notify()
 

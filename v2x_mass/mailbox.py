@@ -138,38 +138,35 @@ class Mailbox:
 
     def on_world(self, key: str, payload: bytes) -> None:
         """Sensing and episode control; in a signed run only what the world's certificate
-        signed."""
+        signed, checked after the cheap checks on the content (`_stale_world`)."""
+        env = None
         if self.verifier is not None:
-            from .security import WORLD, RejectedMessage
+            from .security import RejectedMessage
             try:
-                holder, payload = self.verifier.open(payload)
+                env = self.verifier.envelope(payload)
             except RejectedMessage as e:
                 return self.reject(e.reason, key)
-            if holder != WORLD:
-                return self.reject("not-the-world", key)
+            payload = env.payload
         try:
             msg = m.decode_world(payload)
         except m.MessageError as e:
             return self.reject(e.reason, key)
+        reason = self._stale_world(msg)
+        if reason is not None:
+            return self.reject(reason, key)
+        if env is not None:
+            from .security import WORLD, RejectedMessage
+            try:
+                holder = self.verifier.check(env)
+            except RejectedMessage as e:
+                return self.reject(e.reason, key)
+            if holder != WORLD:
+                return self.reject("not-the-world", key)
         if isinstance(msg, m.SenseBatch):
-            # the world senses tick after tick: a batch from far ahead would age every message
-            # out of the replay window, one from the past is a replay
-            if msg.episode != self.episode:
-                return self.reject("replay", key)
-            if msg.tick > self.tick + 1:
-                return self.reject("tick-ahead", key)
-            if msg.tick < self.tick:
-                return self.reject("replay", key)
             self.tick = msg.tick
             for sense in m.senses_of(msg, self.local):
                 self.world[("sense", sense.vehicle, sense.tick)] = sense
         elif isinstance(msg, (m.EpisodeStart, m.EpisodeEnd, m.Shutdown)):
-            if isinstance(msg, m.EpisodeStart) and msg.run != self.run:
-                return self.reject("wrong-run", key)
-            if isinstance(msg, m.EpisodeStart) and msg.episode <= self.episode:
-                return self.reject("replay", key)      # episodes only move forward
-            if isinstance(msg, m.EpisodeEnd) and msg.episode != self.episode:
-                return self.reject("replay", key)
             problem = (self.start_problem(msg) if isinstance(msg, m.EpisodeStart)
                        and self.start_problem is not None else None)
             if problem is not None:
@@ -184,6 +181,25 @@ class Mailbox:
             self.world[("control",)] = msg
             self.world.setdefault(("controls",), []).append(msg)
         self.notify()
+
+    def _stale_world(self, msg) -> str | None:
+        """The cheap checks of a world message: why it cannot be this run's next one, or None.
+        The world senses tick after tick: a batch from far ahead would age every message out of
+        the replay window, one from the past or another episode is a replay; episodes only move
+        forward."""
+        if isinstance(msg, m.SenseBatch):
+            if msg.episode != self.episode or msg.tick < self.tick:
+                return "replay"
+            if msg.tick > self.tick + 1:
+                return "tick-ahead"
+        elif isinstance(msg, m.EpisodeStart):
+            if msg.run != self.run:
+                return "wrong-run"
+            if msg.episode <= self.episode:
+                return "replay"
+        elif isinstance(msg, m.EpisodeEnd) and msg.episode != self.episode:
+            return "replay"
+        return None
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         if keyspace.last_chunk(key) == keyspace.WORLD:     # the world's token

@@ -149,12 +149,6 @@ class Verifier:
             raise RejectedMessage("bad-signature") from None
         return body.vehicle
 
-    def open(self, data: bytes, now: float | None = None) -> tuple[int, bytes]:
-        """(certified holder, message bytes) of a world-link envelope (its episode and tick are
-        the message's own, checked by the receiver); raises RejectedMessage(reason)."""
-        env = self.envelope(data)
-        return self.check(env, now), env.payload
-
     def unwrap(self, data: bytes, episode: int, now: float | None = None) -> tuple[int, bytes]:
         """(certified vehicle, message bytes) of an envelope of `episode`; raises
         RejectedMessage(reason)."""
