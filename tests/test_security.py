@@ -72,16 +72,11 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
             auth = serialization.load_pem_private_key((keys / "authority.key").read_bytes(), None)
             k_old = security.new_key()
             old_run = security.Signer("old-run", k_old, security.issue(auth, "old-run", 3, k_old))
-            forged = m.encode(m.SafeInput(sender=3, tick=10**6, seq=10**9, send_time=1.0,
-                                          accel=6.0, next_speed=40.0, steering=0.0))
-            env = security._dec_signed.decode(captured[-1])
-            # vehicle 3's signature over another message: passes the cheap checks (this
-            # episode, a tick and sequence number ahead), fails the signature
-            ahead = m.encode(m.State(sender=3, tick=10**6, seq=10**9, send_time=1.0, x=1.0,
-                                     y=0.0, heading=0.0, speed=20.0, course=0.0, lane=1,
-                                     hl_action=1, target_lane=1))
-            tampered = security._enc.encode(security.Signed(env.cert, env.episode, ahead,
-                                                            env.signature))
+            def near(payload: bytes) -> int:
+                """Two ticks after the captured State's: verified when the receivers use it."""
+                return m.decode(security._dec_signed.decode(payload).payload).tick + 2
+            far = m.encode(m.SafeInput(sender=3, tick=10**6, seq=10**9, send_time=1.0,
+                                       accel=6.0, next_speed=40.0, steering=0.0))
             # what the router must refuse: another process's vehicles, the world's keys
             refused = {
                 v2x_key(run, 5, "safe_input"): insider.wrap(0, m.encode(m.SafeInput(
@@ -96,10 +91,20 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
             }
             token = bus.session.liveliness().declare_token(v2x_key(run, "alive", 7))
             for _ in range(10):
-                bus.publish(v2x_key(run, 3, "safe_input"), insider.wrap(env.episode, forged))
+                # vehicle 3's State two ticks ahead (every receiver uses it, so verifies it):
+                # signed by vehicle 0, by a key outside the run, by another run's certificate,
+                # and vehicle 3's signature over other content; a SafeInput from far ahead
+                env = security._dec_signed.decode(captured[-1])
+                ahead = m.encode(m.State(sender=3, tick=near(captured[-1]), seq=10**9,
+                                         send_time=1.0, x=1.0, y=0.0, heading=0.0, speed=20.0,
+                                         course=0.0, lane=1, hl_action=1, target_lane=1))
+                tampered = security._enc.encode(security.Signed(env.cert, env.episode, ahead,
+                                                                env.signature))
+                bus.publish(v2x_key(run, 3, "state"), insider.wrap(env.episode, ahead))
+                bus.publish(v2x_key(run, 3, "safe_input"), insider.wrap(env.episode, far))
                 bus.publish(v2x_key(run, 3, "state"), captured[0])              # replay
                 bus.publish(v2x_key(run, 3, "state"), tampered)
-                bus.publish(v2x_key(run, 3, "safe_input"), outsider.wrap(env.episode, forged))
+                bus.publish(v2x_key(run, 3, "state"), outsider.wrap(env.episode, ahead))
                 bus.publish(v2x_key(run, 3, "state"), old_run.wrap(env.episode, ahead))
                 bus.publish(v2x_key(run, 3, "state"), env.payload)              # unsigned
                 for key, payload in refused.items():
@@ -143,7 +148,7 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
     doc = json.loads(out)
     rej = doc["runtime"]["rejected"]
     for reason in ("sender-not-certified", "bad-signature", "bad-certificate", "wrong-run",
-                   "unsigned", "not-hosted", "not-the-world"):
+                   "unsigned", "not-hosted", "not-the-world", "tick-ahead"):
         assert rej.get(reason, 0) > 0, rej
     assert rej.get("replay", 0) + rej.get("stale-seq", 0) > 0, rej
     assert doc["runtime"]["security"] == "ecdsa-p256"
@@ -277,7 +282,9 @@ def test_bad_world_messages_are_rejected_whoever_sends_them(tmp_path):
 
 def test_cheap_checks_come_before_the_signature_and_bad_certificates_are_remembered():
     """A message outside the tick window or of another episode is rejected as a replay without
-    its (here forged) signature being checked; a rejected certificate is not verified again."""
+    its (here forged) signature being checked; a rejected certificate is not verified again;
+    signatures are checked on demand (when a wait names the message), never skipped for what
+    reaches `v2v`."""
     from v2x_mass.mailbox import Mailbox
     auth, k = security.new_key(), security.new_key()
     signer = security.Signer("r", k, security.issue(auth, "r", 2, k))
@@ -296,6 +303,33 @@ def test_cheap_checks_come_before_the_signature_and_bad_certificates_are_remembe
     fresh = m.encode(m.State(sender=2, tick=50, seq=2, send_time=3.3, x=1.0, y=0.0, heading=0.0,
                              speed=20.0, course=0.0, lane=1, hl_action=1, target_lane=1))
     mail.on_bus(v2x_key("r", 2, "state"), security.Signer("r", k, bad_cert).wrap(0, fresh))
+    mail.on_bus(v2x_key("r", 2, "state"), signer.wrap(0, fresh))       # the real one
+    # verify on demand: nothing is checked, and nothing reaches v2v, until a wait names the key
+    assert mail.rejected == {"replay": 2} and ("state", 2, 50) not in mail.v2v
+    assert asyncio.run(mail.wait_messages([("state", 2, 50)], 0.1))
     assert mail.rejected["bad-certificate"] == 1 and bad_cert in mail.verifier._bad
-    mail.on_bus(v2x_key("r", 2, "state"), signer.wrap(0, fresh))       # the real one passes
-    assert ("state", 2, 50) in mail.v2v
+    assert mail.v2v[("state", 2, 50)] == m.decode(fresh)
+    # a named key is verified as it arrives; a message from far ahead is not kept at all
+    nxt = m.encode(m.State(sender=2, tick=51, seq=3, send_time=3.4, x=1.0, y=0.0, heading=0.0,
+                           speed=20.0, course=0.0, lane=1, hl_action=1, target_lane=1))
+    mail._claim(("state", 2, 51))
+    forged = security._dec_signed.decode(signer.wrap(0, nxt))
+    mail.on_bus(v2x_key("r", 2, "state"), security._enc.encode(
+        security.Signed(forged.cert, 0, forged.payload, b"\x00" * 64)))
+    assert mail.rejected["bad-signature"] == 1 and ("state", 2, 51) not in mail.v2v
+    far = m.encode(m.State(sender=2, tick=60, seq=4, send_time=4.0, x=1.0, y=0.0, heading=0.0,
+                           speed=20.0, course=0.0, lane=1, hl_action=1, target_lane=1))
+    mail.on_bus(v2x_key("r", 2, "state"), signer.wrap(0, far))
+    assert mail.rejected["tick-ahead"] == 1 and not mail._held
+    # more than MAX_HELD unverified messages for one key: the rest are verified on arrival
+    from v2x_mass.mailbox import MAX_HELD
+    si = m.encode(m.SafeInput(sender=2, tick=52, seq=9, send_time=1.0, accel=1.0,
+                              next_speed=20.0, steering=0.0))
+    bad = security._dec_signed.decode(signer.wrap(0, si))
+    for _ in range(MAX_HELD + 3):
+        mail.on_bus(v2x_key("r", 2, "safe_input"), security._enc.encode(
+            security.Signed(bad.cert, 0, bad.payload, b"\x00" * 64)))
+    assert len(mail._held[("safe_input", 2, 52)]) == MAX_HELD
+    assert mail.rejected["bad-signature"] == 1 + 3
+    mail.on_bus(v2x_key("r", 2, "safe_input"), signer.wrap(0, si))     # the real one, at once
+    assert ("safe_input", 2, 52) in mail.v2v

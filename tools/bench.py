@@ -99,7 +99,44 @@ def mean_joint_gap(n_episodes: int = 2, seed: int = 700) -> dict:
             "max_decentralised_violation": float(np.max(viol)) if viol else 0.0}
 
 
-def bench_runtime(episodes: int = 3) -> dict:
+def topology_depths(seeds: list[int], config) -> list[int]:
+    """Every tick's depth of the interaction topology (the longest chain of parents, in
+    vehicles: 1 when no CAV waits for another), from the in-process runner with the rule policy
+    on `seeds`: the same ticks as a lockstep run of the same seeds (equal digests)."""
+    from simulator.runner import run_episode
+    from v2x_mass.policy import RulePolicy
+
+    depths = []
+
+    def hook(ep):
+        parents = {i: (c.plan.parents if c.plan is not None else ()) for i, c in ep.cores.items()}
+        memo: dict[int, int] = {}
+
+        def depth(i: int, seen=()) -> int:
+            if i not in memo:
+                up = [p for p in parents.get(i, ()) if p not in seen]
+                memo[i] = 1 + max((depth(p, (*seen, i)) for p in up), default=0)
+            return memo[i]
+        depths.append(max((depth(i) for i in parents), default=0))
+    for s in seeds:
+        run_episode(s, config, RulePolicy(), on_tick=hook)
+    return depths
+
+
+def latency_by_depth(latencies_ms: list[float], depths: list[int]) -> dict:
+    """Tick latency p50 per topology depth, and the least-squares line through every tick
+    (ms per hop: the cost of one more parent on the critical path)."""
+    n = min(len(latencies_ms), len(depths))
+    lat, dep = np.array(latencies_ms[:n]), np.array(depths[:n])
+    per = {int(d): {"ticks": int((dep == d).sum()), "p50_ms": float(np.median(lat[dep == d]))}
+           for d in np.unique(dep)}
+    slope, intercept = (np.polyfit(dep, lat, 1) if len(np.unique(dep)) > 1
+                        else (float("nan"), float(np.median(lat))))
+    return {"per_depth": per, "ms_per_hop": float(slope), "ms_at_depth_0": float(intercept),
+            "ticks": n}
+
+
+def bench_runtime(episodes: int = 3, probe_rounds: int = 300) -> dict:
     """11 agents. Real-time mode (15 Hz wall-clock ticks): tick resolution latency, from the
     tick's start until every CAV's safe input is published (`tick_latency_*`), and until every
     command is in at the world (`command_latency_*`, one transport leg more), over `episodes`
@@ -107,25 +144,32 @@ def bench_runtime(episodes: int = 3) -> dict:
     included), with the agents in one process, in two (6 + 5: V2V crosses processes, so
     signatures are really made and checked), and one process per agent (1 episode), each plain
     (an open router, nothing signed), signed (an open router, signed V2V and world links) and
-    secure (signed, and the router's access rules: the default of `run`). Lockstep: episode wall time against the in-process runner, same
-    seeds. Also the cost of one signature and one verification."""
+    secure (signed, and the router's access rules: the default of `run`). Lockstep: episode
+    wall time against the in-process runner, same seeds, and (one process per agent) tick
+    latency per depth of the interaction topology with the fitted cost per hop. Beside them,
+    in the same run, the relay-chain probe (`tools.chain`: a token through 11 processes, no
+    work), and the figures as ratios to it. Also the cost of one signature and one
+    verification."""
     from simulator.runner import EpisodeConfig, run_episode
     from simulator.scenario import generate
     from tools import run as rt
+    from tools.chain import chain_probe
     from v2x_mass.policy import RulePolicy
 
     seeds = [s for s in range(2000) if len(generate("dense", s)) == 11][:episodes]
     config = EpisodeConfig(shield="mass")
     out = {"agents": 11, "episodes": episodes, "policy": "rule", "ticks_per_episode": 300}
+    out["probe"] = chain_probe(11, probe_rounds)
     t0 = time.perf_counter()
     for s in seeds:
         run_episode(s, config, RulePolicy())
     inproc = (time.perf_counter() - t0) / len(seeds)
     out["inprocess_episode_s"] = inproc
 
-    def once(processes, realtime, secure, run_seeds, access_control=True):
+    def once(processes, realtime, secure, run_seeds, access_control=True, per_tick=False):
         return rt.local_run(config, "rule", run_seeds, processes, secure=secure,
-                            realtime=realtime, access_control=access_control)["runtime"]
+                            realtime=realtime, access_control=access_control,
+                            per_tick=per_tick)["runtime"]
 
     keep = ("tick_latency_p50_ms", "tick_latency_p99_ms", "tick_latency_max_ms",
             "command_latency_p50_ms", "command_latency_p99_ms", "sense_published_p50_ms",
@@ -141,11 +185,16 @@ def bench_runtime(episodes: int = 3) -> dict:
             out[f"realtime_{label}{suffix}"] = {"episodes": len(run_seeds),
                                                 **{k: r[k] for k in keep}}
     for label, processes, _ in layouts[::2]:
-        r = once(processes, False, False, seeds)
-        out[f"lockstep_{label}"] = {"episode_s": r["wall_s"] / len(seeds),
-                                    "ratio_to_inprocess": r["wall_s"] / len(seeds) / inproc,
-                                    "tick_latency_p50_ms": r["tick_latency_p50_ms"],
-                                    "tick_latency_p99_ms": r["tick_latency_p99_ms"]}
+        for suffix, secure in (("", False), ("_secure", True)):
+            r = once(processes, False, secure, seeds, per_tick=True)
+            row = {"episode_s": r["wall_s"] / len(seeds),
+                   "ratio_to_inprocess": r["wall_s"] / len(seeds) / inproc,
+                   "tick_latency_p50_ms": r["tick_latency_p50_ms"],
+                   "tick_latency_p99_ms": r["tick_latency_p99_ms"]}
+            if processes > 1:
+                row["by_depth"] = latency_by_depth(r["tick_latency_ms"],
+                                                   topology_depths(seeds, config))
+            out[f"lockstep_{label}{suffix}"] = row
     out.update(crypto_costs())
     for k in ("tick_latency_p50_ms", "tick_latency_p99_ms", "command_latency_p99_ms"):
         out[k] = out["realtime_one_process"][k]
@@ -156,6 +205,14 @@ def bench_runtime(episodes: int = 3) -> dict:
         out[f"access_over_signed_{label}_p99"] = (
             out[f"realtime_{label}_secure"]["tick_latency_p99_ms"]
             / out[f"realtime_{label}_signed"]["tick_latency_p99_ms"])
+    probe = out["probe"]
+    out["over_probe"] = {
+        "process_per_agent_secure_p99": (out["realtime_process_per_agent_secure"]
+                                         ["tick_latency_p99_ms"] / probe["chain_p99_ms"]),
+        "process_per_agent_p99": (out["realtime_process_per_agent"]["tick_latency_p99_ms"]
+                                  / probe["chain_p99_ms"]),
+        "lockstep_ms_per_hop": (out["lockstep_process_per_agent"]["by_depth"]["ms_per_hop"]
+                                / probe["per_hop_p50_ms"])}
     return out
 
 

@@ -20,6 +20,9 @@ from simulator.metrics import summarise
 from v2x_mass import keyspace
 
 
+PROFILE_ENV = "V2X_MASS_PROFILE"   # a folder: each agent process writes agent-<first>.prof there
+
+
 class StartError(RuntimeError):
     """The agents of a run did not come up."""
 
@@ -48,11 +51,13 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
                      start_agents=None, progress=None, realtime: bool = False,
                      record: str | None = None, tick_progress=None,
                      live: tuple[str, int] | None = None, access=None,
-                     keys: str | None = None) -> dict:
+                     keys: str | None = None, per_tick: bool = False) -> dict:
     """`live`: (host, port) of a Foxglove WebSocket server showing the run (`tools.live`);
     `access` (`v2x_mass.access.Access`): the run's identities and rules, enforced by the world's
     router (None: an open router, `--insecure`); `keys`: the run's key folder, for the signed
-    world links (default: the access rules' folder; None without access rules: unsigned)."""
+    world links (default: the access rules' folder; None without access rules: unsigned);
+    `per_tick`: the runtime's document carries every tick's latency (`tick_latency_ms`, in
+    order; lockstep without faults: one per tick of the episodes)."""
     from simulator.world_process import WorldServer
     from v2x_mass.access import RECORDER, load_identity
     from v2x_mass.transport import ZenohBus
@@ -108,6 +113,8 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
                            "processes": len(procs) if procs else None,
                            "wall_s": wall, "faults": config.faults.text,
                            **server.runtime_summary(list(range(len(seeds))))}}
+        if per_tick:
+            doc["runtime"]["tick_latency_ms"] = list(server.tick_latency_ms)
         await asyncio.sleep(0.3 if recorder else 0.05)     # let the last samples arrive
         if recorder is not None:
             doc["runtime"]["recorded_messages"] = recorder.count
@@ -132,12 +139,13 @@ def local_run(config, policy: str, seeds: list[int], processes: int | None = Non
               per_process: int | None = None, *, timeout_s: float = 10.0, secure: bool = True,
               realtime: bool = False, record: str | None = None, progress=None,
               tick_progress=None, live: tuple[str, int] | None = None,
-              access_control: bool = True) -> dict:
+              access_control: bool = True, per_tick: bool = False) -> dict:
     """A distributed run on this host: the world here, the agents in processes of their own
     (`groups_of`), on a fresh loopback endpoint; with `secure`, V2V signed with fresh keys of
     this run (removed afterwards) and the world's router admitting only the run's identities
     (`v2x_mass.access`; `access_control=False`: an open router, signatures only, for measuring
-    what the access rules cost). Returns the run document (`runtime.processes` included)."""
+    what the access rules cost; `per_tick`: as `world_main`). Returns the run document
+    (`runtime.processes` included)."""
     import shutil
     import tempfile
     from pathlib import Path
@@ -161,7 +169,7 @@ def local_run(config, policy: str, seeds: list[int], processes: int | None = Non
             config, policy, seeds, run_id, [endpoint], [], vehicles, timeout_s,
             start_agents=lambda: spawn_agents(run_id, endpoint, groups, timeout_s, keys),
             progress=progress, realtime=realtime, record=record, tick_progress=tick_progress,
-            live=live, access=access, keys=keys))
+            live=live, access=access, keys=keys, per_tick=per_tick))
     finally:
         if keys:
             shutil.rmtree(keys, ignore_errors=True)
@@ -217,12 +225,21 @@ async def agents_main(run_id: str, vehicles: list[int], listen: list[str], conne
     # a keys folder without identities (signing keys only) logs in to an open router
     identity = (load_identity(keys, agent_name(vehicles))
                 if keys and (Path(keys) / ACCESS_FILE).is_file() else None)
+    profile_dir = os.environ.get(PROFILE_ENV)
+    profiler = None
+    if profile_dir:
+        import cProfile
+        profiler = cProfile.Profile()
+        profiler.enable()
     bus = await ZenohBus.open(listen=listen, connect=connect, mode="client", identity=identity)
     try:
         agent = AgentProcess(bus, run_id, vehicles, timeout_s, keys)
         await agent.serve()
     finally:
         bus.close()
+        if profiler is not None:
+            profiler.disable()
+            profiler.dump_stats(os.path.join(profile_dir, f"agent-{vehicles[0]}.prof"))
 
 
 async def router_main(listen: list[str], connect: list[str], access=None) -> None:

@@ -21,6 +21,7 @@ log = logging.getLogger("v2x_mass.mailbox")
 
 
 WORLD_GRACE_S = 5.0     # the world's liveliness token gone this long: the world is lost
+MAX_HELD = 4            # unverified messages held per (kind, sender, tick); more are verified
 
 
 def _expire(fut: asyncio.Future) -> None:
@@ -51,6 +52,10 @@ class Mailbox:
         self._logged: set[str] = set()
         self._waiters: list[tuple] = []
         self._by_key: dict[tuple[str, int, int], list] = {}   # key -> [(pending keys, future)]
+        # signed runs, verify on demand: the keys a wait has named (verified on arrival), and
+        # what came for the others, unverified: key -> [(msg, envelope, wall time received)]
+        self._wanted: set[tuple[str, int, int]] = set()
+        self._held: dict[tuple[str, int, int], list] = {}
         # an episode start's problem in words, or None (the agents' check: shield, faults,
         # profile, policy); a start with a problem is rejected, not obeyed
         self.start_problem = None
@@ -66,7 +71,10 @@ class Mailbox:
     def on_bus(self, key: str, payload: bytes) -> None:
         """A V2V sample from the bus; our own vehicles' messages are handed over in memory.
         Signed runs: the cheap checks (envelope, episode, key, sender, tick window, sequence)
-        before the certificate and the signature, which are the costly ones."""
+        before the certificate and the signature, which are the costly ones; and those only for
+        what a local core will use (verify on demand, IEEE 1609.2 practice): a message that no
+        wait has named yet is held unverified (`_held`) and verified when one names it
+        (`wait_messages`), else dropped with its tick. Nothing unverified reaches `v2v`."""
         v2v = keyspace.v2v_parts(key)
         if v2v is not None and v2v[0] in self.local:
             return
@@ -83,13 +91,38 @@ class Mailbox:
         if checked is None:
             return
         kind, msg = checked
+        k = (kind, msg.sender, msg.tick)
+        if k in self.v2v:
+            return self.reject("duplicate", key)
+        held = self._held.get(k, ())
+        if k in self._wanted or len(held) >= MAX_HELD:     # used, or suspicious: verify now
+            self._verify(k, msg, env, time.time())
+            return
+        self._held.setdefault(k, []).append((msg, env, time.time()))
+
+    def _verify(self, k: tuple, msg, env, received: float) -> bool:
+        """Check a held or arriving message's certificate and signature: accepted into `v2v`
+        (True) or rejected and counted (False)."""
+        from .security import RejectedMessage
         try:
             certified = self.verifier.check(env)
         except RejectedMessage as e:
-            return self.reject(e.reason, key)
+            self.reject(e.reason, f"{k[0]} of {k[1]}")
+            return False
         if certified != msg.sender:
-            return self.reject("sender-not-certified", key)
-        self._accept(kind, msg)
+            self.reject("sender-not-certified", f"{k[0]} of {k[1]}")
+            return False
+        self._last_seq[(k[0], msg.sender)] = max(msg.seq, self._last_seq.get((k[0], msg.sender), -1))
+        self.store(k[0], msg, received)
+        return True
+
+    def _claim(self, k: tuple) -> None:
+        """A wait names `k`: verify what is held for it, in arrival order, until one passes;
+        from now on a message for `k` is verified as it arrives."""
+        self._wanted.add(k)
+        for msg, env, received in self._held.pop(k, ()):
+            if self._verify(k, msg, env, received):
+                break
 
     def on_v2v(self, key: str, payload: bytes) -> None:
         """An unsigned V2V message (an unauthenticated run)."""
@@ -114,6 +147,8 @@ class Mailbox:
             return self.reject("sender-mismatch", key)
         if self.verifier is not None and msg.tick < self.tick - TICK_WINDOW:
             return self.reject("replay", key)
+        if msg.tick > self.tick + TICK_WINDOW:    # the world has not sensed anywhere near it
+            return self.reject("tick-ahead", key)
         if msg.seq <= self._last_seq.get((kind, sender), -1):
             return self.reject("stale-seq", key)
         return kind, msg
@@ -122,12 +157,12 @@ class Mailbox:
         self._last_seq[(kind, msg.sender)] = msg.seq
         self.store(kind, msg)
 
-    def store(self, kind: str, msg) -> None:
+    def store(self, kind: str, msg, received: float | None = None) -> None:
         """Keep a valid V2V message (a co-hosted vehicle's comes here directly) and wake the
-        waits that named it."""
+        waits that named it; `received`: the wall time it physically arrived (default now)."""
         k = (kind, msg.sender, msg.tick)
         self.v2v[k] = msg
-        self.received_at[k] = time.time()
+        self.received_at[k] = time.time() if received is None else received
         self._arrived(k)
 
     def _arrived(self, k: tuple) -> None:
@@ -177,6 +212,8 @@ class Mailbox:
                 self._last_seq.clear()
                 self.v2v.clear()
                 self._by_key.clear()
+                self._held.clear()
+                self._wanted.clear()
                 self.world = {k: v for k, v in self.world.items() if k[0] != "sense"}
             self.world[("control",)] = msg
             self.world.setdefault(("controls",), []).append(msg)
@@ -259,6 +296,10 @@ class Mailbox:
     async def wait_messages(self, keys, timeout: float) -> bool:
         """Until every V2V message `(kind, sender, tick)` in `keys` is in, or its sender is dead
         (True), or `timeout` seconds passed (False)."""
+        if self.verifier is not None:
+            for k in keys:
+                if k not in self.v2v:
+                    self._claim(k)
         pending = {k for k in keys if k not in self.v2v and k[1] not in self.dead}
         if not pending:
             return True
@@ -272,4 +313,6 @@ class Mailbox:
         self.v2v = {k: v for k, v in self.v2v.items() if k[2] >= tick - 1}
         self.received_at = {k: v for k, v in self.received_at.items() if k[2] >= tick - 1}
         self._by_key = {k: v for k, v in self._by_key.items() if k[2] >= tick - 1}
+        self._held = {k: v for k, v in self._held.items() if k[2] >= tick - 1}
+        self._wanted = {k for k in self._wanted if k[2] >= tick - 1}
         self.world = {k: v for k, v in self.world.items() if k[0] != "sense" or k[2] >= tick}

@@ -4,8 +4,9 @@
 sender can then skip signing what nobody receives), `Bus.prepare(keys)` (declare publishers
 ahead, so that the first tick does not pay for it), `Bus.subscribe(keyexpr, handler)`,
 `Bus.liveliness(token)`, `Bus.watch_liveliness(keyexpr, handler)`, `Bus.close()`. Handlers run
-on the asyncio loop thread: the Zenoh callback only hands (key, bytes) over with
-`call_soon_threadsafe` (calling Zenoh or blocking inside its callbacks can deadlock). Every
+on the asyncio loop thread: the Zenoh callback only queues (key, bytes) and wakes the loop with
+`call_soon_threadsafe` when no drain is due yet (calling Zenoh or blocking inside its callbacks
+can deadlock). Every
 session is closed, always: an unclosed session with a callback subscriber hangs interpreter exit.
 
 Zenoh configuration: multicast scouting off, explicit loopback endpoints (`tcp/127.0.0.1:PORT`).
@@ -20,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
+from collections import deque
 from functools import lru_cache
 from typing import Callable, Protocol
 
@@ -107,6 +109,8 @@ class ZenohBus:
         self.express = express          # no batching: a tick's messages are latency-bound
         self._entities: list = []
         self._closed = False
+        self._inbox: deque = deque()     # (handler, key, payload) from Zenoh's threads
+        self._drain_due = False          # a drain is scheduled on the loop
 
     @classmethod
     async def open(cls, listen=(), connect=(), mode: str = "peer",
@@ -151,16 +155,35 @@ class ZenohBus:
         return self._publisher(key).matching_status.matching
 
     def _bridge(self, handler: Handler):
-        loop = self.loop
+        """Zenoh's callback for `handler`: the sample joins this session's queue, and the loop is
+        woken only when no drain is due yet (one wake-up for a burst of samples, not one each:
+        a tick's States arrive together)."""
+        inbox, loop = self._inbox, self.loop
 
         def on_sample(sample):          # zenoh's thread: hand over, nothing else
+            inbox.append((handler, str(sample.key_expr), sample.payload.to_bytes()))
+            if self._drain_due:
+                return
+            self._drain_due = True
             if loop.is_closed():
                 return
             try:
-                loop.call_soon_threadsafe(handler, str(sample.key_expr), sample.payload.to_bytes())
+                loop.call_soon_threadsafe(self._drain)
             except RuntimeError:
                 pass
         return on_sample
+
+    def _drain(self) -> None:
+        """On the loop: every queued sample to its handler, in arrival order. The flag is cleared
+        first, so a sample queued while this runs schedules another drain."""
+        self._drain_due = False
+        inbox = self._inbox
+        while inbox:
+            handler, key, payload = inbox.popleft()
+            try:
+                handler(key, payload)
+            except Exception as e:      # noqa: BLE001 - as the loop would for a callback
+                self.loop.call_exception_handler({"message": f"handler of {key}", "exception": e})
 
     def subscribe(self, keyexpr: str, handler: Handler) -> None:
         self._entities.append(self.session.declare_subscriber(keyexpr, self._bridge(handler)))
