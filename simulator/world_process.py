@@ -312,7 +312,7 @@ class WorldServer:
                 "transport_faults": faults, "dead_vehicle_ticks": self.dead_rule_ticks,
                 "late_commands": self.late_commands, "overruns": self.overruns,
                 "security": security[0] if len(security) == 1 else security,
-                "access": "off" if self.access is None else "zenoh-usrpwd-acl"}
+                "access": "off" if self.access is None else self.access.mechanism}
 
     def shutdown(self, reason: str = "done") -> None:
         self._control(m.Shutdown(reason=reason))

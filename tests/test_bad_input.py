@@ -114,3 +114,15 @@ def test_keys_with_digits_that_int_cannot_read_are_not_vehicles():
         assert keyspace.vehicle_of_token(f"v2x/r/alive/{chunk}") is None
         assert keyspace.v2v_parts(f"v2x/r/{chunk}/state") is None
     assert keyspace.vehicle_of_token("v2x/r/alive/7") == 7
+
+
+def test_tls_endpoints_without_the_runs_certificates_are_one_line(tmp_path):
+    """A tls/ endpoint needs the run's TLS certificates: --insecure, or a keys folder that lacks
+    them (made before they existed, or damaged), is one line and exit 2 before any session."""
+    keys = tmp_path / "keys"
+    assert _run("keys", "create", "--out", str(keys), "--run", "r", "--vehicles", "0-3").returncode == 0
+    _one_line_exit_2(_run("spawn", "--run", "r", "--connect", "tls/127.0.0.1:9", "--vehicles", "0",
+                          "--insecure"), "need the run's TLS certificates")
+    (keys / "tls-world.pem").unlink()
+    _one_line_exit_2(_run("world", "--run", "r", "--listen", "tls/127.0.0.1:9", "--vehicles", "0-3",
+                          "--keys", str(keys)), "TLS certificates for the world's router")

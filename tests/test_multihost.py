@@ -55,23 +55,80 @@ def _in(ns, *args, **kw):
     return subprocess.Popen(["ip", "netns", "exec", ns] + CLI + list(args), **kw)
 
 
+PROBE = """
+import asyncio, dataclasses, json, sys, time
+import zenoh
+from v2x_mass import access
+from v2x_mass.transport import ZenohBus
+ep, keys, rogue = sys.argv[1:4]
+out = {}
+async def main():
+    try:       # another run's certificate and credentials
+        (await ZenohBus.open(connect=[ep], mode="client", connect_timeout_s=2.0,
+                             identity=access.load_identity(rogue, "agent-4"))).close()
+        out["rogue-ca"] = "session"
+    except ConnectionError:
+        out["rogue-ca"] = "refused"
+    # agent-0's certificate with agent-4's password: a session, and no right to speak for 4
+    mixed = dataclasses.replace(access.load_identity(keys, "agent-4"),
+                                tls=access.load_identity(keys, "agent-0").tls)
+    bus = await ZenohBus.open(connect=[ep], mode="client", identity=mixed)
+    spy = await ZenohBus.open(connect=[ep], mode="client",
+                              identity=access.load_identity(keys, "recorder"))
+    seen = []
+    spy.subscribe("v2x/mh/4/**", lambda k, p: seen.append(p))
+    await asyncio.sleep(0.5)
+    for _ in range(5):
+        bus.publish("v2x/mh/4/state", b"forged")
+        await asyncio.sleep(0.05)
+    await asyncio.sleep(0.5)
+    out["mixed-delivered"] = len([p for p in seen if p == b"forged"])
+    bus.close()
+    spy.close()
+asyncio.run(main())
+# the right password and the run's CA, but no certificate of its own
+c = zenoh.Config()
+for k, v in (("mode", "client"), ("scouting/multicast/enabled", False), ("connect/endpoints", [ep]),
+             ("transport/link/tls", {"root_ca_certificate": keys + "/tls-ca.pem",
+                                     "verify_name_on_connect": False}),
+             ("transport/auth/usrpwd", {"user": "agent-4",
+                                        "password": access.load_identity(keys, "agent-4").password})):
+    c.insert_json5(k, json.dumps(v))
+try:
+    zenoh.open(c).close()
+    out["no-certificate"] = "session"
+except zenoh.ZError:
+    out["no-certificate"] = "refused"
+print(json.dumps(out))
+"""
+
+
 def test_run_across_two_namespaces(two_hosts, tmp_path):
-    """The README's recipe: a world and a router per host, the routers admitting only the run's
-    identities (the relay logs in to the world's router), agents with signed V2V (`--keys`)."""
+    """The README's recipe across two hosts, over mutual TLS: a world and a router per host,
+    each router listening on tls/ only and admitting only the run's identities (certificate
+    common name and user name together; the relay logs in to the world's router and trusts it by
+    its certificate), agents with signed V2V (`--keys`). A client holding another run's
+    certificate, or the right password without a certificate, gets no session; one with another
+    process's certificate and its own password cannot speak for its vehicles."""
     a, b = ADDR
-    keys = tmp_path / "keys"
-    made = subprocess.run(CLI + ["keys", "create", "--out", str(keys), "--run", "mh",
-                                 "--vehicles", "0-8", "--groups", "0-3;4-8"], capture_output=True, text=True, timeout=60)
-    assert made.returncode == 0, made.stderr
-    world = _in(NS[0], "world", "--run", "mh", "--listen", f"tcp/{a}:7471", "--vehicles", "0-8",
+    keys, rogue = tmp_path / "keys", tmp_path / "rogue"
+    for folder in (keys, rogue):
+        made = subprocess.run(CLI + ["keys", "create", "--out", str(folder), "--run", "mh",
+                                     "--vehicles", "0-8", "--groups", "0-3;4-8"],
+                              capture_output=True, text=True, timeout=60)
+        assert made.returncode == 0, made.stderr
+    world = _in(NS[0], "world", "--run", "mh", "--listen", f"tls/{a}:7471", "--vehicles", "0-8",
                 "--seed", "3", "--shield", "mass", "--keys", str(keys), "--json", stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE, text=True)
-    router = _in(NS[1], "router", "--listen", f"tcp/{b}:7472", "--connect", f"tcp/{a}:7471",
+    router = _in(NS[1], "router", "--listen", f"tls/{b}:7472", "--connect", f"tls/{a}:7471",
                  "--keys", str(keys), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(1.0)
-    agents = [_in(NS[0], "spawn", "--run", "mh", "--connect", f"tcp/{a}:7471", "--vehicles", "0-3",
+    probe = subprocess.run(["ip", "netns", "exec", NS[1], sys.executable, "-c", PROBE,
+                            f"tls/{b}:7472", str(keys), str(rogue)],
+                           capture_output=True, text=True, timeout=60)
+    agents = [_in(NS[0], "spawn", "--run", "mh", "--connect", f"tls/{a}:7471", "--vehicles", "0-3",
                   "--keys", str(keys)),
-              _in(NS[1], "spawn", "--run", "mh", "--connect", f"tcp/{b}:7472", "--vehicles", "4-8",
+              _in(NS[1], "spawn", "--run", "mh", "--connect", f"tls/{b}:7472", "--vehicles", "4-8",
                   "--keys", str(keys))]
     try:
         out, err = world.communicate(timeout=300)
@@ -84,6 +141,9 @@ def test_run_across_two_namespaces(two_hosts, tmp_path):
         for p in agents + [world]:
             if p.poll() is None:
                 p.kill()
+    assert probe.returncode == 0, probe.stderr[-2000:]
+    assert json.loads(probe.stdout.splitlines()[-1]) == {
+        "rogue-ca": "refused", "mixed-delivered": 0, "no-certificate": "refused"}
     doc = json.loads(out)
     local = subprocess.run(CLI + ["simulate", "--seed", "3", "--shield", "mass", "--policy", "best",
                                   "--json"],
@@ -91,4 +151,4 @@ def test_run_across_two_namespaces(two_hosts, tmp_path):
     assert doc["episodes"][0]["digest"] == json.loads(local.stdout)["episodes"][0]["digest"]
     assert doc["runtime"]["transport_faults"] == 0
     assert doc["runtime"]["security"] == "ecdsa-p256" and doc["runtime"]["rejected"] == {}
-    assert doc["runtime"]["access"] == "zenoh-usrpwd-acl"
+    assert doc["runtime"]["access"] == "zenoh-mtls-usrpwd-acl"

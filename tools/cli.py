@@ -230,7 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Start agent processes for some vehicles of a run.")
     sp.add_argument("--run", required=True, help="run id (the world's)")
     sp.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
-                    help="e.g. tcp/127.0.0.1:7447 (repeatable)")
+                    help="e.g. tcp/127.0.0.1:7447, or tls/HOST:PORT (mutual TLS) (repeatable)")
     sp.add_argument("--vehicles", required=True, help="vehicle ids, e.g. 0,1,2 or 0-5")
     sp.add_argument("--timeout", type=_seconds, default=10.0,
                     help="seconds before a missing message is a transport fault (default 10)")
@@ -448,8 +448,10 @@ _COMMON_HELP = {
     "seed": "seed of the first episode (episode i uses seed + i)",
     "json": "one JSON document on stdout instead of the table",
     "run": "run id (the world's; every key of the run starts v2x/<run>/)",
-    "listen": "Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    "connect": "Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    "listen": ("Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447, or tls/HOST:PORT for "
+               "mutual TLS with the run's certificates (needs --keys) (repeatable)"),
+    "connect": ("Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 or tls/HOST:PORT "
+                "(repeatable)"),
     "workers": "worker processes",
     "out": "output folder",
     "agents_per_process": "host K agents per process (instead of --processes)",
@@ -952,7 +954,8 @@ def cmd_keys(args) -> int:
         access.write_access(Path(args.out), args.run, groups)
         print(f"wrote the authority key, {len(vehicles)} vehicle keys and certificates and "
               f"{len(groups) + 2} Zenoh identities ({len(groups)} agent processes, the recorder, "
-              f"the relay router) to {args.out}")
+              f"the relay router) with their TLS certificates (and the world router's) to "
+              f"{args.out}")
         return 0
     if args.keys_command == "inspect":
         docs = [security.describe(Path(f)) for f in args.files]
@@ -1363,8 +1366,10 @@ def user_errors() -> tuple[type[BaseException], ...]:
     from v2x_mass.policy import PolicyError
     from v2x_mass.access import AccessError
     from v2x_mass.security import SecurityError
+    from v2x_mass.tls import TlsError
     return (CliError, ConfigError, ScenarioError, FaultSpecError, PolicyError, CheckpointError,
-            FalsifyError, GridError, RecordingError, SecurityError, AccessError, StartError,
+            FalsifyError, GridError, RecordingError, SecurityError, AccessError, TlsError,
+            StartError,
             FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError,
             NotADirectoryError, ConnectionError)
 

@@ -62,6 +62,8 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
     from v2x_mass.access import RECORDER, load_identity
     from v2x_mass.transport import ZenohBus
 
+    if access is not None:
+        access = access.on(listen)
     bus = ZenohBus(listen=listen, connect=connect, mode="router", access=access,
                    identity=access.router_identity() if access and connect else None)
     procs = []
@@ -250,6 +252,8 @@ async def router_main(listen: list[str], connect: list[str], access=None) -> Non
 
     from v2x_mass.transport import ZenohBus
 
+    if access is not None:
+        access = access.on(listen)
     bus = ZenohBus(listen=listen, connect=connect, mode="router", access=access,
                    identity=access.router_identity() if access else None)
     stop = asyncio.Event()

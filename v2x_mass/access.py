@@ -16,7 +16,9 @@ Zenoh's usrpwd authenticates the side that opens a link to the side that accepts
 a relay router cannot tell the world's router by its user name. The world's router has a fixed
 Zenoh id (`world_zid` in access.json) and a relay grants the relay rights to that id; relays
 connect to the world's router (a star), whose id they trust only after it accepted their
-credentials. Mutual TLS (certificate common names) would authenticate both ways: not built.
+credentials. On tls/ links (`v2x_mass.tls`: mutual TLS, a certificate per identity) both sides
+authenticate: a router whose endpoints are all TLS requires the certificate's common name and
+the user name together, and a relay trusts the world's router by its certificate.
 
 The world's session is the router of its host, so its own publications (sensing, episode
 control) are local to it; no client may publish on `world/sense` or `world/control`. Every
@@ -27,16 +29,17 @@ Files (in the keys folder; passwords random, 128 bits, files mode 0600):
     access.json               the run and each agent identity's vehicles (the router's rules)
     zenoh-users.txt           the router's usrpwd dictionary (user:password per line)
     identity-<name>.json      one identity's user name and password (what a client presents)
+    tls-*                     the run's TLS CA and each identity's certificate (`v2x_mass.tls`)
 """
 
 from __future__ import annotations
 
 import json
 import secrets
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
-from . import keyspace
+from . import keyspace, tls
 
 ACCESS_FILE = "access.json"
 USERS_FILE = "zenoh-users.txt"
@@ -60,6 +63,7 @@ class Identity:
 
     user: str
     password: str
+    tls: tls.TlsFiles | None = None     # its certificate, for tls/ endpoints
 
 
 @dataclass(frozen=True)
@@ -71,6 +75,20 @@ class Access:
     folder: Path
     world_zid: str                          # the Zenoh id of the world's router (hex)
     relay: bool = False                     # the rules of a relay router (else the world's)
+    tls: bool = False                       # the router's endpoints are all TLS
+
+    def on(self, listen) -> "Access":
+        """These rules for a router listening on `listen` (all tls/: certificates required)."""
+        return replace(self, tls=tls.all_tls(listen))
+
+    @property
+    def mechanism(self) -> str:
+        """How the router authenticates its clients, in the run's document."""
+        return "zenoh-mtls-usrpwd-acl" if self.tls else "zenoh-usrpwd-acl"
+
+    def tls_files(self) -> tls.TlsFiles | None:
+        """The router's own certificate: the world's, or a relay's."""
+        return tls.files(self.folder, ROUTER if self.relay else tls.WORLD)
 
     @property
     def users_file(self) -> Path:
@@ -96,11 +114,15 @@ class Access:
                   [keyspace.alive(run, keyspace.ANY)]),
             _rule("relay", ["ingress", "egress"], ["put", "liveliness_token"], [everything]),
         ]
-        subjects = [{"id": name, "usernames": [name]} for name in (*self.agents, RECORDER, ROUTER)]
+        # on an all-TLS router a subject is the certificate's common name AND the user name
+        subjects = [{"id": name, "usernames": [name],
+                     **({"cert_common_names": [name]} if self.tls else {})}
+                    for name in (*self.agents, RECORDER, ROUTER)]
         trusted = [ROUTER]
         if self.relay:
             subjects.append({"id": "world-router", "zids": [self.world_zid]})
-            trusted.append("world-router")
+            subjects.append({"id": "world-router-tls", "cert_common_names": [tls.WORLD]})
+            trusted += ["world-router", "world-router-tls"]
         policies = [{"rules": ["read", "deliver", "deliver-alive"],
                      "subjects": [s["id"] for s in subjects]},
                     {"rules": ["relay"], "subjects": trusted}]
@@ -124,7 +146,7 @@ def _rule(rid: str, flows, messages, key_exprs) -> dict:
 
 def write_access(out: Path, run: str, groups: list[list[int]]) -> None:
     """access.json, zenoh-users.txt and an identity file per agent group, the recorder and the
-    relay router, in `out`."""
+    relay router, and their TLS certificates (and the world router's), in `out`."""
     out.mkdir(parents=True, exist_ok=True)
     names = [agent_name(g) for g in groups]
     if len(set(names)) != len(names) or len({v for g in groups for v in g}) != sum(map(len, groups)):
@@ -136,6 +158,7 @@ def write_access(out: Path, run: str, groups: list[list[int]]) -> None:
     _private(out / USERS_FILE, "".join(f"{u}:{p}\n" for u, p in users.items()))
     for u, p in users.items():
         _private(out / f"identity-{u}.json", json.dumps({"user": u, "password": p}))
+    tls.write_tls(out, [*users, tls.WORLD])
 
 
 def _private(path: Path, text: str) -> None:
@@ -171,7 +194,7 @@ def load_identity(folder: Path, name: str) -> Identity:
     p = Path(folder) / f"identity-{name}.json"
     try:
         d = json.loads(p.read_text())
-        return Identity(str(d["user"]), str(d["password"]))
+        return Identity(str(d["user"]), str(d["password"]), tls.files(folder, name))
     except FileNotFoundError:
         raise AccessError(f"{p} not found (no identity {name!r} in {folder}; `keys create "
                           f"--groups` names the agent processes)") from None
@@ -179,9 +202,17 @@ def load_identity(folder: Path, name: str) -> Identity:
         raise AccessError(f"{p}: corrupt identity file") from None
 
 
-def zenoh_auth(config, identity: Identity | None = None, access: Access | None = None) -> None:
+def zenoh_auth(config, identity: Identity | None = None, access: Access | None = None,
+               listen=(), connect=()) -> None:
     """Insert a client's credentials (`identity`) and, for a router, its dictionary and the
-    run's access rules (`access`) into a zenoh.Config."""
+    run's access rules (`access`) into a zenoh.Config; with tls/ endpoints, the certificate
+    (a router's own: `Access.tls_files`; a client's: its identity's)."""
+    if access is not None:
+        tls.zenoh_tls(config, access.tls_files(), listen, connect,
+                      "the relay router" if access.relay else "the world's router")
+    else:
+        tls.zenoh_tls(config, identity.tls if identity is not None else None, listen, connect,
+                      identity.user if identity is not None else "an unauthenticated session")
     auth = {}
     if identity is not None:
         auth.update(user=identity.user, password=identity.password)

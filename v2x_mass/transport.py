@@ -81,7 +81,7 @@ def zenoh_config(listen=(), connect=(), mode: str = "peer", identity=None, acces
     c.insert_json5("scouting/gossip/enabled", "true")
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    zenoh_auth(c, identity, access)
+    zenoh_auth(c, identity, access, listen, connect)
     return c
 
 
