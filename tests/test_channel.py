@@ -79,3 +79,21 @@ def test_crash_and_scopes():
     assert ch.decide(4, 2, "gparam", 9) == 0.0 and ch.decide(4, 2, "gparam", 10) is None
     assert ch.decide(1, 2, "state", 0) is None and ch.decide(1, 2, "gparam", 0) == 0.0
     assert ch.decide(3, 5, "gparam", 0) is None and ch.decide(5, 3, "gparam", 0) == 0.0
+
+
+def test_parsing_is_linear_and_later_entries_override(monkeypatch):
+    """Each entry is parsed once, however many scopes came before a global entry (the parser
+    once re-applied every global entry to every per-link scope so far: 80 KB took 16 s); the
+    last entry that sets a field wins, among the global ones and the scope's own."""
+    calls = []
+    field = channel._field
+    monkeypatch.setattr(channel, "_field", lambda k, v: calls.append(k) or field(k, v))
+    entries = [f"{i}>{i + 1}:drop=0.1,drop=0.2" for i in range(150)]
+    spec = channel.parse(",".join(entries))
+    assert len(calls) == 300 and len(spec.per_link) == 150
+    assert spec.model(0, 1, "state").drop == 0.2 and spec.base.drop == 0.2
+    s = channel.parse("latency=5ms,1>2:drop=0.5,drop=0.1,state:jitter=2ms,1>2:latency=1ms")
+    assert s.model(1, 2, "state") == channel.LinkModel(drop=0.1, latency=("const", 0.001))
+    assert s.model(3, 4, "state") == channel.LinkModel(drop=0.1, latency=("const", 0.005),
+                                                       jitter=0.002)
+    assert s.model(3, 4, "gparam") == channel.LinkModel(drop=0.1, latency=("const", 0.005))

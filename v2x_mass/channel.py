@@ -108,9 +108,10 @@ def _prob(text: str, what: str) -> float:
     return p
 
 
-def _apply(m: LinkModel, key: str, value: str) -> LinkModel:
+def _field(key: str, value: str) -> tuple[str, object]:
+    """One link-model entry -> (LinkModel field, its parsed value)."""
     if key == "drop":
-        return replace(m, drop=_prob(value, "drop"))
+        return "drop", _prob(value, "drop")
     if key == "ge":
         parts = value.split(":")
         if not 2 <= len(parts) <= 4:
@@ -118,14 +119,14 @@ def _apply(m: LinkModel, key: str, value: str) -> LinkModel:
         p, r = _prob(parts[0], "ge p"), _prob(parts[1], "ge r")
         lb = _prob(parts[2], "ge loss in bad") if len(parts) > 2 else 1.0
         lg = _prob(parts[3], "ge loss in good") if len(parts) > 3 else 0.0
-        return replace(m, ge=(p, r, lb, lg))
+        return "ge", (p, r, lb, lg)
     if key == "latency":
         parts = value.split(":")
         if parts[0] == "uniform" and len(parts) == 3:
             a, b = parse_duration(parts[1]), parse_duration(parts[2])
             if b < a:
                 raise FaultSpecError("latency=uniform:A:B needs A <= B")
-            return replace(m, latency=("uniform", a, b))
+            return "latency", ("uniform", a, b)
         if parts[0] == "gamma" and len(parts) == 3:
             try:
                 k = float(parts[1])
@@ -133,26 +134,29 @@ def _apply(m: LinkModel, key: str, value: str) -> LinkModel:
                 raise FaultSpecError(f"gamma shape {parts[1]!r} is not a number") from None
             if not 0 < k < 1e6:                    # also NaN and inf
                 raise FaultSpecError("gamma shape must be a number in (0, 1e6)")
-            return replace(m, latency=("gamma", k, parse_duration(parts[2])))
+            return "latency", ("gamma", k, parse_duration(parts[2]))
         if len(parts) == 1:
-            return replace(m, latency=("const", parse_duration(parts[0])))
+            return "latency", ("const", parse_duration(parts[0]))
         raise FaultSpecError(f"bad latency {value!r}")
     if key == "jitter":
-        return replace(m, jitter=parse_duration(value))
+        return "jitter", parse_duration(value)
     raise FaultSpecError(f"unknown fault key {key!r}")
 
 
 def parse(text: str | None) -> FaultSpec:
-    """Parse a fault spec (see the module docstring); raises FaultSpecError."""
+    """Parse a fault spec (see the module docstring); raises FaultSpecError. Linear in the
+    spec's length: "later entries override earlier ones" is, per link-model field, the last
+    entry that set it among the global entries and the scope's own."""
     text = (text or "").strip()
     if len(text) > MAX_SPEC_CHARS:
         raise FaultSpecError(f"fault spec of {len(text)} characters (at most {MAX_SPEC_CHARS})")
     spec = FaultSpec(text=text)
     if not text:
         return spec
-    base, per_kind, per_link = spec.base, {}, {}
+    glob: dict[str, tuple[int, object]] = {}       # field -> (entry index, value)
+    scoped: dict[object, dict[str, tuple[int, object]]] = {}    # kind or (s, r) -> the same
     deadline, compute, crashes = spec.deadline, spec.compute, {}
-    for entry in (e.strip() for e in text.split(",")):
+    for n, entry in enumerate(e.strip() for e in text.split(",")):
         if not entry:
             continue
         if "=" not in entry:
@@ -174,18 +178,26 @@ def parse(text: str | None) -> FaultSpec:
                 except ValueError:
                     raise FaultSpecError(f"crash=ID@TICK, got {value!r}") from None
             continue
+        name, parsed = _field(key, value)
         if not scope:
-            base = _apply(base, key, value)
-            per_kind = {k: _apply(m, key, value) for k, m in per_kind.items()}
-            per_link = {k: _apply(m, key, value) for k, m in per_link.items()}
+            glob[name] = (n, parsed)
         elif scope in KINDS:
-            per_kind[scope] = _apply(per_kind.get(scope, base), key, value)
+            scoped.setdefault(scope, {})[name] = (n, parsed)
         elif re.match(r"^\d+>\d+$", scope):
             s, r = (int(v) for v in scope.split(">"))
-            per_link[(s, r)] = _apply(per_link.get((s, r), base), key, value)
+            scoped.setdefault((s, r), {})[name] = (n, parsed)
         else:
             raise FaultSpecError(f"unknown scope {scope!r} (use a kind or SENDER>RECEIVER)")
-    return FaultSpec(text, base, per_kind, per_link, deadline, compute, crashes)
+
+    def model(own: dict) -> LinkModel:
+        fields = {}
+        for name in set(glob) | set(own):
+            g, o = glob.get(name, (-1, None)), own.get(name, (-1, None))
+            fields[name] = (o if o[0] > g[0] else g)[1]
+        return LinkModel(**fields)
+    per_kind = {k: model(v) for k, v in scoped.items() if isinstance(k, str)}
+    per_link = {k: model(v) for k, v in scoped.items() if isinstance(k, tuple)}
+    return FaultSpec(text, model({}), per_kind, per_link, deadline, compute, crashes)
 
 
 def _mix(*words: int) -> int:
