@@ -62,6 +62,8 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
         captured, seen = [], set()
         bus.subscribe(v2x_key(run, 3, "state"), lambda k, p: captured.append(p))
         spy.subscribe(v2x_key(run, "**"), lambda k, p: seen.add(p))
+        tokens = []          # the liveliness tokens every subscriber (the world too) is told of
+        spy.watch_liveliness(v2x_key(run, "alive", "*"), lambda k, alive: tokens.append(k))
         try:
             deadline = time.monotonic() + 60.0
             while len(captured) < 5 and time.monotonic() < deadline:
@@ -89,7 +91,10 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
                     sender=5, tick=0, commands=[m.Command(sender=5, tick=0, accel=4.0,
                                                           steering=0.0)])),
             }
-            token = bus.session.liveliness().declare_token(v2x_key(run, "alive", 7))
+            # tokens for another process's vehicle and for one without an agent (a crashed
+            # agent kept "alive"): the router drops both
+            forged_tokens = [bus.session.liveliness().declare_token(v2x_key(run, "alive", v))
+                             for v in (7, 11)]
             for _ in range(10):
                 # vehicle 3's State two ticks ahead (every receiver uses it, so verifies it):
                 # signed by vehicle 0, by a key outside the run, by another run's certificate,
@@ -135,8 +140,10 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
                 await asyncio.sleep(0.02)
             await asyncio.sleep(0.3)
             relay.close()
-            token.undeclare()
+            for t in forged_tokens:
+                t.undeclare()
             assert not set(refused.values()) & seen       # the router dropped every one
+            assert v2x_key(run, "alive", 11) not in tokens and v2x_key(run, "alive", 7) in tokens
         finally:
             bus.close()
             spy.close()
