@@ -26,11 +26,15 @@ def _run(args, timeout=300):
     return subprocess.run(CLI + args, capture_output=True, text=True, timeout=timeout)
 
 
+FLOOD_S = 1.5
+
+
 def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
     """A live run with access control and signed V2V, attacked from outside (no or wrong
     credentials: no session) and from inside (a compromised agent process holding agent-0's
     identity, so vehicles 0-4's keys): whatever the router lets through is rejected and counted
-    by the receivers; the router refuses the rest; the digests equal the unattacked run's."""
+    by the receivers; the router refuses the rest and rate-limits a flood; the digests equal the
+    unattacked run's."""
     from v2x_mass import access
     run, port = "atk", _free_port()
     keys, rogue = tmp_path / "keys", tmp_path / "rogue"
@@ -47,6 +51,8 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
     time.sleep(0.5)
     agents = [subprocess.Popen(CLI + ["spawn", "--run", run, "--connect", ep, "--vehicles", g,
                                       "--keys", str(keys)]) for g in ("0-4", "5-10")]
+
+    sent = {}
 
     async def attack():
         from cryptography.hazmat.primitives import serialization
@@ -105,22 +111,34 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
                                          course=0.0, lane=1, hl_action=1, target_lane=1))
                 tampered = security._enc.encode(security.Signed(env.cert, env.episode, ahead,
                                                                 env.signature))
-                bus.publish(v2x_key(run, 3, "state"), insider.wrap(env.episode, ahead))
-                bus.publish(v2x_key(run, 3, "safe_input"), insider.wrap(env.episode, far))
-                bus.publish(v2x_key(run, 3, "state"), captured[0])              # replay
-                bus.publish(v2x_key(run, 3, "state"), tampered)
-                bus.publish(v2x_key(run, 3, "state"), outsider.wrap(env.episode, ahead))
-                bus.publish(v2x_key(run, 3, "state"), old_run.wrap(env.episode, ahead))
-                bus.publish(v2x_key(run, 3, "state"), env.payload)              # unsigned
-                for key, payload in refused.items():
+                # one key carries at most MAX_KEY_RATE_HZ per session: 2 ms apart, all pass
+                for key, payload in (
+                        (v2x_key(run, 3, "state"), insider.wrap(env.episode, ahead)),
+                        (v2x_key(run, 3, "safe_input"), insider.wrap(env.episode, far)),
+                        (v2x_key(run, 3, "state"), captured[0]),                    # replay
+                        (v2x_key(run, 3, "state"), tampered),
+                        (v2x_key(run, 3, "state"), outsider.wrap(env.episode, ahead)),
+                        (v2x_key(run, 3, "state"), old_run.wrap(env.episode, ahead)),
+                        (v2x_key(run, 3, "state"), env.payload),                    # unsigned
+                        *refused.items()):
                     bus.publish(key, payload)
+                    await asyncio.sleep(0.002)
                 # its own command key, but a command for another process's vehicle (in
                 # whichever episode the run is)
                 for e in range(4):
                     bus.publish(v2x_key(run, "world", "command", 0), insider.wrap(e, m.encode(
                         m.CommandBatch(sender=0, tick=60, episode=e, commands=[m.Command(
                             sender=7, tick=60, accel=4.0, steering=0.0)]))))
+                    await asyncio.sleep(0.002)
                 await asyncio.sleep(0.02)
+            # a flood of garbage on its own vehicle's key: the router lets through at most
+            # MAX_KEY_RATE_HZ a second of it (per session: vehicle 3's own messages still pass)
+            t_flood, flood = time.monotonic(), 0
+            while time.monotonic() - t_flood < FLOOD_S:
+                for _ in range(100):
+                    bus.publish(v2x_key(run, 3, "state"), b"\x00" * 64)
+                flood += 100
+            sent["flood"] = flood
             # a process holding the relay router's credentials may publish anything: the
             # signed world links stop it (and vehicle 0's stolen key does not make it the world)
             relay = ZenohBus(connect=[ep], mode="client",
@@ -158,6 +176,10 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
                    "unsigned", "not-hosted", "not-the-world", "tick-ahead"):
         assert rej.get(reason, 0) > 0, rej
     assert rej.get("replay", 0) + rej.get("stale-seq", 0) > 0, rej
+    # the flood (not an envelope: "unsigned") reached the one process that does not host
+    # vehicle 3 at the router's rate
+    assert sent["flood"] >= 10_000, sent
+    assert rej["unsigned"] <= access.MAX_KEY_RATE_HZ * FLOOD_S * 1.5, (sent, rej)
     assert doc["runtime"]["security"] == "ecdsa-p256"
     assert doc["runtime"]["access"] == "zenoh-usrpwd-acl"
     assert all(e["collisions"] == 0 for e in doc["episodes"])

@@ -42,6 +42,10 @@ from pathlib import Path
 from . import keyspace, tls
 
 ACCESS_FILE = "access.json"
+# what one key may carry into a router: a V2V key has one message per tick, a command key one
+# batch per tick, so 1 kHz is far above any run (a lockstep tick takes milliseconds) and a
+# flood from an admitted identity reaches its receivers at this rate, not at ~10^5 per second
+MAX_KEY_RATE_HZ = 1000.0
 USERS_FILE = "zenoh-users.txt"
 RECORDER = "recorder"
 ROUTER = "router"
@@ -138,6 +142,19 @@ class Access:
         return {"enabled": True, "default_permission": "deny", "rules": rules,
                 "subjects": subjects, "policies": policies}
 
+    def rate_limits(self) -> list:
+        """Zenoh's `downsampling` block: each key a client may publish on, at most
+        MAX_KEY_RATE_HZ messages per second into this router (a rule's budget is shared by the
+        keys it matches, so one rule per key)."""
+        from .messages import V2V_KINDS
+        keys = []
+        for vehicles in self.agents.values():
+            keys += [keyspace.v2v(self.run, v, kind) for v in vehicles for kind in V2V_KINDS]
+            keys += [keyspace.world(self.run, "command", min(vehicles)),
+                     keyspace.world(self.run, "report", min(vehicles))]
+        return [{"id": "per-key-rate", "flows": ["ingress"], "messages": ["put"],
+                 "rules": [{"key_expr": k, "freq": MAX_KEY_RATE_HZ} for k in keys]}]
+
 
 def _rule(rid: str, flows, messages, key_exprs) -> dict:
     return {"id": rid, "permission": "allow", "flows": list(flows), "messages": list(messages),
@@ -222,5 +239,6 @@ def zenoh_auth(config, identity: Identity | None = None, access: Access | None =
         config.insert_json5("transport/auth/usrpwd", json.dumps(auth))
     if access is not None:
         config.insert_json5("access_control", json.dumps(access.acl()))
+        config.insert_json5("downsampling", json.dumps(access.rate_limits()))
         if not access.relay:
             config.insert_json5("id", json.dumps(access.world_zid))
