@@ -18,7 +18,7 @@ import numpy as np
 from v2x_mass import channel as chan
 from v2x_mass import topology
 from v2x_mass.dynamics import DT_S, TICKS_PER_DECISION, TICKS_PER_EPISODE
-from v2x_mass.messages import encode
+from v2x_mass.messages import BUNDLE, ParentInputs, encode
 from v2x_mass.observation import PERCEPTION_M
 from v2x_mass.paper_shield import ProfileError, parse_profile
 from v2x_mass.vehicle import VehicleCore
@@ -154,9 +154,8 @@ class Episode:
                 for msg in published.get(p, ()):
                     core.hear(msg)
             cmd, si, gp = core.resolve()
-            if self.tap is not None:
-                self.tap(f"{i}/safe_input", encode(si))
-                self.tap(f"{i}/gparam", encode(gp))
+            if self.tap is not None:          # as an agent publishes them
+                self.tap(f"{i}/{BUNDLE}", encode(ParentInputs(safe_input=si, gparam=gp)))
             published[i] = (si, gp)
             commands[i] = cmd
             announced[i] = si.next_speed

@@ -51,6 +51,7 @@ def test_the_bounds_are_in_the_json_schema():
     assert state["speed"]["minimum"] == 0.0 and state["speed"]["maximum"] == 100.0
     assert state["lane"]["maximum"] == 5
     assert set(m.V2V_KINDS) == {"state", "safe_input", "gparam"}
+    assert set(m.WIRE_KINDS) == {"state", "parent_inputs"}
 
 
 def test_a_command_batch_with_a_non_finite_command_is_rejected():

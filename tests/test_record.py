@@ -33,7 +33,8 @@ def test_record_then_verify_bit_for_bit(recordings, name):
     p = _run(["replay", str(recordings[name]), "--verify", "--json"])
     doc = json.loads(p.stdout)
     assert p.returncode == 0 and doc["identical"], doc
-    assert doc["messages"] > 10 * 300 * 3 * 6        # 10 episodes of >= 7 CAVs
+    # 10 episodes of >= 7 CAVs, each sending a State and a ParentInputs per tick
+    assert doc["messages"] > 10 * 300 * 2 * 6
 
 
 def test_inspect_counts_and_drops(recordings):

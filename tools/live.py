@@ -66,7 +66,7 @@ class LiveView:
         with self._lock:
             if isinstance(msg, m.State):
                 self.intent[msg.sender] = msg.target_lane
-            if kind in m.V2V_KINDS:
+            if kind in m.KEY_KINDS:
                 c = self.counts.setdefault(msg.sender, {})
                 c[kind] = c.get(kind, 0) + 1
             elif isinstance(msg, m.CommandBatch):

@@ -26,6 +26,7 @@ from v2x_mass.shield import TAU_S
 
 CHUNK_BYTES = 256 * 1024
 KINDS = {"state": m.State, "safe_input": m.SafeInput, "gparam": m.GParam,
+         m.BUNDLE: m.ParentInputs,
          "sense_batch": m.SenseBatch, "command_batch": m.CommandBatch, "episode_start": m.EpisodeStart,
          "ready": m.Ready, "report": m.Report, "episode_end": m.EpisodeEnd,
          "shutdown": m.Shutdown}
@@ -177,7 +178,7 @@ def v2v_messages(records) -> dict[tuple[int, str, int, int], bytes]:
     for key, kind, _, data in records:
         if kind == "episode_start":
             episode += 1
-        if kind in m.V2V_KINDS:
+        if kind in m.KEY_KINDS:
             data = inner_payload(data)
             msg = m.decode(data)
             out[(episode, keyspace.tail(key), msg.tick, msg.seq)] = data
@@ -327,7 +328,7 @@ def export_json(src: str | Path, dst: str | Path) -> int:
             if kind not in KINDS:
                 continue
             data = inner_payload(data)
-            msg = m.decode(data) if kind in m.V2V_KINDS else m.decode_world(data)
+            msg = m.decode(data) if kind in m.KEY_KINDS else m.decode_world(data)
             ch = channels.get(key)
             if ch is None:
                 ch = channels[key] = w.register_channel(key, "json", schemas[kind], {"kind": kind})

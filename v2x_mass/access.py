@@ -42,10 +42,12 @@ from pathlib import Path
 from . import keyspace, tls
 
 ACCESS_FILE = "access.json"
-# what one key may carry into a router: a V2V key has one message per tick, a command key one
-# batch per tick, so 1 kHz is far above any run (a lockstep tick takes milliseconds) and a
-# flood from an admitted identity reaches its receivers at this rate, not at ~10^5 per second
-MAX_KEY_RATE_HZ = 1000.0
+# what one key may carry into a router per session: a V2V key has one message per tick, a
+# command key one batch per tick, and a signed lockstep tick takes more than 0.5 ms even with
+# one vehicle (sensing signed, two hops, a core's tick, a command signed and verified), so
+# 2 kHz is above any run, and a flood from an admitted identity reaches its receivers at this
+# rate, not at ~10^5 per second
+MAX_KEY_RATE_HZ = 2000.0
 USERS_FILE = "zenoh-users.txt"
 RECORDER = "recorder"
 ROUTER = "router"
@@ -146,10 +148,10 @@ class Access:
         """Zenoh's `downsampling` block: each key a client may publish on, at most
         MAX_KEY_RATE_HZ messages per second into this router (a rule's budget is shared by the
         keys it matches, so one rule per key)."""
-        from .messages import V2V_KINDS
+        from .messages import KEY_KINDS
         keys = []
         for vehicles in self.agents.values():
-            keys += [keyspace.v2v(self.run, v, kind) for v in vehicles for kind in V2V_KINDS]
+            keys += [keyspace.v2v(self.run, v, kind) for v in vehicles for kind in KEY_KINDS]
             keys += [keyspace.world(self.run, "command", min(vehicles)),
                      keyspace.world(self.run, "report", min(vehicles))]
         return [{"id": "per-key-rate", "flows": ["ingress"], "messages": ["put"],

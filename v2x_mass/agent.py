@@ -9,8 +9,9 @@ A thin driver of the vehicle core's tick protocol (`vehicle.VehicleCore`), per t
 3. on decision ticks the policy picks a meta-action from the core's own observation;
 4. `core.prepare` -> parents; wait for each live parent's SafeInput and GParam of this tick
    and hand them over the same two ways;
-5. `core.resolve` -> publish SafeInput, GParam; the Command for the world goes out in one
-   `CommandBatch` per process once every co-hosted CAV of the tick has resolved.
+5. `core.resolve` -> publish SafeInput and GParam (in one `ParentInputs` sample); the Command
+   for the world goes out in one `CommandBatch` per process once every co-hosted CAV of the
+   tick has resolved.
 
 Transport is reliable and blocking; a message that never arrives within `timeout_s` is a counted
 transport fault (the sender is then treated as dead: worst case), never a silent hang. Every
@@ -87,12 +88,13 @@ class AgentProcess:
         self._channel_counts: Counter = Counter()
         self._fallbacks: Counter = Counter()
         self._outbox: dict[int, list[m.Command]] = {}     # tick -> resolved commands
-        for kind in m.V2V_KINDS:
+        for kind in m.WIRE_KINDS:
             bus.subscribe(keyspace.v2v(run, keyspace.ANY, kind), self.mail.on_bus)
         bus.subscribe(keyspace.world(run, "control"), self.mail.on_world)
         bus.subscribe(keyspace.world(run, "sense"), self.mail.on_world)
         bus.watch_liveliness(keyspace.alive(run, keyspace.ANY), self.mail.on_liveliness)
-        self._keys = {(vid, kind): keyspace.v2v(run, vid, kind) for vid in vehicles for kind in m.V2V_KINDS}
+        self._keys = {(vid, kind): keyspace.v2v(run, vid, kind)
+                      for vid in vehicles for kind in m.WIRE_KINDS}
         self._command_key = keyspace.world(run, "command", vehicles[0])
         bus.prepare([*self._keys.values(), self._command_key]
                     + [keyspace.world(run, "ready", vid) for vid in vehicles])
@@ -137,7 +139,7 @@ class AgentProcess:
         """Straight into our own mailbox (co-hosted vehicles share a process: no encoding, no
         network hop), and onto the bus (signed when the run is authenticated) only when a
         subscriber in another process matches: nobody else, nothing to encode or sign."""
-        self.mail.store(kind, msg)
+        self.mail.store(msg)
         key = self._keys[(msg.sender, kind)]
         if not self.bus.has_subscribers(key):
             return
@@ -271,8 +273,7 @@ class AgentProcess:
                 if msg is not None:
                     core.hear(msg)
         (accel, steer), si, gp = core.resolve()
-        self._publish_v2v("safe_input", si)
-        self._publish_v2v("gparam", gp)
+        self._publish_v2v(m.BUNDLE, m.ParentInputs(safe_input=si, gparam=gp))
         d = core.diagnostics
         if d.fallback:
             self._fallbacks[d.fallback] += 1

@@ -92,7 +92,7 @@ class Mailbox:
             return
         kind, msg = checked
         k = (kind, msg.sender, msg.tick)
-        if k in self.v2v:
+        if (m.PARENT_KINDS[0] if kind == m.BUNDLE else kind, msg.sender, msg.tick) in self.v2v:
             return self.reject("duplicate", key)
         held = self._held.get(k, ())
         if k in self._wanted or len(held) >= MAX_HELD:     # used, or suspicious: verify now
@@ -113,16 +113,19 @@ class Mailbox:
             self.reject("sender-not-certified", f"{k[0]} of {k[1]}")
             return False
         self._last_seq[(k[0], msg.sender)] = max(msg.seq, self._last_seq.get((k[0], msg.sender), -1))
-        self.store(k[0], msg, received)
+        self.store(msg, received)
         return True
 
     def _claim(self, k: tuple) -> None:
-        """A wait names `k`: verify what is held for it, in arrival order, until one passes;
-        from now on a message for `k` is verified as it arrives."""
-        self._wanted.add(k)
-        for msg, env, received in self._held.pop(k, ()):
-            if self._verify(k, msg, env, received):
-                break
+        """A wait names `k`: verify what is held for it (a parent's SafeInput or GParam: for
+        its bundle), in arrival order, until one passes; from now on a message for `k` is
+        verified as it arrives."""
+        keys = (k, (m.BUNDLE, k[1], k[2])) if k[0] in m.PARENT_KINDS else (k,)
+        for wk in keys:
+            self._wanted.add(wk)
+            for msg, env, received in self._held.pop(wk, ()):
+                if self._verify(wk, msg, env, received):
+                    break
 
     def on_v2v(self, key: str, payload: bytes) -> None:
         """An unsigned V2V message (an unauthenticated run)."""
@@ -133,7 +136,7 @@ class Mailbox:
     def _checked(self, key: str, payload: bytes):
         """(kind, message) if the message passes the cheap checks, else None (rejected)."""
         v2v = keyspace.v2v_parts(key)
-        cls = None if v2v is None else m.V2V_KINDS.get(v2v[1])
+        cls = None if v2v is None else m.KEY_KINDS.get(v2v[1])
         if cls is None:
             return self.reject("bad-key", key)
         sender, kind = v2v
@@ -155,15 +158,18 @@ class Mailbox:
 
     def _accept(self, kind: str, msg) -> None:
         self._last_seq[(kind, msg.sender)] = msg.seq
-        self.store(kind, msg)
+        self.store(msg)
 
-    def store(self, kind: str, msg, received: float | None = None) -> None:
-        """Keep a valid V2V message (a co-hosted vehicle's comes here directly) and wake the
-        waits that named it; `received`: the wall time it physically arrived (default now)."""
-        k = (kind, msg.sender, msg.tick)
-        self.v2v[k] = msg
-        self.received_at[k] = time.time() if received is None else received
-        self._arrived(k)
+    def store(self, msg, received: float | None = None) -> None:
+        """Keep a valid V2V message (a co-hosted vehicle's comes here directly; a bundle as its
+        two messages) and wake the waits that named it; `received`: the wall time it
+        physically arrived (default now)."""
+        at = time.time() if received is None else received
+        for part in m.unbundled(msg):
+            k = (type(part).__struct_config__.tag, part.sender, part.tick)
+            self.v2v[k] = part
+            self.received_at[k] = at
+            self._arrived(k)
 
     def _arrived(self, k: tuple) -> None:
         for pending, fut in self._by_key.pop(k, ()):

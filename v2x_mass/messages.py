@@ -1,7 +1,8 @@
 """The wire schema: every message of a run as msgspec Structs (the schema is the code).
 
 V2V messages (State, SafeInput, GParam) carry sender, tick, sequence number and the virtual time
-at which they were sent. They form one tagged union (tag field "kind", the one name of each
+at which they were sent; on the wire a CAV's SafeInput and GParam of a tick travel together
+(`ParentInputs`). They form one tagged union (tag field "kind", the one name of each
 kind) with a schema version. Every number has a constrained type (`Annotated[..., Meta(...)]`):
 decoding rejects NaN, infinities and out-of-range values, and the bounds are in the JSON schema
 (`msgspec.json.schema(V2VMessage)`). `decode` raises `MessageError(reason)` with reason
@@ -19,9 +20,9 @@ from msgspec import Meta
 
 from .dynamics import A_MAX_MPS2, A_MIN_MPS2, LENGTH_M, MAX_STEERING_RAD, WIDTH_M
 
-SCHEMA_VERSION = 6      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only;
+SCHEMA_VERSION = 7      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only;
                         # 4: EpisodeStart.profile; 5: State.speed_cap (yield commitments);
-                        # 6: SenseBatch.episode, CommandBatch.episode
+                        # 6: SenseBatch.episode, CommandBatch.episode; 7: ParentInputs
 
 # constrained numbers (a bound also rejects NaN; a finite bound rejects inf)
 Count = Annotated[int, Meta(ge=0)]
@@ -78,9 +79,39 @@ class GParam(_V2V, tag="gparam"):
     g: Cosine
 
 
-V2VMessage = Union[State, SafeInput, GParam]
+class ParentInputs(msgspec.Struct, tag_field="kind", tag="parent_inputs", frozen=True,
+                   kw_only=True):
+    """A CAV's SafeInput and GParam of one tick in one sample: what its children always use
+    together, so one publication, one signature and one hop instead of two. The wire carries
+    it; the vehicle cores and the channel still see (and drop, delay) two messages."""
+
+    v: int = SCHEMA_VERSION
+    safe_input: SafeInput
+    gparam: GParam
+
+    @property
+    def sender(self) -> int:
+        return self.safe_input.sender
+
+    @property
+    def tick(self) -> int:
+        return self.safe_input.tick
+
+    @property
+    def seq(self) -> int:
+        return self.safe_input.seq
+
+    @property
+    def send_time(self) -> float:
+        return self.safe_input.send_time
+
+
+V2VMessage = Union[State, SafeInput, GParam, ParentInputs]
 V2V_KINDS = {cls.__struct_config__.tag: cls for cls in (State, SafeInput, GParam)}   # tag -> type
 PARENT_KINDS = (SafeInput.__struct_config__.tag, GParam.__struct_config__.tag)   # what parents send
+BUNDLE = ParentInputs.__struct_config__.tag
+WIRE_KINDS = {"state": State, BUNDLE: ParentInputs}     # what an agent publishes, per vehicle
+KEY_KINDS = {**V2V_KINDS, **WIRE_KINDS}                 # what a V2V key may carry
 _encoder = msgspec.msgpack.Encoder()
 _decoder = msgspec.msgpack.Decoder(V2VMessage)
 
@@ -115,7 +146,19 @@ def _decode_with(decoder, data: bytes):
 
 def decode(data: bytes) -> V2VMessage:
     """Bytes -> validated message; raises MessageError with a counter reason."""
-    return _decode_with(_decoder, data)
+    msg = _decode_with(_decoder, data)
+    if isinstance(msg, ParentInputs):
+        si, gp = msg.safe_input, msg.gparam
+        if si.v != SCHEMA_VERSION or gp.v != SCHEMA_VERSION:
+            raise MessageError("version", f"a bundle of schemas {si.v}, {gp.v}")
+        if si.sender != gp.sender or si.tick != gp.tick:
+            raise MessageError("schema", "a bundle of two senders or ticks")
+    return msg
+
+
+def unbundled(msg) -> tuple:
+    """The core's messages in a wire message (a ParentInputs carries two)."""
+    return (msg.safe_input, msg.gparam) if isinstance(msg, ParentInputs) else (msg,)
 
 
 # -- world links: sense, command, episode control ------------------------------------------------
