@@ -83,8 +83,10 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
             def near(payload: bytes) -> int:
                 """Two ticks after the captured State's: verified when the receivers use it."""
                 return m.decode(security._dec_signed.decode(payload).payload).tick + 2
-            far = m.encode(m.SafeInput(sender=3, tick=10**6, seq=10**9, send_time=1.0,
-                                       accel=6.0, next_speed=40.0, steering=0.0))
+            far = m.encode(m.ParentInputs(   # a parent's inputs from far ahead
+                safe_input=m.SafeInput(sender=3, tick=10**6, seq=10**9, send_time=1.0,
+                                       accel=6.0, next_speed=40.0, steering=0.0),
+                gparam=m.GParam(sender=3, tick=10**6, seq=10**9 + 1, send_time=1.0, g=1.0)))
             # what the router must refuse: another process's vehicles, the world's keys
             refused = {
                 v2x_key(run, 5, "safe_input"): insider.wrap(0, m.encode(m.SafeInput(
@@ -104,7 +106,7 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
             for _ in range(10):
                 # vehicle 3's State two ticks ahead (every receiver uses it, so verifies it):
                 # signed by vehicle 0, by a key outside the run, by another run's certificate,
-                # and vehicle 3's signature over other content; a SafeInput from far ahead
+                # and vehicle 3's signature over other content; a ParentInputs from far ahead
                 env = security._dec_signed.decode(captured[-1])
                 ahead = m.encode(m.State(sender=3, tick=near(captured[-1]), seq=10**9,
                                          send_time=1.0, x=1.0, y=0.0, heading=0.0, speed=20.0,
@@ -114,7 +116,7 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
                 # one key carries at most MAX_KEY_RATE_HZ per session: 2 ms apart, all pass
                 for key, payload in (
                         (v2x_key(run, 3, "state"), insider.wrap(env.episode, ahead)),
-                        (v2x_key(run, 3, "safe_input"), insider.wrap(env.episode, far)),
+                        (v2x_key(run, 3, m.BUNDLE), insider.wrap(env.episode, far)),
                         (v2x_key(run, 3, "state"), captured[0]),                    # replay
                         (v2x_key(run, 3, "state"), tampered),
                         (v2x_key(run, 3, "state"), outsider.wrap(env.episode, ahead)),
@@ -346,19 +348,28 @@ def test_cheap_checks_come_before_the_signature_and_bad_certificates_are_remembe
     mail.on_bus(v2x_key("r", 2, "state"), security._enc.encode(
         security.Signed(forged.cert, 0, forged.payload, b"\x00" * 64)))
     assert mail.rejected["bad-signature"] == 1 and ("state", 2, 51) not in mail.v2v
-    far = m.encode(m.State(sender=2, tick=60, seq=4, send_time=4.0, x=1.0, y=0.0, heading=0.0,
-                           speed=20.0, course=0.0, lane=1, hl_action=1, target_lane=1))
+    far = m.encode(m.State(sender=2, tick=10**6, seq=4, send_time=4.0, x=1.0, y=0.0,
+                           heading=0.0, speed=20.0, course=0.0, lane=1, hl_action=1,
+                           target_lane=1))
     mail.on_bus(v2x_key("r", 2, "state"), signer.wrap(0, far))
     assert mail.rejected["tick-ahead"] == 1 and not mail._held
     # more than MAX_HELD unverified messages for one key: the rest are verified on arrival
     from v2x_mass.mailbox import MAX_HELD
-    si = m.encode(m.SafeInput(sender=2, tick=52, seq=9, send_time=1.0, accel=1.0,
-                              next_speed=20.0, steering=0.0))
-    bad = security._dec_signed.decode(signer.wrap(0, si))
+    bundle = m.ParentInputs(
+        safe_input=m.SafeInput(sender=2, tick=52, seq=9, send_time=1.0, accel=1.0,
+                               next_speed=20.0, steering=0.0),
+        gparam=m.GParam(sender=2, tick=52, seq=10, send_time=1.0, g=1.0))
+    bad = security._dec_signed.decode(signer.wrap(0, m.encode(bundle)))
     for _ in range(MAX_HELD + 3):
-        mail.on_bus(v2x_key("r", 2, "safe_input"), security._enc.encode(
+        mail.on_bus(v2x_key("r", 2, m.BUNDLE), security._enc.encode(
             security.Signed(bad.cert, 0, bad.payload, b"\x00" * 64)))
-    assert len(mail._held[("safe_input", 2, 52)]) == MAX_HELD
+    assert len(mail._held[(m.BUNDLE, 2, 52)]) == MAX_HELD
     assert mail.rejected["bad-signature"] == 1 + 3
-    mail.on_bus(v2x_key("r", 2, "safe_input"), signer.wrap(0, si))     # the real one, at once
-    assert ("safe_input", 2, 52) in mail.v2v
+    # a wait for the parent's GParam claims its bundle: the held forgeries fail, the real one
+    # (verified as it arrives) hands the core both messages
+    real = signer.wrap(0, m.encode(bundle))
+    assert not asyncio.run(mail.wait_messages([("gparam", 2, 52)], 0.05))
+    assert mail.rejected["bad-signature"] == 1 + 3 + MAX_HELD
+    mail.on_bus(v2x_key("r", 2, m.BUNDLE), real)
+    assert mail.v2v[("safe_input", 2, 52)] == bundle.safe_input
+    assert mail.v2v[("gparam", 2, 52)] == bundle.gparam

@@ -216,6 +216,67 @@ def bench_runtime(episodes: int = 3, probe_rounds: int = 300) -> dict:
     return out
 
 
+def concurrent_runs(counts=(2, 4, 8), seed_base: int = 0) -> dict:
+    """`n` lockstep runs at once on one router, for each n in `counts`: distinct run ids, each
+    a world process (`v2x-mass world`, a router of its own linked to the shared one) and two
+    agent processes (6 + 5 CAVs) that are clients of the shared router (`v2x-mass router`), so
+    every V2V message of every run crosses it; plain (`--insecure`: one open router serves
+    every run; the access rules and signatures are one run's). Tick latency p50 / p99 (median
+    over the runs) and the episode's wall time per n; every run's digest against the in-process
+    runner's."""
+    import json as _json
+    import os
+    import subprocess
+    import sys
+
+    from simulator.runner import EpisodeConfig, run_episode
+    from simulator.scenario import generate
+    from tools.run import free_port
+    from v2x_mass.policy import RulePolicy
+
+    cli = [sys.executable, "-m", "tools.cli"]
+    seeds = [s for s in range(seed_base, seed_base + 2000) if len(generate("dense", s)) == 11]
+    config = EpisodeConfig(shield="mass")
+    reference = {s: run_episode(s, config, RulePolicy()).digest for s in seeds[:max(counts)]}
+    out = {"layout": "2 agent processes per run, one shared router", "policy": "rule"}
+    central = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen(cli + ["router", "--listen", central, "--insecure"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)
+        for n in counts:
+            worlds, agents = [], []
+            for k in range(n):
+                run = f"{os.urandom(3).hex()}c{n}x{k}"
+                worlds.append(subprocess.Popen(
+                    cli + ["world", "--run", run, "--listen", f"tcp/127.0.0.1:{free_port()}",
+                           "--connect", central, "--vehicles", "0-10", "--seed",
+                           str(seeds[k]), "--policy", "rule", "--insecure",
+                           "--json", "--allow-degraded"],
+                    stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True))
+                agents += [subprocess.Popen(
+                    cli + ["spawn", "--run", run, "--connect", central, "--vehicles", g,
+                           "--insecure"],
+                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                    for g in ("0-5", "6-10")]
+            docs = [_json.loads(w.communicate(timeout=1800)[0]) for w in worlds]
+            for a in agents:
+                a.wait(timeout=60)
+            rts = [d["runtime"] for d in docs]
+            out[f"runs_{n}"] = {
+                "tick_latency_p50_ms": float(np.median([r["tick_latency_p50_ms"] for r in rts])),
+                "tick_latency_p99_ms": float(np.median([r["tick_latency_p99_ms"] for r in rts])),
+                "episode_s": float(np.median([r["wall_s"] for r in rts])),
+                "transport_faults": sum(r["transport_faults"] for r in rts),
+                "rejected": sum(sum(r["rejected"].values()) for r in rts),
+                "digests_equal": all(d["episodes"][0]["digest"] == reference[seeds[k]]
+                                     for k, d in enumerate(docs))}
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+    return out
+
+
 def bench_seek(hours: float = 1.0, seeks: int = 50, path: str = "runs/bench-seek.mcap") -> dict:
     """Seek latency in a recording of `hours` of virtual time. The recording is made in-process
     (and reused when it exists): dense episodes (MASS, random policy, seeds 0, 1, ...), every

@@ -15,6 +15,7 @@ from collections import Counter
 
 from . import keyspace
 from . import messages as m
+from .dynamics import TICKS_PER_EPISODE
 from .security import TICK_WINDOW
 
 log = logging.getLogger("v2x_mass.mailbox")
@@ -150,7 +151,7 @@ class Mailbox:
             return self.reject("sender-mismatch", key)
         if self.verifier is not None and msg.tick < self.tick - TICK_WINDOW:
             return self.reject("replay", key)
-        if msg.tick > self.tick + TICK_WINDOW:    # the world has not sensed anywhere near it
+        if msg.tick > self.tick + TICKS_PER_EPISODE:    # beyond any lag of this process
             return self.reject("tick-ahead", key)
         if msg.seq <= self._last_seq.get((kind, sender), -1):
             return self.reject("stale-seq", key)
