@@ -136,7 +136,8 @@ def latency_by_depth(latencies_ms: list[float], depths: list[int]) -> dict:
             "ticks": n}
 
 
-def bench_runtime(episodes: int = 3, probe_rounds: int = 300) -> dict:
+def bench_runtime(episodes: int = 3, probe_rounds: int = 300,
+                  concurrent=(1, 2, 4, 8)) -> dict:
     """11 agents. Real-time mode (15 Hz wall-clock ticks): tick resolution latency, from the
     tick's start until every CAV's safe input is published (`tick_latency_*`), and until every
     command is in at the world (`command_latency_*`, one transport leg more), over `episodes`
@@ -148,8 +149,8 @@ def bench_runtime(episodes: int = 3, probe_rounds: int = 300) -> dict:
     wall time against the in-process runner, same seeds, and (one process per agent) tick
     latency per depth of the interaction topology with the fitted cost per hop. Beside them,
     in the same run, the relay-chain probe (`tools.chain`: a token through 11 processes, no
-    work), and the figures as ratios to it. Also the cost of one signature and one
-    verification."""
+    work), and the figures as ratios to it; `concurrent`: how many lockstep runs at once on
+    one router (`concurrent_runs`). Also the cost of one signature and one verification."""
     from simulator.runner import EpisodeConfig, run_episode
     from simulator.scenario import generate
     from tools import run as rt
@@ -213,6 +214,8 @@ def bench_runtime(episodes: int = 3, probe_rounds: int = 300) -> dict:
                                   / probe["chain_p99_ms"]),
         "lockstep_ms_per_hop": (out["lockstep_process_per_agent"]["by_depth"]["ms_per_hop"]
                                 / probe["per_hop_p50_ms"])}
+    if concurrent:
+        out["concurrent"] = concurrent_runs(concurrent)
     return out
 
 

@@ -417,11 +417,19 @@ def build_parser() -> argparse.ArgumentParser:
     br = bsub.add_parser("runtime", help="11 agents: real-time tick latency, lockstep episode time",
                          description="11 agents over loopback Zenoh. Real-time tick latency "
                          "(tick start -> every safe input published; -> every command in at the "
-                         "world) with the agents in 1, 2 and 11 processes, each with and without "
-                         "signed messages; lockstep episode time against the in-process runner. "
-                         "About 20 s of wall time per real-time episode.")
+                         "world) with the agents in 1, 2 and 11 processes, plain, signed and "
+                         "signed with the router's access rules; lockstep episode time against "
+                         "the in-process runner, and tick latency per topology depth; the "
+                         "relay-chain probe (a token through 11 processes) in the same run, and "
+                         "the figures as ratios to it; concurrent runs on one router. About 20 s "
+                         "of wall time per real-time episode; 10-15 minutes in all. Set "
+                         "V2X_MASS_PROFILE=DIR to have every agent process write a cProfile "
+                         "(DIR/agent-<first vehicle>.prof).")
     br.add_argument("--episodes", type=_positive, default=3,
                     help="real-time episodes per 1- and 2-process layout (default 3)")
+    br.add_argument("--concurrent", default="1,2,4,8", metavar="N,N,...",
+                    help="numbers of lockstep runs at once on one shared router (2 agent "
+                         "processes each); '' skips them (default 1,2,4,8)")
     br.add_argument("--json", action="store_true")
     bk = bsub.add_parser("seek", help="seek latency in a long MCAP recording")
     bk.add_argument("--hours", type=float, default=1.0)
@@ -653,7 +661,7 @@ def cmd_bench(args) -> int:
     elif args.bench == "seek":
         result = bench.bench_seek(args.hours)
     elif args.bench == "runtime":
-        result = bench.bench_runtime(args.episodes)
+        result = bench.bench_runtime(args.episodes, concurrent=_counts(args.concurrent))
     elif args.bench == "mutants":
         from tools import mutants
 
@@ -751,6 +759,17 @@ def cmd_falsify(args) -> int:
                   f"robustness {r['worst_robustness']:.4f}, {r['scenarios_per_s']} scenarios/s; "
                   f"wrote {', '.join(r['files'])}")
     return 3 if found else 0
+
+
+def _counts(text: str) -> tuple[int, ...]:
+    """'1,2,4,8' -> (1, 2, 4, 8); '' -> ()."""
+    try:
+        out = tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise CliError(f"bad --concurrent {text!r}: give e.g. 1,2,4,8") from None
+    if any(not 1 <= n <= 16 for n in out):
+        raise CliError(f"--concurrent {text!r}: each count from 1 to 16")
+    return out
 
 
 def _access(args):
