@@ -1,7 +1,7 @@
 """The key space of a run (DESIGN §7): every key is built and parsed here, nowhere else.
 
-    v2x/<run>/<vehicle>/<kind>                V2V; kind: a V2V struct tag (state, safe_input,
-                                              gparam)
+    v2x/<run>/<vehicle>/<kind>                V2V; kind: a wire struct tag (state,
+                                              parent_inputs; safe_input, gparam accepted)
     v2x/<run>/world/sense                     the world's SenseBatch of a tick
     v2x/<run>/world/control                   episode control (start, end, shutdown)
     v2x/<run>/world/<command|ready|report>/<sender>
@@ -9,6 +9,8 @@
 """
 
 from __future__ import annotations
+
+from functools import lru_cache
 
 ROOT = "v2x"
 WORLD = "world"
@@ -51,6 +53,7 @@ def area(k: str) -> str:
     return tail(k).split("/", 1)[0]
 
 
+@lru_cache(maxsize=4096)       # a run has a few keys per vehicle, each seen every tick
 def v2v_parts(k: str) -> tuple[int, str] | None:
     """(sender, kind) of a V2V key, or None if `k` is not one (the kind is not checked)."""
     parts = k.split("/")
