@@ -152,3 +152,44 @@ def test_run_across_two_namespaces(two_hosts, tmp_path):
     assert doc["runtime"]["transport_faults"] == 0
     assert doc["runtime"]["security"] == "ecdsa-p256" and doc["runtime"]["rejected"] == {}
     assert doc["runtime"]["access"] == "zenoh-mtls-usrpwd-acl"
+
+
+def test_losing_the_relay_router_is_reported(two_hosts, tmp_path):
+    """The relay router of host B dies mid-run: B's agents stop within seconds with one line
+    (exit 4: they lost their world), and the world reports a degraded run (exit 3: vehicles
+    without commands), never made-up episodes with exit 0."""
+    a, b = ADDR
+    keys = tmp_path / "keys"
+    made = subprocess.run(CLI + ["keys", "create", "--out", str(keys), "--run", "mr",
+                                 "--vehicles", "0-8", "--groups", "0-3;4-8"],
+                          capture_output=True, text=True, timeout=60)
+    assert made.returncode == 0, made.stderr
+    world = _in(NS[0], "world", "--run", "mr", "--listen", f"tls/{a}:7473", "--vehicles", "0-8",
+                "--seed", "3", "--episodes", "20", "--keys", str(keys), "--timeout", "3",
+                "--json", stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    router = _in(NS[1], "router", "--listen", f"tls/{b}:7474", "--connect", f"tls/{a}:7473",
+                 "--keys", str(keys), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(1.0)
+    near = _in(NS[0], "spawn", "--run", "mr", "--connect", f"tls/{a}:7473", "--vehicles", "0-3",
+               "--keys", str(keys), stderr=subprocess.PIPE, text=True)
+    far = _in(NS[1], "spawn", "--run", "mr", "--connect", f"tls/{b}:7474", "--vehicles", "4-8",
+              "--keys", str(keys), stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(8.0)                        # the run is under way
+        assert world.poll() is None and far.poll() is None
+        router.kill()
+        t0 = time.monotonic()
+        far_err = far.communicate(timeout=60)[1]
+        assert far.returncode == 4, far_err[-2000:]
+        assert time.monotonic() - t0 < 30
+        assert "lost the world" in far_err.strip().splitlines()[-1]
+        out, err = world.communicate(timeout=300)
+        assert world.returncode == 3, err[-2000:]
+        assert "degraded run:" in err
+        doc = json.loads(out)
+        assert doc["runtime"]["dead_vehicle_ticks"] > 0 and doc["runtime"]["degraded"]
+        assert near.wait(timeout=30) == 0
+    finally:
+        for p in (router, near, far, world):
+            if p.poll() is None:
+                p.kill()
