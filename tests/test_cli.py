@@ -142,10 +142,16 @@ def test_record_without_a_router_stops_on_ctrl_c_and_writes_nothing(tmp_path):
     import signal
     import time
     out = tmp_path / "r.mcap"
+    from pathlib import Path
     p = subprocess.Popen(CLI + ["record", "--run", "x", "--connect", "tcp/127.0.0.1:1", "--insecure",
                                 str(out)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(1.5)
+    # Ctrl-C once it is retrying the connection: Zenoh's threads are up (a loaded machine may
+    # take seconds to get there; a Ctrl-C during the imports is another matter)
+    deadline = time.monotonic() + 60.0
+    while len(list(Path(f"/proc/{p.pid}/task").glob("*"))) < 3 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.0)
     t0 = time.monotonic()
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=20)

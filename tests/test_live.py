@@ -65,8 +65,11 @@ async def _watch(port: int, deadline: float) -> dict:
 
 def test_a_live_run_streams_ticks_to_a_websocket_client():
     port = _free_port()
+    # episodes enough to be still running when the client has seen it all, even on a loaded
+    # machine: the Ctrl-C below must interrupt a live run
     run = subprocess.Popen(CLI + ["run", "--live", str(port), "--mode", "realtime", "--processes",
-                                  "1", "--policy", "rule", "--seed", "3", "--json"],
+                                  "1", "--policy", "rule", "--seed", "3", "--episodes", "6",
+                                  "--json"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         got = asyncio.run(_watch(port, time.monotonic() + 60.0))
