@@ -146,15 +146,28 @@ def test_record_without_a_router_stops_on_ctrl_c_and_writes_nothing(tmp_path):
     p = subprocess.Popen(CLI + ["record", "--run", "x", "--connect", "tcp/127.0.0.1:1", "--insecure",
                                 str(out)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    # Ctrl-C once it is retrying the connection: Zenoh's threads are up (a loaded machine may
-    # take seconds to get there; a Ctrl-C during the imports is another matter)
+    # Ctrl-C once it is retrying the connection: Zenoh's runtime threads (app-*, net-*) are up
+    # (a loaded machine may take seconds to get there; a Ctrl-C during the imports is another
+    # matter)
+    def zenoh_started() -> bool:
+        names = []
+        for t in Path(f"/proc/{p.pid}/task").glob("*/comm"):
+            try:
+                names.append(t.read_text())
+            except OSError:
+                pass
+        return any(n.startswith(("app-", "net-")) for n in names)
     deadline = time.monotonic() + 60.0
-    while len(list(Path(f"/proc/{p.pid}/task").glob("*"))) < 3 and time.monotonic() < deadline:
+    while not zenoh_started() and time.monotonic() < deadline:
         time.sleep(0.1)
-    time.sleep(1.0)
+    time.sleep(0.5)
     t0 = time.monotonic()
     p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=20)
+    try:
+        _, err = p.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        pytest.fail(f"no exit 20 s after Ctrl-C; stderr: {p.communicate()[1][-2000:]}")
     assert time.monotonic() - t0 < 3.0
     assert p.returncode == 130 and err.strip() == "v2x-mass: interrupted", err
     assert not out.exists()
