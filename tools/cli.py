@@ -7,7 +7,6 @@ import json
 import sys
 import time
 
-from v2x_mass.observation import PERCEPTION_M
 
 
 class CliError(Exception):
@@ -119,6 +118,7 @@ def _profile(args) -> str:
 def _add_awareness_args(p: argparse.ArgumentParser) -> None:
     """What a CAV can know: its sensors' range and the V2V channel (shield and policy alike);
     and which shields it runs (--profile)."""
+    from v2x_mass.observation import PERCEPTION_M
     _add_profile_arg(p)
     p.add_argument("--faults", default="", metavar="SPEC",
                    help="V2V fault spec, e.g. 'drop=0.2,latency=10ms,jitter=5ms' or 'ge=0.05:0.5' "
@@ -132,6 +132,7 @@ def _add_awareness_args(p: argparse.ArgumentParser) -> None:
 def _awareness(args):
     """(FaultSpec, sensing range [m]) from --faults and --sensing-range, validated."""
     from v2x_mass import channel
+    from v2x_mass.observation import PERCEPTION_M
     try:
         faults = channel.parse(getattr(args, "faults", ""))
     except channel.FaultSpecError as e:
@@ -1251,6 +1252,7 @@ def cmd_faults(args) -> int:
     checks = []
     for r in rows[: args.distributed]:
         from simulator.runner import EpisodeConfig
+        from v2x_mass.observation import PERCEPTION_M
         config = EpisodeConfig(traffic=r.get("traffic", "dense"), shield=shield,
                                faults=channel.parse(r["faults"]),
                                sensing_range=float(r.get("sensing", PERCEPTION_M)),
@@ -1403,10 +1405,10 @@ def _on_sigterm(signum, frame):
 
 def main(argv=None) -> int:
     import signal
-    ap = build_parser()
     if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
         signal.signal(signal.SIGTERM, _on_sigterm)
     try:
+        ap = build_parser()           # inside: a Ctrl-C while it imports is an interruption
         args = ap.parse_args(argv)
         if args.command is None:
             ap.print_help()
