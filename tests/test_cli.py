@@ -143,9 +143,12 @@ def test_record_without_a_router_stops_on_ctrl_c_and_writes_nothing(tmp_path):
     import time
     out = tmp_path / "r.mcap"
     from pathlib import Path
+    # SIGINT as a terminal's Ctrl-C delivers it (a test run started in the background inherits
+    # SIGINT ignored, and so would the child)
     p = subprocess.Popen(CLI + ["record", "--run", "x", "--connect", "tcp/127.0.0.1:1", "--insecure",
                                 str(out)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     # Ctrl-C once it is retrying the connection: Zenoh's runtime threads (app-*, net-*) are up
     # (a loaded machine may take seconds to get there; a Ctrl-C during the imports is another
     # matter)

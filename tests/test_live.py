@@ -70,6 +70,9 @@ def test_a_live_run_streams_ticks_to_a_websocket_client():
     run = subprocess.Popen(CLI + ["run", "--live", str(port), "--mode", "realtime", "--processes",
                                   "1", "--policy", "rule", "--seed", "3", "--episodes", "6",
                                   "--json"],
+                           # Ctrl-C as a terminal delivers it (a test run started in the
+                           # background inherits SIGINT ignored, and so would the child)
+                           preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         got = asyncio.run(_watch(port, time.monotonic() + 60.0))
