@@ -99,6 +99,12 @@ def mean_joint_gap(n_episodes: int = 2, seed: int = 700) -> dict:
             "max_decentralised_violation": float(np.max(viol)) if viol else 0.0}
 
 
+def eleven_cav_seeds(n: int) -> list[int]:
+    """The first `n` seeds whose dense scenario has 11 CAVs (the runtime benchmarks' seeds)."""
+    from simulator.scenario import generate
+    return [s for s in range(2000) if len(generate("dense", s)) == 11][:n]
+
+
 def topology_depths(seeds: list[int], config) -> list[int]:
     """Every tick's depth of the interaction topology (the longest chain of parents, in
     vehicles: 1 when no CAV waits for another), from the in-process runner with the rule policy
@@ -152,12 +158,11 @@ def bench_runtime(episodes: int = 3, probe_rounds: int = 300,
     work), and the figures as ratios to it; `concurrent`: how many lockstep runs at once on
     one router (`concurrent_runs`). Also the cost of one signature and one verification."""
     from simulator.runner import EpisodeConfig, run_episode
-    from simulator.scenario import generate
     from tools import run as rt
     from tools.chain import chain_probe
     from v2x_mass.policy import RulePolicy
 
-    seeds = [s for s in range(2000) if len(generate("dense", s)) == 11][:episodes]
+    seeds = eleven_cav_seeds(episodes)
     config = EpisodeConfig(shield="mass")
     out = {"agents": 11, "episodes": episodes, "policy": "rule", "ticks_per_episode": 300}
     out["probe"] = chain_probe(11, probe_rounds)
@@ -185,6 +190,7 @@ def bench_runtime(episodes: int = 3, probe_rounds: int = 300,
             r = once(processes, True, secure, run_seeds, access_control)
             out[f"realtime_{label}{suffix}"] = {"episodes": len(run_seeds),
                                                 **{k: r[k] for k in keep}}
+    depths = topology_depths(seeds, config)      # the same ticks in every lockstep run
     for label, processes, _ in layouts[::2]:
         for suffix, secure in (("", False), ("_secure", True)):
             r = once(processes, False, secure, seeds, per_tick=True)
@@ -193,8 +199,7 @@ def bench_runtime(episodes: int = 3, probe_rounds: int = 300,
                    "tick_latency_p50_ms": r["tick_latency_p50_ms"],
                    "tick_latency_p99_ms": r["tick_latency_p99_ms"]}
             if processes > 1:
-                row["by_depth"] = latency_by_depth(r["tick_latency_ms"],
-                                                   topology_depths(seeds, config))
+                row["by_depth"] = latency_by_depth(r["tick_latency_ms"], depths)
             out[f"lockstep_{label}{suffix}"] = row
     out.update(crypto_costs())
     for k in ("tick_latency_p50_ms", "tick_latency_p99_ms", "command_latency_p99_ms"):
@@ -219,7 +224,7 @@ def bench_runtime(episodes: int = 3, probe_rounds: int = 300,
     return out
 
 
-def concurrent_runs(counts=(2, 4, 8), seed_base: int = 0) -> dict:
+def concurrent_runs(counts=(1, 2, 4, 8)) -> dict:
     """`n` lockstep runs at once on one router, for each n in `counts`: distinct run ids, each
     a world process (`v2x-mass world`, a router of its own linked to the shared one) and two
     agent processes (6 + 5 CAVs) that are clients of the shared router (`v2x-mass router`), so
@@ -233,14 +238,13 @@ def concurrent_runs(counts=(2, 4, 8), seed_base: int = 0) -> dict:
     import sys
 
     from simulator.runner import EpisodeConfig, run_episode
-    from simulator.scenario import generate
     from tools.run import free_port
     from v2x_mass.policy import RulePolicy
 
     cli = [sys.executable, "-m", "tools.cli"]
-    seeds = [s for s in range(seed_base, seed_base + 2000) if len(generate("dense", s)) == 11]
+    seeds = eleven_cav_seeds(max(counts))
     config = EpisodeConfig(shield="mass")
-    reference = {s: run_episode(s, config, RulePolicy()).digest for s in seeds[:max(counts)]}
+    reference = {s: run_episode(s, config, RulePolicy()).digest for s in seeds}
     out = {"layout": "2 agent processes per run, one shared router", "policy": "rule"}
     central = f"tcp/127.0.0.1:{free_port()}"
     router = subprocess.Popen(cli + ["router", "--listen", central, "--insecure"],
