@@ -55,18 +55,19 @@ def rear_on(lanes: frozenset[int], x: float, others) -> tuple[float | None, floa
 def hdv_command(targets: control.Targets, x: float, y: float, heading: float, speed: float,
                 lane: int, target_speed: float, others) -> tuple[control.Targets, float, float]:
     """(targets, acceleration, steering) of one HDV this tick; `others` as in `front_on`."""
-    if lane == roadmap.MERGE_LANE and targets.lane == lane:
-        gap_r, v_r = rear_on(roadmap.DOWNSTREAM[1], x, others)
-        gap_f, v_f = front_on(roadmap.DOWNSTREAM[1], x, others)
+    main = roadmap.main_merge_lane_of(lane)
+    if roadmap.is_merge_lane(lane) and targets.lane == lane:
+        gap_r, v_r = rear_on(roadmap.DOWNSTREAM[main], x, others)
+        gap_f, v_f = front_on(roadmap.DOWNSTREAM[main], x, others)
         ok_rear = gap_r is None or idm_acceleration(v_r, 30.0, gap_r, speed) >= -MAX_BRAKING_IMPOSED
         ok_front = gap_f is None or gap_f > DISTANCE_WANTED_M
-        if ok_rear and ok_front and roadmap.is_reachable_from(1, x, y):
-            targets = control.Targets(1, targets.speed)
+        if ok_rear and ok_front and roadmap.is_reachable_from(main, x, y):
+            targets = control.Targets(main, targets.speed)
     targets = control.Targets(control.follow_road(targets.lane, x), targets.speed)
     front_lanes = roadmap.DOWNSTREAM[lane] | roadmap.DOWNSTREAM[targets.lane]
     gap, v_front = front_on(front_lanes, x, others)
-    if lane == roadmap.MERGE_LANE and targets.lane == lane:
-        gap_o = roadmap.OBSTACLE_X_M - x
+    if roadmap.is_merge_lane(lane) and targets.lane == lane:
+        gap_o = roadmap.obstacle_x_m(lane) - x
         if gap_o > 0 and (gap is None or gap_o < gap):
             gap, v_front = gap_o, 0.0
     a = idm_acceleration(speed, target_speed, gap, v_front)

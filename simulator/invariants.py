@@ -25,6 +25,7 @@ import math
 import numpy as np
 
 from v2x_mass import roadmap
+from v2x_mass.geometry import pairs_within_x
 from v2x_mass.dynamics import A_MIN_MPS2, DT_S, LENGTH_M, WIDTH_M
 from v2x_mass.shield import OBSTACLE_PASS_GAP_M, STANDSTILL_GAP_M, TAU_S
 
@@ -32,7 +33,6 @@ BRAKE_STEP_MPS = -A_MIN_MPS2 * DT_S      # speed lost per tick braking at the ma
 LOOKAHEAD_M = 120.0                      # beyond this a front can never bind (stopping 36 m)
 RUN_TICKS = 50                           # > 40 m/s / 0.833 m/s: every braking run has ended
 VIOLATION_TOL_M = 1e-9
-_NEXT = np.array([ln.next for ln in roadmap.LANES])
 
 
 def _extent_x(heading: np.ndarray, length: float, width: float) -> np.ndarray:
@@ -72,15 +72,20 @@ def pair_margins(world) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     x, y, h, v, lane = world.x, world.y, world.heading, world.speed, world.lane
     course = h + np.arctan(0.5 * np.tan(world.steering))
     xe, ye, he, ve, le = x[ids], y[ids], h[ids], v[ids], lane[ids]
-    dx = x[None, :] - xe[:, None]
-    nxt = np.where(le == roadmap.MERGE_LANE, -1, _NEXT[le])
-    in_lane = (lane[None, :] == le[:, None]) | (lane[None, :] == nxt[:, None])
-    overlap = np.abs(y[None, :] - ye[:, None]) < (_extent_y(he, LENGTH_M, WIDTH_M)[:, None]
-                                                  + _extent_y(h, LENGTH_M, WIDTH_M)[None, :])
-    pick = (dx > 0) & (dx < LOOKAHEAD_M) & (in_lane | overlap) & ~world.crashed[None, :]
-    pick[np.arange(len(ids)), ids] = False
-    e_idx, f = np.nonzero(pick)
-    gap = (dx[e_idx, f] - _extent_x(he[e_idx], LENGTH_M, WIDTH_M)
+    row = np.full(world.n, -1)
+    row[ids] = np.arange(len(ids))
+    a, f = pairs_within_x(x, LOOKAHEAD_M)        # the pairs within the lookahead, by (ego, front)
+    a, f = a[row[a] >= 0], f[row[a] >= 0]
+    e_idx = row[a]
+    dx = x[f] - x[a]
+    la = lane[a]
+    nxt = np.where(la % roadmap.LANES_PER_ZONE == roadmap.MERGE_LANE, -1, roadmap.next_lanes(la))
+    in_lane = (lane[f] == la) | (lane[f] == nxt)
+    overlap = np.abs(y[f] - y[a]) < (_extent_y(h[a], LENGTH_M, WIDTH_M)
+                                     + _extent_y(h[f], LENGTH_M, WIDTH_M))
+    pick = (dx > 0) & (dx < LOOKAHEAD_M) & (in_lane | overlap) & ~world.crashed[f]
+    e_idx, f, dx = e_idx[pick], f[pick], dx[pick]
+    gap = (dx - _extent_x(he[e_idx], LENGTH_M, WIDTH_M)
            - _extent_x(h[f], LENGTH_M, WIDTH_M))
     ego_ids, front_ids = ids[e_idx], f
     ev = ve[e_idx]
@@ -88,10 +93,11 @@ def pair_margins(world) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     d0 = np.full(len(f), STANDSTILL_GAP_M)
     # the obstacle, for the egos overlapping it laterally
     ob = world.obstacle
-    near = (ob.x - xe > 0) & (np.abs(ob.y - ye) < _extent_y(he, LENGTH_M, WIDTH_M) + ob.width / 2)
+    ob_x = world.obstacle_x(xe)
+    near = (ob_x - xe > 0) & (np.abs(ob.y - ye) < _extent_y(he, LENGTH_M, WIDTH_M) + ob.width / 2)
     if near.any():
         k = np.nonzero(near)[0]
-        ob_gap = ob.x - xe[k] - _extent_x(he[k], LENGTH_M, WIDTH_M) - ob.length / 2
+        ob_gap = ob_x[k] - xe[k] - _extent_x(he[k], LENGTH_M, WIDTH_M) - ob.length / 2
         ego_ids = np.concatenate([ego_ids, ids[k]])
         front_ids = np.concatenate([front_ids, np.full(len(k), -1)])
         gap = np.concatenate([gap, ob_gap])

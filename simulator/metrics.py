@@ -13,13 +13,13 @@ from dataclasses import dataclass, asdict
 import numpy as np
 
 from v2x_mass import roadmap
+from v2x_mass.geometry import pairs_within_x
 from v2x_mass.dynamics import LENGTH_M
 
 from .invariants import InvariantMonitor
 
 HEADWAY_CAP_M = 60.0
 OBSTACLE_WINDOW_M = 2.0          # the obstacle counts when |dy| <= this
-_NEXT = np.array([ln.next for ln in roadmap.LANES])
 
 
 def gaps_ahead_m(x, y, lane, ids, obstacle: tuple[float, float] | None) -> np.ndarray:
@@ -27,11 +27,16 @@ def gaps_ahead_m(x, y, lane, ids, obstacle: tuple[float, float] | None) -> np.nd
     (of all in x, y, lane) on its lane or its next lane (not on the merge lane), capped at 60 m;
     or to `obstacle` (x, y) [m] if it is nearer ahead within |dy| <= 2 m (None: ignored)."""
     x, y, lane, ids = np.asarray(x), np.asarray(y), np.asarray(lane), np.asarray(ids)
-    xi, li = x[ids][:, None], lane[ids][:, None]
-    nxt = np.where(li == roadmap.MERGE_LANE, -1, _NEXT[li])
-    dx = x[None, :] - xi
-    same = (lane[None, :] == li) | (lane[None, :] == nxt)
-    d = np.minimum(np.where(same & (dx > 0), dx, HEADWAY_CAP_M).min(axis=1), HEADWAY_CAP_M)
+    row = np.full(len(x), -1)
+    row[ids] = np.arange(len(ids))
+    a, f = pairs_within_x(x, HEADWAY_CAP_M)      # beyond the cap a front does not count
+    a, f = a[row[a] >= 0], f[row[a] >= 0]
+    la = lane[a]
+    nxt = np.where(la % roadmap.LANES_PER_ZONE == roadmap.MERGE_LANE, -1, roadmap.next_lanes(la))
+    dx = x[f] - x[a]
+    ok = ((lane[f] == la) | (lane[f] == nxt)) & (dx > 0)
+    d = np.full(len(ids), HEADWAY_CAP_M)
+    np.minimum.at(d, row[a[ok]], dx[ok])
     if obstacle is not None:
         dxo = obstacle[0] - x[ids]
         near = (dxo > 0) & (np.abs(obstacle[1] - y[ids]) <= OBSTACLE_WINDOW_M)
@@ -48,8 +53,8 @@ def time_headways_s(gaps_m, speed, heading) -> np.ndarray:
 def headways(world) -> np.ndarray:
     """Time headway [s] of every CAV (in `world.cav_ids` order)."""
     ids = np.asarray(world.cav_ids)
-    ob = world.obstacle
-    d = gaps_ahead_m(world.x, world.y, world.lane, ids, (ob.x, ob.y))
+    d = gaps_ahead_m(world.x, world.y, world.lane, ids,
+                     (world.obstacle_x(world.x[ids]), world.obstacle.y))
     return time_headways_s(d, world.speed[ids], world.heading[ids])
 
 

@@ -65,7 +65,7 @@ def role(world, i: int, core=None) -> str:
             return "shield braking hard"
         if d.counts().get("yield_binding"):
             return "yielding"
-    return "ramp CAV" if int(world.lane[i]) in roadmap.RAMP_LANES else "main-lane CAV"
+    return "ramp CAV" if roadmap.is_ramp(int(world.lane[i])) else "main-lane CAV"
 
 
 class Renderer:

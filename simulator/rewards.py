@@ -40,14 +40,15 @@ REWARDS = {
     "default": RewardWeights(200.0, 1.0, 4.0, 4.0, +1.0),
     "custom": RewardWeights(200.0, 4.0, 1.0, 8.0, -1.0),
 }
-_SIDE_PATHS = {0: (4, 5), 1: (5,), 4: (0, 1), 5: (1,)}
+_SIDE_PATHS = {0: (4, 5), 1: (5,), 4: (0, 1), 5: (1,)}   # zone-local lane ids
 
 
 def local_reward(w: RewardWeights, speed: float, x: float, lane: int, headway_m: float,
                  crashed: bool) -> float:
     """One CAV's own reward."""
     r_s = min(max((speed - 10.0) / 20.0, 0.0), 1.0)
-    r_m = -math.exp(-((x - 420.0) ** 2) / 1000.0) if lane == roadmap.MERGE_LANE else 0.0
+    r_m = (-math.exp(-((roadmap.local_x(lane, x) - roadmap.OBSTACLE_X_M) ** 2) / 1000.0)
+           if roadmap.is_merge_lane(lane) else 0.0)
     c_h = w.headway_sign * math.log(headway_m / (TAU_S * speed)) if speed > 0 else 0.0
     return -w.collision * float(crashed) + w.speed * r_s + w.merge * r_m + w.headway * min(c_h, 0.0)
 
@@ -61,13 +62,14 @@ def headway_distances(world) -> np.ndarray:
 def _neighbours(world, i: int) -> list[int]:
     """i and the CAVs directly ahead/behind on its own path and on its side path."""
     x, lane = world.x, world.lane
-    li = int(lane[i])
+    zone, li = divmod(int(lane[i]), roadmap.LANES_PER_ZONE)
     own = {0, 1, 2} if li in (0, 1, 2) else {3, 4, 5}
     side: tuple[int, ...] = ()
-    if li == 0 and x[i] > 220.0 or li != 0:
+    if li == 0 and x[i] - roadmap.zone_offset_m(zone) > 220.0 or li != 0:
         side = _SIDE_PATHS.get(li, ())
     out = [i]
-    for lanes in (own, set(side)):
+    for local_lanes in (own, set(side)):
+        lanes = {roadmap.lane_id(zone, l) for l in local_lanes}
         if not lanes:
             continue
         cands = [j for j in world.cav_ids if j != i and int(lane[j]) in lanes]

@@ -11,12 +11,14 @@ one tick of its last decision; we simulate all three) and ends early when a CAV 
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from v2x_mass import channel as chan
 from v2x_mass import topology
+from v2x_mass.geometry import pairs_within_x
 from v2x_mass.dynamics import DT_S, TICKS_PER_DECISION, TICKS_PER_EPISODE
 from v2x_mass.messages import BUNDLE, ParentInputs, encode
 from v2x_mass.observation import PERCEPTION_M
@@ -25,6 +27,7 @@ from v2x_mass.vehicle import VehicleCore
 
 from .invariants import reported_exception
 from .metrics import EpisodeMetrics, MetricsRecorder
+from .scenario import radio_range_m
 from .world import World
 
 SHIELDS = ("none", "hss", "mass", "cs")
@@ -62,6 +65,9 @@ class Episode:
         self.world = world if world is not None else World(config.traffic, seed, config.mixed)
         core_shield = "none" if config.shield == "cs" else config.shield
         spec = config.faults
+        radio = radio_range_m(config.traffic, spec.range_m)
+        if radio != spec.range_m:
+            spec = dataclasses.replace(spec, range_m=radio)
         self.channel = chan.Channel(spec, seed)
         self.cores = {i: VehicleCore(i, core_shield, compute_s=spec.compute,
                                      inbox=chan.Inbox(self.channel, i, DT_S),
@@ -132,11 +138,23 @@ class Episode:
         if self.tap is not None:
             for st in states:
                 self.tap(f"{st.sender}/state", encode(st))
-        for r in w.cav_ids:
+        if self.channel.spec.range_m is None:        # every radio hears every other
+            for r in w.cav_ids:
+                core = cores[r]
+                for st in states:
+                    if st.sender != r:
+                        core.hear(st)
+                core.states_in()
+            return
+        # radios of finite range: only the pairs within range along x are candidates (the
+        # receiver's inbox decides the exact distance), so a tick costs O(N log N + pairs)
+        xs = np.array([st.x for st in states])
+        rec, snd = pairs_within_x(xs, self.channel.spec.range_m)
+        ids = w.cav_ids
+        for k, r in enumerate(ids):
             core = cores[r]
-            for st in states:
-                if st.sender != r:
-                    core.hear(st)
+            for j in snd[np.searchsorted(rec, k):np.searchsorted(rec, k, "right")].tolist():
+                core.hear(states[j])
             core.states_in()
 
     def _tick(self, actions: dict[int, int] | None) -> None:

@@ -63,8 +63,9 @@ class PrioritySupervisor:
         for i in world.cav_ids:
             v = float(world.speed[i])
             p = 0.5 * math.log(d[i] / (TAU_S * v)) if v > 0 else 0.0
-            if int(world.lane[i]) == roadmap.MERGE_LANE:
-                p += -0.5 - (100.0 - (roadmap.MERGE_END_M - world.x[i])) / 100.0
+            lane = int(world.lane[i])
+            if roadmap.is_merge_lane(lane):
+                p += -0.5 - (100.0 - (roadmap.MERGE_END_M - roadmap.local_x(lane, world.x[i]))) / 100.0
             prio[i] = p + rng.uniform(0.0, 0.001)
         predicted: dict[int, list] = {}
 
@@ -105,8 +106,9 @@ class PrioritySupervisor:
     def _crashes(traj, others) -> bool:
         for k, (x, y, h, _) in enumerate(traj):
             me = (x, y, h, LENGTH_M, WIDTH_M)
-            if abs(x - roadmap.OBSTACLE_X_M) < 4 and abs(y - roadmap.OBSTACLE_Y_M) < 3 and \
-                    rectangles_overlap(me, (roadmap.OBSTACLE_X_M, roadmap.OBSTACLE_Y_M, 0.0, 2.0, 2.0)):
+            ob_x = roadmap.zone_offset_m(roadmap.zone_at(x)) + roadmap.OBSTACLE_X_M
+            if abs(x - ob_x) < 4 and abs(y - roadmap.OBSTACLE_Y_M) < 3 and \
+                    rectangles_overlap(me, (ob_x, roadmap.OBSTACLE_Y_M, 0.0, 2.0, 2.0)):
                 return True
             for o in others:
                 ox, oy, oh, _ = o[k]
@@ -118,7 +120,8 @@ class PrioritySupervisor:
     @staticmethod
     def _room(world, i, action, traj, others) -> float:
         lane = int(world.lane[i])
-        room = (roadmap.MERGE_END_M - world.x[i]) if lane in roadmap.RAMP_LANES else 100.0
+        room = ((roadmap.MERGE_END_M - roadmap.local_x(lane, world.x[i]))
+                if roadmap.is_ramp(lane) else 100.0)
         lc = action in (control.LANE_LEFT, control.LANE_RIGHT)
         for k, (x, y, _, _) in enumerate(traj):
             for o in others:

@@ -19,7 +19,7 @@ import numpy as np
 from v2x_mass import control, roadmap
 from v2x_mass.dynamics import (A_MAX_MPS2, A_MIN_MPS2, DT_S, LENGTH_M, MAX_STEERING_RAD, WIDTH_M,
                                bicycle_step, slip_angle)
-from v2x_mass.geometry import rectangles_overlap
+from v2x_mass.geometry import pairs_within_x, rectangles_overlap
 from v2x_mass.messages import Observed
 from v2x_mass.observation import PERCEPTION_M
 from v2x_mass.vehicle import OBSTACLE_ID
@@ -69,7 +69,8 @@ class World:
         self.accel = np.zeros(n)
         self.lane = np.array([s.lane for s in spawns], dtype=np.int64)
         self.crashed = np.zeros(n, dtype=bool)
-        self.obstacle = Obstacle()
+        self.obstacle = Obstacle()            # zone 0's; zone k's lies k * ZONE_LENGTH_M on
+        self.zones = 1 + max((roadmap.zone_of(s.lane) for s in spawns), default=0)
         self.tick = 0
         self.collisions = 0
         self.hdv_targets = {s.id: control.initial_targets(s.lane, s.speed)
@@ -112,13 +113,19 @@ class World:
     def _footprint(self, i: int) -> tuple:
         return (self.x[i], self.y[i], self.heading[i], LENGTH_M, WIDTH_M)
 
+    def obstacle_x(self, x):
+        """x [m] of the obstacle of the zone containing each x [m] (array or float)."""
+        return roadmap.zone_at(x) * roadmap.ZONE_LENGTH_M + self.obstacle.x
+
     def _collide(self) -> int:
         x, y = self.x, self.y
-        dx = x[:, None] - x[None, :]
-        dy = y[:, None] - y[None, :]
-        close = np.argwhere(np.triu(dx * dx + dy * dy <= _COLLISION_PRECHECK_M ** 2, k=1))
+        i, j = pairs_within_x(x, _COLLISION_PRECHECK_M)
+        up = i < j
+        i, j = i[up], j[up]
+        dx, dy = x[i] - x[j], y[i] - y[j]
+        close = dx * dx + dy * dy <= _COLLISION_PRECHECK_M ** 2
         new = 0
-        for i, j in close.tolist():
+        for i, j in zip(i[close].tolist(), j[close].tolist()):
             if (self.crashed[i] and self.crashed[j]) or not rectangles_overlap(
                     self._footprint(i), self._footprint(j)):
                 continue
@@ -127,10 +134,11 @@ class World:
             self.crashed[i] = self.crashed[j] = True
             self.speed[i] = self.speed[j] = v
         ob = self.obstacle
-        near = np.nonzero(np.abs(x - ob.x) + np.abs(y - ob.y) <= LENGTH_M + ob.length)[0]
+        ob_x = self.obstacle_x(x)
+        near = np.nonzero(np.abs(x - ob_x) + np.abs(y - ob.y) <= LENGTH_M + ob.length)[0]
         for i in near.tolist():
             if not self.crashed[i] and rectangles_overlap(
-                    self._footprint(i), (ob.x, ob.y, 0.0, ob.length, ob.width)):
+                    self._footprint(i), (ob_x[i], ob.y, 0.0, ob.length, ob.width)):
                 new += 1
                 self.crashed[i] = True
                 self.speed[i] = 0.0
@@ -155,26 +163,34 @@ class World:
             lane=int(self.lane[i]), length=LENGTH_M, width=WIDTH_M,
             is_cav=bool(self.is_cav[i]), age_ticks=age_ticks)
 
-    def obstacle_observed(self) -> Observed:
+    def obstacle_observed(self, zone: int = 0) -> Observed:
+        """The obstacle ending zone `zone`'s merge lane, as every vehicle of the zone knows it."""
         ob = self.obstacle
-        return Observed(id=OBSTACLE_ID, x=ob.x, y=ob.y, heading=0.0, speed=0.0, course=0.0,
-                        lane=roadmap.MERGE_LANE, length=ob.length, width=ob.width,
-                        is_cav=False, age_ticks=0)
+        return Observed(id=OBSTACLE_ID, x=ob.x + roadmap.zone_offset_m(zone), y=ob.y,
+                        heading=0.0, speed=0.0, course=0.0,
+                        lane=roadmap.lane_id(zone, roadmap.MERGE_LANE), length=ob.length,
+                        width=ob.width, is_cav=False, age_ticks=0)
 
     def sense_all(self, sensor_range: float = PERCEPTION_M) -> dict[int, list[Observed]]:
         """For each CAV, the exact states of the vehicles within range, plus the obstacle (a fixed
         part of the road map, known at any range)."""
         obs = [self.observed(i) for i in range(self.n)]
-        dx = self.x[:, None] - self.x[None, :]
-        dy = self.y[:, None] - self.y[None, :]
+        i, j = pairs_within_x(self.x, sensor_range)
+        dx, dy = self.x[i] - self.x[j], self.y[i] - self.y[j]
         within = (dx * dx + dy * dy) < sensor_range * sensor_range
-        np.fill_diagonal(within, False)
-        obstacle = self.obstacle_observed()
+        i, j = i[within].tolist(), j[within].tolist()
+        seen: dict[int, list[Observed]] = {k: [] for k in range(self.n)}
+        for a, b in zip(i, j):
+            seen[a].append(obs[b])
+        obstacles: dict[int, Observed] = {}
         out = {}
-        for i in self.cav_ids:
-            seen = [obs[j] for j in np.nonzero(within[i])[0].tolist()]
-            seen.append(obstacle)
-            out[i] = seen
+        for k in self.cav_ids:
+            zone = roadmap.zone_of(int(self.lane[k]))
+            if zone not in obstacles:
+                obstacles[zone] = self.obstacle_observed(zone)
+            s = seen[k]
+            s.append(obstacles[zone])
+            out[k] = s
         return out
 
     # -- episode state -----------------------------------------------------------------------
@@ -188,5 +204,5 @@ class World:
         n_merge = int(ramp_cavs.sum())
         if n_merge == 0:
             return 100.0
-        still = int(np.isin(self.lane[self.is_cav], list(roadmap.RAMP_LANES)).sum())
+        still = int(roadmap.is_ramp_array(self.lane[self.is_cav]).sum())
         return (n_merge - still) / n_merge * 100.0

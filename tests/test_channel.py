@@ -56,7 +56,7 @@ def test_bursts_are_longer_than_independent_losses():
 def test_latency_deadline_and_late_messages():
     spec = channel.parse("latency=60ms")                 # past the 50 ms deadline
     box = channel.Inbox(channel.Channel(spec, 0), receiver=2, dt=DT_S)
-    si = SafeInput(sender=1, tick=4, seq=1, send_time=4 * DT_S, accel=0.0, next_speed=20.0,
+    si = SafeInput(x=0.0, y=0.0, sender=1, tick=4, seq=1, send_time=4 * DT_S, accel=0.0, next_speed=20.0,
                    steering=0.0)
     assert box.admit(si, 4) is None and box.counts["late"] == 1
     ok = channel.Inbox(channel.Channel(channel.parse("latency=20ms"), 0), receiver=2, dt=DT_S)

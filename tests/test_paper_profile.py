@@ -156,8 +156,8 @@ def test_the_first_ticks_are_unshielded_then_the_leader_is_a_parent():
         parents, ((accel, _), si, _) = _tick(core, tick, own, [lead],
                                              control.IDLE if tick == 0 else None)
         assert parents == () and accel == pytest.approx(0.0)   # nominal (target 25 m/s)
-    msgs = (SafeInput(sender=2, tick=2, seq=1, send_time=2 * DT_S, accel=0.0, next_speed=25.0,
-                      steering=0.0), GParam(sender=2, tick=2, seq=2, send_time=2 * DT_S, g=1.0))
+    msgs = (SafeInput(x=0.0, y=0.0, sender=2, tick=2, seq=1, send_time=2 * DT_S, accel=0.0, next_speed=25.0,
+                      steering=0.0), GParam(x=0.0, y=0.0, sender=2, tick=2, seq=2, send_time=2 * DT_S, g=1.0))
     parents, ((accel, _), _, _) = _tick(core, 2, own, [lead], None, msgs)
     assert parents == (2,)
     assert accel == pytest.approx(-12.5)                        # now shielded: brakes

@@ -117,5 +117,5 @@ def test_ramp_cav_stops_at_the_obstacle_and_restarts_when_a_gap_opens():
     assert stopped_at is not None, "the ramp CAV never stopped"
     gap = roadmap.OBSTACLE_X_M - 1.0 - stopped_at - 2.5
     assert gap >= OBSTACLE_STOP_GAP_M - 0.5
-    assert ep.world.lane[0] not in roadmap.RAMP_LANES, "it never merged"
+    assert not roadmap.is_ramp(int(ep.world.lane[0])), "it never merged"
     assert ep.world.x[0] > roadmap.OBSTACLE_X_M

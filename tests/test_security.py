@@ -84,9 +84,9 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
                 """Two ticks after the captured State's: verified when the receivers use it."""
                 return m.decode(security._dec_signed.decode(payload).payload).tick + 2
             far = m.encode(m.ParentInputs(   # a parent's inputs from far ahead
-                safe_input=m.SafeInput(sender=3, tick=10**6, seq=10**9, send_time=1.0,
+                safe_input=m.SafeInput(x=0.0, y=0.0, sender=3, tick=10**6, seq=10**9, send_time=1.0,
                                        accel=6.0, next_speed=40.0, steering=0.0),
-                gparam=m.GParam(sender=3, tick=10**6, seq=10**9 + 1, send_time=1.0, g=1.0)))
+                gparam=m.GParam(x=0.0, y=0.0, sender=3, tick=10**6, seq=10**9 + 1, send_time=1.0, g=1.0)))
             # what the router must refuse: another process's vehicles, the world's keys
             refused = {
                 v2x_key(run, 5, "safe_input"): insider.wrap(0, m.encode(m.SafeInput(
@@ -356,9 +356,9 @@ def test_cheap_checks_come_before_the_signature_and_bad_certificates_are_remembe
     # more than MAX_HELD unverified messages for one key: the rest are verified on arrival
     from v2x_mass.mailbox import MAX_HELD
     bundle = m.ParentInputs(
-        safe_input=m.SafeInput(sender=2, tick=52, seq=9, send_time=1.0, accel=1.0,
+        safe_input=m.SafeInput(x=0.0, y=0.0, sender=2, tick=52, seq=9, send_time=1.0, accel=1.0,
                                next_speed=20.0, steering=0.0),
-        gparam=m.GParam(sender=2, tick=52, seq=10, send_time=1.0, g=1.0))
+        gparam=m.GParam(x=0.0, y=0.0, sender=2, tick=52, seq=10, send_time=1.0, g=1.0))
     bad = security._dec_signed.decode(signer.wrap(0, m.encode(bundle)))
     for _ in range(MAX_HELD + 3):
         mail.on_bus(v2x_key("r", 2, m.BUNDLE), security._enc.encode(

@@ -5,7 +5,7 @@ import math
 import msgspec
 import pytest
 
-from v2x_mass import shield
+from v2x_mass import roadmap, shield
 from v2x_mass.messages import SafeInput, State
 from v2x_mass.vehicle import Observed, VehicleCore
 
@@ -43,7 +43,7 @@ def test_stale_tick_messages_are_ignored():
     core = VehicleCore(2, "mass")
     core.sense(7, _obs(2, 330.0), [_obs(1, 360.0)])
     from v2x_mass.messages import SafeInput
-    core.on_message(SafeInput(sender=1, tick=6, seq=1, send_time=0.4, accel=6.0, next_speed=30.0,
+    core.on_message(SafeInput(x=0.0, y=0.0, sender=1, tick=6, seq=1, send_time=0.4, accel=6.0, next_speed=30.0,
                               steering=0.0))
     assert core.inputs == {}
 
@@ -51,7 +51,7 @@ def test_stale_tick_messages_are_ignored():
 def test_bad_input_unknown_lane_and_nan():
     core = VehicleCore(2, "hss")
     with pytest.raises(shield.ShieldInputError, match="unknown lane"):
-        core.sense(0, _obs(2, 10.0, lane=9), [])
+        core.sense(0, _obs(2, 10.0, lane=roadmap.N_LANES), [])
     with pytest.raises(shield.ShieldInputError, match="non-finite"):
         core.sense(0, _obs(2, float("nan")), [])
     with pytest.raises(ValueError, match="unknown shield"):
@@ -114,7 +114,7 @@ def test_driving_the_core_out_of_order_is_a_protocol_error():
         core.resolve()
     with pytest.raises(ProtocolError, match="'sense' in phase 'hearing'"):
         core.sense(1, _obs(1, 101.0), [])
-    si = SafeInput(sender=2, tick=0, seq=1, send_time=0.0, accel=0.0, next_speed=20.0, steering=0.0)
+    si = SafeInput(x=0.0, y=0.0, sender=2, tick=0, seq=1, send_time=0.0, accel=0.0, next_speed=20.0, steering=0.0)
     with pytest.raises(ProtocolError, match="'hear SafeInput' in phase 'hearing'"):
         core.hear(si)                       # a parent's input before the parents are known
     core.hear(msgspec.structs.replace(state, sender=2))
@@ -205,8 +205,8 @@ def test_the_mass_permission_waits_for_the_adjacent_fronts_announced_input():
     d = (_gap_for(30.0, 20.0, worst) + _gap_for(30.0, 20.0, 20.0)) / 2   # between the two
     merger = _obs(1, 360.0, lane=5, speed=30.0, y=4.0)
     front = _obs(2, 360.0 + d, lane=1, speed=20.0)
-    msgs = (SafeInput(sender=2, tick=0, seq=1, send_time=0.0, accel=0.0, next_speed=20.0,
-                      steering=0.0), GParam(sender=2, tick=0, seq=2, send_time=0.0, g=1.0))
+    msgs = (SafeInput(x=0.0, y=0.0, sender=2, tick=0, seq=1, send_time=0.0, accel=0.0, next_speed=20.0,
+                      steering=0.0), GParam(x=0.0, y=0.0, sender=2, tick=0, seq=2, send_time=0.0, g=1.0))
     core = VehicleCore(1, "mass")
     assert 2 in _merger_tick(core, 0, merger, [front], msgs)
     assert core.diagnostics.lane_change == "ok-cooperative" and core.targets.lane == 1

@@ -363,7 +363,7 @@ def crypto_costs(n: int = 2000) -> dict:
     auth, k = security.new_key(), security.new_key()
     signer = security.Signer("b", k, security.issue(auth, "b", 1, k))
     ver = security.Verifier("b", auth.public_key())
-    payload = m.encode(m.SafeInput(sender=1, tick=5, seq=9, send_time=0.3, accel=1.0,
+    payload = m.encode(m.SafeInput(x=0.0, y=0.0, sender=1, tick=5, seq=9, send_time=0.3, accel=1.0,
                                    next_speed=20.0, steering=0.0))
     env = signer.wrap(0, payload)
     ver.unwrap(env, 0)

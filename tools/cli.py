@@ -42,7 +42,9 @@ def _seconds(text: str) -> float:
 
 def _add_world_args(p: argparse.ArgumentParser, policy: str = "random") -> None:
     p.add_argument("--traffic", default="dense",
-                   help="light | moderate | dense (7-11 CAVs, the paper's setting); default dense")
+                   help="light | moderate | dense (7-11 CAVs, the paper's setting) | corridor[:N] "
+                        "(N CAVs, default 100, on merge zones 1,420 m apart; pure CAV); "
+                        "default dense")
     p.add_argument("--shield", default="mass", help="none | hss | mass | cs; default mass")
     p.add_argument("--policy", default=policy,
                    help="idle | random | rule | best (the best bundled) | a controller name "
@@ -592,10 +594,14 @@ def _what(args) -> str:
 
 def _config(args):
     from simulator.runner import SHIELDS, EpisodeConfig
-    from simulator.scenario import TRAFFIC
+    from simulator.scenario import ScenarioError, check_traffic
 
-    if args.traffic not in TRAFFIC:
-        raise CliError(f"unknown traffic {args.traffic!r}; choose one of {', '.join(TRAFFIC)}")
+    try:
+        check_traffic(args.traffic)
+        if args.mixed and args.traffic.startswith("corridor"):
+            raise ScenarioError("the corridor is pure CAV traffic (no --mixed)")
+    except ScenarioError as e:
+        raise CliError(str(e)) from None
     if args.shield not in SHIELDS:
         raise CliError(f"unknown shield {args.shield!r}; choose one of {', '.join(SHIELDS)}")
     faults, rng = _awareness(args)

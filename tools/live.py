@@ -129,7 +129,7 @@ class LiveView:
         elif not w.is_cav[i]:
             role = "hdv"
         else:
-            role = "ramp" if int(w.lane[i]) in roadmap.RAMP_LANES else "main"
+            role = "ramp" if roadmap.is_ramp(int(w.lane[i])) else "main"
         pose = _pose(float(w.x[i]), float(w.y[i]), float(w.heading[i]), 0.75)
         label = _pose(float(w.x[i]), float(w.y[i]), 0.0, 2.5)
         return self._entity(

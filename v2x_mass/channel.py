@@ -22,9 +22,20 @@ Fault spec grammar (comma-separated entries; later entries override earlier ones
                                          default 0.5ms)
                | crash=ID@TICK           vehicle ID stops sending V2V messages from TICK
                                          (global only; repeatable)
+               | range=R                 radio range, e.g. 300m, 0.5km: a message whose
+                                         sender and receiver were farther apart than R at
+                                         the message's tick is not received (global only)
+               | pathloss=logistic:D:W   distance-dependent loss on top of drop/ge:
+                                         P(lost | d) = 1 / (1 + exp(-(d - D) / W)), D the
+                                         distance of 50 % loss, W the width (e.g.
+                                         logistic:250m:25m; global only)
+
+Distances are Euclidean between the sender's position carried in the message (every V2V message
+carries it, as a CAM or BSM does) and the receiver's own position at the message's tick.
 
 Examples: `drop=0.2,latency=10ms,jitter=5ms`; `ge=0.05:0.5`; `safe_input:drop=0.5`;
-`3>5:drop=1`; `latency=gamma:2:5ms,crash=4@150`. An empty spec is a perfect channel.
+`3>5:drop=1`; `latency=gamma:2:5ms,crash=4@150`; `range=300m,drop=0.3`. An empty spec is a
+perfect channel.
 """
 
 from __future__ import annotations
@@ -67,6 +78,8 @@ class FaultSpec:
     deadline: float = 0.050
     compute: float = 0.0005
     crashes: dict = field(default_factory=dict)           # vehicle -> tick
+    range_m: float | None = None                          # radio range [m]; None: unlimited
+    pathloss: tuple[float, float] | None = None           # logistic (D [m], W [m])
 
     def model(self, sender: int, receiver: int, kind: str) -> LinkModel:
         m = self.per_link.get((sender, receiver))
@@ -77,10 +90,29 @@ class FaultSpec:
     @cached_property
     def perfect(self) -> bool:
         return (self.base.perfect and all(m.perfect for m in self.per_kind.values())
-                and all(m.perfect for m in self.per_link.values()) and not self.crashes)
+                and all(m.perfect for m in self.per_link.values()) and not self.crashes
+                and self.pathloss is None)
+
+    @property
+    def distance_matters(self) -> bool:
+        """Whether a decision needs the sender's and receiver's distance."""
+        return self.range_m is not None or self.pathloss is not None
 
 
 _DUR = re.compile(r"^([0-9]*\.?[0-9]+(?:e-?[0-9]+)?)(us|ms|s)$")
+_DIST = re.compile(r"^([0-9]*\.?[0-9]+(?:e-?[0-9]+)?)(m|km)$")
+MAX_DISTANCE_M = 1e6         # a range longer than the Metres bound is a typo
+
+
+def parse_distance(text: str) -> float:
+    """'300m' -> 300.0 m, '0.5km' -> 500.0 m (positive, at most MAX_DISTANCE_M)."""
+    m = _DIST.match(text.strip())
+    if not m:
+        raise FaultSpecError(f"bad distance {text!r} (use e.g. 300m, 0.5km)")
+    d = float(m.group(1)) * {"m": 1.0, "km": 1000.0}[m.group(2)]
+    if not 0.0 < d <= MAX_DISTANCE_M:
+        raise FaultSpecError(f"distance {text!r} outside (0, {MAX_DISTANCE_M:g}] m")
+    return d
 
 
 MAX_DURATION_S = 3600.0      # a latency, deadline or compute time longer than this is a typo
@@ -156,6 +188,7 @@ def parse(text: str | None) -> FaultSpec:
     glob: dict[str, tuple[int, object]] = {}       # field -> (entry index, value)
     scoped: dict[object, dict[str, tuple[int, object]]] = {}    # kind or (s, r) -> the same
     deadline, compute, crashes = spec.deadline, spec.compute, {}
+    range_m, pathloss = None, None
     for n, entry in enumerate(e.strip() for e in text.split(",")):
         if not entry:
             continue
@@ -164,13 +197,20 @@ def parse(text: str | None) -> FaultSpec:
         lhs, value = entry.split("=", 1)
         scope, _, key = lhs.rpartition(":")
         key, value = key.strip(), value.strip()
-        if key in ("deadline", "compute", "crash"):
+        if key in ("deadline", "compute", "crash", "range", "pathloss"):
             if scope:
                 raise FaultSpecError(f"{key} is global only")
             if key == "deadline":
                 deadline = parse_duration(value)
             elif key == "compute":
                 compute = parse_duration(value)
+            elif key == "range":
+                range_m = parse_distance(value)
+            elif key == "pathloss":
+                parts = value.split(":")
+                if len(parts) != 3 or parts[0] != "logistic":
+                    raise FaultSpecError(f"pathloss=logistic:D:W, got {value!r}")
+                pathloss = (parse_distance(parts[1]), parse_distance(parts[2]))
             else:
                 try:
                     vid, tick = value.split("@")
@@ -197,7 +237,8 @@ def parse(text: str | None) -> FaultSpec:
         return LinkModel(**fields)
     per_kind = {k: model(v) for k, v in scoped.items() if isinstance(k, str)}
     per_link = {k: model(v) for k, v in scoped.items() if isinstance(k, tuple)}
-    return FaultSpec(text, model({}), per_kind, per_link, deadline, compute, crashes)
+    return FaultSpec(text, model({}), per_kind, per_link, deadline, compute, crashes, range_m,
+                     pathloss)
 
 
 def _mix(*words: int) -> int:
@@ -259,8 +300,16 @@ class Channel:
         self._ge[key] = (tick, bad)
         return bad
 
-    def decide(self, sender: int, receiver: int, kind: str, tick: int) -> float | None:
-        """The message's latency [s], or None if it is lost."""
+    def in_range(self, distance_m: float | None) -> bool:
+        """Whether a receiver `distance_m` [m] from the sender hears it at all (None: unknown,
+        taken as in range)."""
+        r = self.spec.range_m
+        return r is None or distance_m is None or distance_m <= r
+
+    def decide(self, sender: int, receiver: int, kind: str, tick: int,
+               distance_m: float | None = None) -> float | None:
+        """The message's latency [s], or None if it is lost (`distance_m`: sender to receiver
+        at the message's tick [m], for the path loss; the range is `in_range`'s)."""
         spec = self.spec
         if spec.perfect:
             return 0.0
@@ -268,10 +317,16 @@ class Channel:
         if crash is not None and tick >= crash:
             return None
         m = spec.model(sender, receiver, kind)
-        if m.perfect:
-            return 0.0
         code = _KIND_CODE[kind]
         words = (self.seed, sender, receiver, code, tick)
+        if spec.pathloss is not None and distance_m is not None:
+            d50, width = spec.pathloss
+            z = (distance_m - d50) / width
+            p_loss = 1.0 / (1.0 + math.exp(-z)) if z > -700.0 else 0.0
+            if uniform(*words, 6) < p_loss:
+                return None
+        if m.perfect:
+            return 0.0
         loss = m.drop
         if m.ge is not None:
             p, rr, lb, lg = m.ge
@@ -301,12 +356,35 @@ class Inbox:
     physically received. Counters: lost, late, used.
     """
 
+    POSITION_TICKS = 512        # how many ticks of own positions are kept (> an episode)
+
     def __init__(self, channel: Channel, receiver: int, dt: float):
         self.channel = channel
         self.receiver = receiver
         self.dt = dt
         self._states: list[tuple[float, object]] = []
+        self._at: dict[int, tuple[float, float]] = {}     # tick -> own (x, y) [m]
         self.counts = {"lost": 0, "late": 0, "used": 0}
+
+    def at(self, tick: int, x: float, y: float) -> None:
+        """The receiver's own position [m] at `tick` (the range and path loss need it)."""
+        self._at[tick] = (x, y)
+        self._at.pop(tick - self.POSITION_TICKS, None)
+
+    def distance_m(self, msg) -> float | None:
+        """Sender (as the message says) to this receiver (at the message's tick) [m]; None if
+        the channel has no use for it or the receiver's position then is unknown."""
+        if not self.channel.spec.distance_matters:
+            return None
+        own = self._at.get(msg.tick)
+        if own is None:
+            return None
+        return math.hypot(msg.x - own[0], msg.y - own[1])
+
+    def hears(self, msg) -> bool:
+        """Whether the message reaches this receiver's radio at all (range): one out of range
+        is not received, as if never sent (no counter)."""
+        return self.channel.in_range(self.distance_m(msg))
 
     def deadline(self, tick: int) -> float:
         return tick * self.dt + self.channel.spec.deadline
@@ -314,7 +392,7 @@ class Inbox:
     def _latency(self, msg) -> float | None:
         """The channel's latency [s] for this message to this receiver, or None (counted lost)."""
         lat = self.channel.decide(msg.sender, self.receiver, type(msg).__struct_config__.tag,
-                                  msg.tick)
+                                  msg.tick, self.distance_m(msg))
         if lat is None:
             self.counts["lost"] += 1
         return lat
@@ -324,6 +402,8 @@ class Inbox:
         return None if lat is None else msg.send_time + lat
 
     def receive_state(self, msg) -> None:
+        if not self.hears(msg):
+            return
         arrival = self._arrival(msg)
         if arrival is not None:
             self._states.append((arrival, msg))
@@ -338,6 +418,8 @@ class Inbox:
 
     def admit(self, msg, tick: int) -> float | None:
         """Arrival time of this tick's SafeInput/GParam, or None if lost or late."""
+        if not self.hears(msg):
+            return None
         if msg.tick != tick:
             self.counts["late"] += 1
             return None
@@ -356,6 +438,8 @@ class Inbox:
         that time plus the channel's latency is before the tick's wall deadline. Returns (the
         wall time [s] from which it may be used, its virtual arrival [s]), or None if it is lost
         or late; the driver waits until the first before handing it to the core."""
+        if not self.hears(msg):
+            return None
         lat = self._latency(msg)
         if lat is None:
             return None

@@ -75,7 +75,7 @@ def apply_meta_action(targets: Targets, action: int, x: float, y: float, speed: 
 def follow_road(target_lane: int, x: float) -> int:
     """At the end of the target lane, continue on its next lane."""
     if roadmap.after_end(target_lane, x, LENGTH_M):
-        return roadmap.LANES[target_lane].next
+        return roadmap.next_lane(target_lane)
     return target_lane
 
 

@@ -33,3 +33,25 @@ def half_diagonal(length: float, width: float) -> float:
 def half_extent_y(heading: float, length: float, width: float) -> float:
     """Half the footprint's extent along y [m]."""
     return abs(length / 2.0 * math.sin(heading)) + abs(width / 2.0 * math.cos(heading))
+
+
+def pairs_within_x(x, reach_m: float):
+    """(i, j) index arrays of every ordered pair i != j with |x_j - x_i| <= reach_m [m],
+    sorted by i then j: the candidates of a pairwise test in O(N log N + pairs) instead of N^2
+    (every road here runs along x, so a distance test needs only these)."""
+    import numpy as np
+    x = np.asarray(x, dtype=float)
+    n = len(x)
+    order = np.argsort(x, kind="stable")
+    xs = x[order]
+    lo = np.searchsorted(xs, xs - reach_m, "left")
+    hi = np.searchsorted(xs, xs + reach_m, "right")
+    counts = hi - lo
+    starts = np.cumsum(counts) - counts
+    rows = np.repeat(np.arange(n), counts)
+    cols = np.arange(int(counts.sum())) - np.repeat(starts, counts) + np.repeat(lo, counts)
+    i, j = order[rows], order[cols]
+    keep = i != j
+    i, j = i[keep], j[keep]
+    k = np.lexsort((j, i))
+    return i[k], j[k]

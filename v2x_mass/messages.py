@@ -18,11 +18,14 @@ from typing import Annotated, Union
 import msgspec
 from msgspec import Meta
 
+from . import roadmap
 from .dynamics import A_MAX_MPS2, A_MIN_MPS2, LENGTH_M, MAX_STEERING_RAD, WIDTH_M
 
-SCHEMA_VERSION = 7      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only;
+SCHEMA_VERSION = 8      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only;
                         # 4: EpisodeStart.profile; 5: State.speed_cap (yield commitments);
-                        # 6: SenseBatch.episode, CommandBatch.episode; 7: ParentInputs
+                        # 6: SenseBatch.episode, CommandBatch.episode; 7: ParentInputs;
+                        # 8: every V2V message carries its sender's position, geo keys
+                        # (road cells), EpisodeStart.radio_range
 
 # constrained numbers (a bound also rejects NaN; a finite bound rejects inf)
 Count = Annotated[int, Meta(ge=0)]
@@ -33,7 +36,7 @@ Speed = Annotated[float, Meta(ge=0.0, le=100.0)]                  # [m/s]
 Accel = Annotated[float, Meta(ge=-100.0, le=100.0)]               # [m/s^2]
 Size = Annotated[float, Meta(gt=0.0, le=100.0)]                   # a footprint side [m]
 Cosine = Annotated[float, Meta(ge=-1.0 - 1e-9, le=1.0 + 1e-9)]    # g = cos(psi + beta)
-Lane = Annotated[int, Meta(ge=0, le=5)]                           # roadmap lane index
+Lane = Annotated[int, Meta(ge=0, le=roadmap.N_LANES - 1)]          # roadmap lane id (global)
 MetaAction = Annotated[int, Meta(ge=-1, le=4)]                    # -1: none yet
 Slack = Annotated[float, Meta(ge=0.0, le=1e6)]
 # what the world applies: within the actuators' limits (a command outside them is rejected)
@@ -48,13 +51,13 @@ class _V2V(msgspec.Struct, tag_field="kind", frozen=True, kw_only=True):
     tick: Count
     seq: Count
     send_time: Seconds          # virtual seconds
+    x: Metres                   # the sender's position at the message's tick (the radio
+    y: Metres                   # range and path loss are decided from it)
 
 
 class State(_V2V, tag="state"):
     """A CAV's pose, speed, lane and intent."""
 
-    x: Metres
-    y: Metres
     heading: Radians
     speed: Speed
     course: Radians           # heading + slip angle of the command in effect

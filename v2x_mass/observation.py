@@ -6,7 +6,9 @@ messages, aged by the shield's age-of-information prediction (`vehicle.predict_w
 a vehicle ahead, `predict_worst_rear` behind). Nothing comes from the world's ground truth: with
 no sensing and every State lost, rows 1-4 are absent.
 
-5 rows x 6 features [presence, x, y, vx, vy, heading]: row 0 the ego in absolute values, rows
+5 rows x 6 features [presence, x, y, vx, vy, heading]: row 0 the ego in absolute values (x in
+its merge zone's frame, `roadmap.local_x`: every zone of a corridor looks like the merge the
+policies were trained on), rows
 1-4 the 4 nearest known vehicles within `PERCEPTION_M` (Euclidean), sorted by |dx| then id (all
 lanes run along x, so this is highway-env's lane distance), with x, y, vx, vy relative to the
 ego and heading absolute; the obstacle (a fixed part of the road map) is not a row. Normalised
@@ -21,6 +23,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from . import roadmap
 from .messages import Observed
 
 PERCEPTION_M = 180.0          # the paper's perception / communication distance [m]
@@ -54,11 +57,12 @@ def observe(own: Observed, known: Iterable[Observed], range_m: float = PERCEPTIO
     feats = np.stack([np.ones_like(x), x, y, v * np.cos(h), v * np.sin(h), h], axis=1)
     out = np.zeros((N_ROWS, N_FEATURES))
     out[0] = feats[0]
+    out[0, 1] -= roadmap.zone_offset_m(roadmap.zone_of(own.lane))   # x in the ego's merge zone
     out[1:len(rows)] = feats[1:] - feats[0] * _RELATIVE
     out /= _SCALE
     return out.reshape(OBS_SIZE).astype(np.float32)
 
 
 def ego_position_m(obs: np.ndarray) -> tuple[float, float]:
-    """The ego's (x, y) [m] from its observation (row 0 is absolute)."""
+    """The ego's (x, y) [m] from its observation (row 0: absolute, x in its merge zone)."""
     return float(obs[1]) * X_SCALE_M, float(obs[2]) * Y_SCALE_M

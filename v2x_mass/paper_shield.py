@@ -104,7 +104,7 @@ def parse_profile(text: str) -> tuple[str, Switches]:
 
 def same_lane(lane: int, other: int) -> bool:
     """Reference `is_same_lane`: `other` is `lane` or `lane`'s next lane."""
-    return other == lane or other == roadmap.LANES[lane].next
+    return other == lane or other == roadmap.next_lane(lane)
 
 
 def adjacent(lane_a: int, lane_b: int) -> bool:

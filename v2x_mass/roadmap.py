@@ -16,12 +16,20 @@ highway-env lanes built from this description).
 
 "Forbidden" lanes cannot be the target of a lane change (highway-env semantics), so the only lane
 change that exists is LANE_LEFT from the merge lane (5) to the main merge section (1).
+
+Merge zones (the corridor, `simulator.scenario`): the road repeats every ZONE_LENGTH_M = 1,420 m
+(the reference road's length), zone k being the reference road shifted by k * 1,420 m along x,
+with its own ramp and obstacle; zone k's lane 2 (c-d) continues on zone k+1's lane 0. Lane ids
+are global: lane = 6 k + l, l the zone-local lane above. The dense merge is zone 0 alone, so its
+lanes, coordinates and tables are the reference's exactly. Every function here takes global lane
+ids; `local(lane)` gives l, `zone_of(lane)` gives k.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import numpy as np
 
@@ -32,6 +40,12 @@ ROAD_END_M = 1420.0
 OBSTACLE_X_M = 420.0
 OBSTACLE_Y_M = 4.0
 OBSTACLE_SIZE_M = 2.0
+
+ZONE_LENGTH_M = ROAD_END_M        # one merge zone: the reference road [m]
+LANES_PER_ZONE = 6
+MAX_ZONES = 500                   # 710 km of corridor: lane ids 0 .. 2,999
+DOWNSTREAM_ZONES = 2              # how far `DOWNSTREAM` looks into later zones (2,840 m: beyond
+                                  # every sensor's and radio's reach)
 
 SINE_X0_M = 220.0
 SINE_BASE_Y_M = 7.25
@@ -66,37 +80,143 @@ LANES: tuple[Lane, ...] = (
     Lane(4, "k-b-0", SINE_X0_M, MERGE_START_M, SINE_BASE_Y_M, True, True, 5),
     Lane(5, "b-c-1", MERGE_START_M, MERGE_END_M, LANE_WIDTH_M, False, True, 2),
 )
-N_LANES = len(LANES)
-RAMP_LANES = frozenset({3, 4, 5})          # a CAV still here has not merged
-MERGE_LANE = 5
-
-# Lanes that share a road with lane l and lie one lane id to its left (-1) or right (+1).
-_SIDE = {(1, +1): 5, (5, -1): 1}
-
-def _walk(lane: int) -> frozenset[int]:
-    out = [lane]
-    while LANES[out[-1]].next != out[-1]:
-        out.append(LANES[out[-1]].next)
-    return frozenset(out)
+N_LANES = LANES_PER_ZONE * MAX_ZONES     # valid lane ids: 0 .. N_LANES - 1
+LOCAL_RAMP_LANES = frozenset({3, 4, 5})  # a CAV still here has not merged
+MERGE_LANE = 5                           # zone-local id of the merge lane
+MAIN_MERGE_LANE = 1                      # zone-local id of the main road's merge section
+_SIDE = {(1, +1): 5, (5, -1): 1}         # (local lane, direction) -> local lane beside it
+_ADJACENT_LOCAL = ({5}, {5}, set(), set(), {1}, {1})   # reference `is_adj_lane` (local ids)
 
 
-# Every lane downstream of lane l on its path (l included): where l's leader may be.
-DOWNSTREAM = tuple(_walk(l) for l in range(N_LANES))
+def zone_of(lane: int) -> int:
+    """The merge zone of a (global) lane id."""
+    return lane // LANES_PER_ZONE
+
+
+def local(lane: int) -> int:
+    """The zone-local lane id (0..5, the reference's) of a global lane id."""
+    return lane % LANES_PER_ZONE
+
+
+def lane_id(zone: int, local_lane: int) -> int:
+    """The global id of zone `zone`'s local lane."""
+    return zone * LANES_PER_ZONE + local_lane
+
+
+def zone_offset_m(zone: int) -> float:
+    """Where zone `zone` starts along x [m]."""
+    return zone * ZONE_LENGTH_M
+
+
+def is_valid(lane: int) -> bool:
+    return 0 <= lane < N_LANES
+
+
+def is_ramp(lane: int) -> bool:
+    """On a ramp lane (not merged yet)."""
+    return lane % LANES_PER_ZONE >= 3
+
+
+def is_merge_lane(lane: int) -> bool:
+    return lane % LANES_PER_ZONE == MERGE_LANE
+
+
+def merge_lane_of(lane: int) -> int:
+    """The merge lane of `lane`'s zone."""
+    return lane_id(zone_of(lane), MERGE_LANE)
+
+
+def main_merge_lane_of(lane: int) -> int:
+    """The main road's merge section of `lane`'s zone."""
+    return lane_id(zone_of(lane), MAIN_MERGE_LANE)
+
+
+def local_x(lane: int, x: float) -> float:
+    """x [m] in the frame of `lane`'s zone."""
+    return x - zone_offset_m(zone_of(lane))
+
+
+def obstacle_x_m(lane: int) -> float:
+    """x [m] of the obstacle ending the merge lane of `lane`'s zone."""
+    return zone_offset_m(zone_of(lane)) + OBSTACLE_X_M
+
+
+@lru_cache(maxsize=None)
+def info(lane: int) -> Lane:
+    """The lane with global id `lane`: its zone-local template shifted along x."""
+    zone, ln = divmod(lane, LANES_PER_ZONE)
+    if ln == 2 and zone + 1 < MAX_ZONES:
+        nxt = lane_id(zone + 1, 0)         # the main road goes on into the next zone
+    else:
+        nxt = lane_id(zone, LANES[ln].next)
+    off = zone_offset_m(zone)
+    return replace(LANES[ln], id=lane, x0=LANES[ln].x0 + off, x1=LANES[ln].x1 + off, next=nxt)
+
+
+def next_lane(lane: int) -> int:
+    """The lane a vehicle continues on after `lane`'s end (itself at the corridor's end)."""
+    return info(lane).next
+
+
+_LOCAL_NEXT = np.array([ln.next for ln in LANES])
+
+
+def next_lanes(lanes: np.ndarray) -> np.ndarray:
+    """Vectorised `next_lane` for an integer array of lane ids."""
+    zone, ln = np.divmod(np.asarray(lanes, dtype=np.int64), LANES_PER_ZONE)
+    out = zone * LANES_PER_ZONE + _LOCAL_NEXT[ln]
+    onward = (ln == 2) & (zone + 1 < MAX_ZONES)
+    return np.where(onward, (zone + 1) * LANES_PER_ZONE, out)
+
+
+def is_ramp_array(lanes: np.ndarray) -> np.ndarray:
+    """Vectorised `is_ramp`."""
+    return np.asarray(lanes) % LANES_PER_ZONE >= 3
+
+
+def _walk(start: int) -> list[int]:
+    out = [start]
+    while next_lane(out[-1]) != out[-1] and len(out) < 4 * (DOWNSTREAM_ZONES + 1):
+        nxt = next_lane(out[-1])
+        if zone_of(nxt) > zone_of(start) + DOWNSTREAM_ZONES:
+            break
+        out.append(nxt)
+    return out
+
+
+class _Table:
+    """A lazily computed, cached frozenset per global lane id (indexable like a tuple)."""
+
+    def __init__(self, build):
+        self._build = lru_cache(maxsize=None)(build)
+
+    def __getitem__(self, lane_: int) -> frozenset[int]:
+        return self._build(lane_)
+
+
+# Every lane downstream of lane l on its path (l included), up to DOWNSTREAM_ZONES zones on:
+# where l's leader may be.
+DOWNSTREAM = _Table(lambda l: frozenset(_walk(l)))
 
 # Lanes adjacent to lane l or to l's next lane (reference `is_adj_lane`): where l's adjacent
 # leader and adjacent rear vehicle may be.
-ADJACENT: tuple[frozenset[int], ...] = (
-    frozenset({5}), frozenset({5}), frozenset(), frozenset(), frozenset({1}), frozenset({1}),
-)
+ADJACENT = _Table(lambda l: frozenset(lane_id(zone_of(l), a) for a in _ADJACENT_LOCAL[local(l)]))
+
+# The lanes that have l downstream (l included): where a rear vehicle on l's path may be.
+UPSTREAM = _Table(lambda l: frozenset(
+    u for z in range(max(0, zone_of(l) - DOWNSTREAM_ZONES), zone_of(l) + 1)
+    for u in range(lane_id(z, 0), lane_id(z + 1, 0)) if l in DOWNSTREAM[u]))
+
 
 def side_lane(lane: int, direction: int) -> int | None:
     """The lane one id to the left (direction -1) or right (+1) on the same road, if any."""
-    return _SIDE.get((lane, direction))
+    s = _SIDE.get((local(lane), direction))
+    return None if s is None else lane_id(zone_of(lane), s)
 
 
 def centre_y(lane: int, x: float) -> float:
     """Centre-line y of `lane` at longitudinal position x [m]."""
-    ln = LANES[lane]
+    ln = info(lane)
     if ln.sine:
         s = x - ln.x0
         return ln.y + SINE_AMPLITUDE_M * math.sin(SINE_PULSATION_PER_M * s + SINE_PHASE_RAD)
@@ -105,7 +225,7 @@ def centre_y(lane: int, x: float) -> float:
 
 def heading_at(lane: int, s: float) -> float:
     """Lane heading [rad] at longitudinal coordinate s [m] of `lane`."""
-    ln = LANES[lane]
+    ln = info(lane)
     if ln.sine:
         return math.atan(SINE_AMPLITUDE_M * SINE_PULSATION_PER_M
                          * math.cos(SINE_PULSATION_PER_M * s + SINE_PHASE_RAD))
@@ -114,19 +234,19 @@ def heading_at(lane: int, s: float) -> float:
 
 def local_coordinates(lane: int, x: float, y: float) -> tuple[float, float]:
     """(s, r) of a point in `lane`'s frame [m]."""
-    ln = LANES[lane]
+    ln = info(lane)
     return x - ln.x0, y - centre_y(lane, x)
 
 
 def after_end(lane: int, x: float, vehicle_length: float) -> bool:
     """highway-env `after_end`: the point is past the lane's end minus half a vehicle."""
-    ln = LANES[lane]
+    ln = info(lane)
     return x - ln.x0 > ln.length - vehicle_length / 2.0
 
 
 def is_reachable_from(lane: int, x: float, y: float) -> bool:
     """Whether `lane` may be the target of a lane change from (x, y) (highway-env rule)."""
-    ln = LANES[lane]
+    ln = info(lane)
     if ln.forbidden:
         return False
     s, r = local_coordinates(lane, x, y)
@@ -135,15 +255,24 @@ def is_reachable_from(lane: int, x: float, y: float) -> bool:
 
 def lane_distance(lane: int, x: float, y: float) -> float:
     """highway-env `lane.distance`: |r| plus how far the point lies outside [0, length]."""
-    ln = LANES[lane]
+    ln = info(lane)
     s, r = local_coordinates(lane, x, y)
     return abs(r) + max(s - ln.length, 0.0) + max(-s, 0.0)
 
 
+def zone_at(x):
+    """The merge zone whose stretch of road contains x [m] (x before the corridor: zone 0);
+    a float gives an int, an array an array."""
+    z = np.clip(np.floor(np.asarray(x, dtype=float) / ZONE_LENGTH_M), 0, MAX_ZONES - 1)
+    return int(z) if np.ndim(z) == 0 else z.astype(np.int64)
+
+
 def closest_lane(x: float, y: float) -> int:
-    """The lane whose `lane_distance` to (x, y) is smallest (ties: lowest id)."""
-    best, best_d = 0, math.inf
-    for lane in range(N_LANES):
+    """The lane whose `lane_distance` to (x, y) is smallest among the lanes of the zone
+    containing x (ties: lowest id)."""
+    base = lane_id(zone_at(x), 0)
+    best, best_d = base, math.inf
+    for lane in range(base, base + LANES_PER_ZONE):
         d = lane_distance(lane, x, y)
         if d < best_d:
             best, best_d = lane, d
@@ -154,12 +283,14 @@ def closest_lanes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Vectorised `closest_lane` for arrays of positions."""
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
-    dist = np.empty((N_LANES,) + x.shape)
+    zone = zone_at(x)
+    xl = x - zone * ZONE_LENGTH_M
+    dist = np.empty((LANES_PER_ZONE,) + x.shape)
     for ln in LANES:
-        s = x - ln.x0
+        s = xl - ln.x0
         if ln.sine:
             yc = ln.y + SINE_AMPLITUDE_M * np.sin(SINE_PULSATION_PER_M * s + SINE_PHASE_RAD)
         else:
             yc = ln.y
         dist[ln.id] = np.abs(y - yc) + np.maximum(s - ln.length, 0.0) + np.maximum(-s, 0.0)
-    return np.argmin(dist, axis=0)
+    return np.argmin(dist, axis=0) + zone * LANES_PER_ZONE

@@ -209,6 +209,7 @@ class VehicleCore:
         self.phase = Phase.HEARING
         self.tick = tick
         self.own = own
+        self.inbox.at(tick, own.x, own.y)
         if self.targets is None:
             self.targets = control.initial_targets(own.lane, own.speed)
         self.sensed = {o.id: o for o in seen}
@@ -417,9 +418,11 @@ class VehicleCore:
             for j in p.parents:
                 if j not in self.inputs or j not in self.gparams:
                     self.last_miss[j] = self.tick
-        si = SafeInput(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t,
-                       accel=accel, next_speed=next_speed, steering=steering)
-        gp = GParam(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t, g=g)
+        x, y = self.own.x, self.own.y
+        si = SafeInput(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t, x=x,
+                       y=y, accel=accel, next_speed=next_speed, steering=steering)
+        gp = GParam(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t, x=x, y=y,
+                    g=g)
         return (accel, steering), si, gp
 
     def _decide_deferred_lane_change(self, coop: tuple[int, ...]) -> None:
@@ -529,8 +532,7 @@ class VehicleCore:
         """(allowed, reason, adjacent front id): the permission with the adjacent front worst
         case unless it is in `parents` with its messages of the tick in."""
         front_lanes = roadmap.DOWNSTREAM[target]
-        rear_lanes = frozenset(l for l in range(roadmap.N_LANES) if target in roadmap.DOWNSTREAM[l]
-                               and l != own.lane)
+        rear_lanes = roadmap.UPSTREAM[target] - {own.lane}
         me = self._node(own, target)
         adj_front = adj_rear = None
         for o in self.known.values():
@@ -586,9 +588,9 @@ class VehicleCore:
                              shield.STANDSTILL_GAP_M + shield.yield_buffer(own.speed, o.speed))
         ob = self.known.get(OBSTACLE_ID)
         if ob is not None and ob.x > own.x and (
-                own.lane in (4, 5) or abs(ob.y - own.y) < hy_e + ob.width / 2 + LATERAL_MARGIN_M):
+                roadmap.local(own.lane) in (4, 5) or abs(ob.y - own.y) < hy_e + ob.width / 2 + LATERAL_MARGIN_M):
             out[OBSTACLE_ID] = (ob, "obstacle", False, shield.OBSTACLE_PASS_GAP_M)
-            if t.lane in roadmap.RAMP_LANES:     # staying on the ramp: stop short of it
+            if roadmap.is_ramp(t.lane):     # staying on the ramp: stop short of it
                 out[OBSTACLE_STOP_KEY] = (ob, "obstacle-stop", True, shield.OBSTACLE_STOP_GAP_M)
         if links.leader is None:   # unknown vehicles beyond the perception edge: stopped
             edge = Observed(VIRTUAL_ID, own.x + PERCEPTION_M + 1.0, own.y, 0.0, 0.0, 0.0, own.lane)
