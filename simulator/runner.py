@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from v2x_mass import channel as chan
-from v2x_mass import topology
+from v2x_mass import keyspace, topology
 from v2x_mass.geometry import pairs_within_x
 from v2x_mass.dynamics import DT_S, TICKS_PER_DECISION, TICKS_PER_EPISODE
 from v2x_mass.messages import BUNDLE, ParentInputs, encode
@@ -137,7 +137,7 @@ class Episode:
         states = [cores[i].sense(tick, w.observed(i), sensed[i]) for i in w.cav_ids]
         if self.tap is not None:
             for st in states:
-                self.tap(f"{st.sender}/state", encode(st))
+                self.tap(keyspace.v2v_rel(st.sender, "state", st.x), encode(st))
         if self.channel.spec.range_m is None:        # every radio hears every other
             for r in w.cav_ids:
                 core = cores[r]
@@ -173,7 +173,8 @@ class Episode:
                     core.hear(msg)
             cmd, si, gp = core.resolve()
             if self.tap is not None:          # as an agent publishes them
-                self.tap(f"{i}/{BUNDLE}", encode(ParentInputs(safe_input=si, gparam=gp)))
+                self.tap(keyspace.v2v_rel(i, BUNDLE, si.x),
+                         encode(ParentInputs(safe_input=si, gparam=gp)))
             published[i] = (si, gp)
             commands[i] = cmd
             announced[i] = si.next_speed

@@ -30,10 +30,21 @@ from v2x_mass import control
 from v2x_mass import keyspace
 from v2x_mass import messages as m
 from v2x_mass.dynamics import A_MIN_MPS2, DT_S
+from v2x_mass.geometry import pairs_within_x
 from v2x_mass.mailbox import Mailbox
 
 from .invariants import reported_exception
 from .runner import Episode, EpisodeConfig
+
+
+def _v2v_load(load: Counter, heard_max: int) -> dict:
+    """Per vehicle and tick: the V2V samples its agent process received from the bus (shared
+    among the process's vehicles), the States its core heard (mean, max)."""
+    vt = max(load.get("vehicle_ticks", 0), 1)
+    return {"vehicle_ticks": load.get("vehicle_ticks", 0),
+            "received_per_vehicle_tick": load.get("received", 0) / vt,
+            "states_heard_per_vehicle_tick": load.get("heard", 0) / vt,
+            "states_heard_max": heard_max}
 
 
 class _Gone:
@@ -108,8 +119,8 @@ class WorldServer:
         bus.subscribe(keyspace.world(run, "report", keyspace.ANY), self._on_world)
         bus.watch_liveliness(keyspace.alive(run, keyspace.ANY), self._on_alive)
         bus.liveliness(keyspace.alive(run, keyspace.WORLD))    # its loss ends the agents
-        self._sense_key = keyspace.world(run, "sense")
-        bus.prepare([self._sense_key, keyspace.world(run, "control")])
+        self.process_of: dict[int, int] = {}       # vehicle -> its agent process (first vehicle)
+        bus.prepare([keyspace.world(run, "control")])
 
     def _on_alive(self, key: str, alive: bool) -> None:
         vid = keyspace.vehicle_of_token(key)
@@ -166,6 +177,7 @@ class WorldServer:
             self.published[msg.tick] = max(self.published.get(msg.tick, 0.0), msg.published_unix)
         elif isinstance(msg, m.Ready):
             self.ready.add((msg.episode, msg.sender))
+            self.process_of[msg.sender] = msg.sender if msg.process is None else msg.process
         elif isinstance(msg, m.Report):
             self.reports.setdefault(msg.episode, []).append(msg)
         self.mail.notify()
@@ -190,7 +202,9 @@ class WorldServer:
         self._control(m.EpisodeStart(run=self.run, episode=index, seed=seed, cavs=list(w.cav_ids),
                                      shield=self.config.shield, faults=spec.text,
                                      sensing_range=self.config.sensing_range, policy=self.policy,
-                                     profile=self.config.profile))
+                                     profile=self.config.profile,
+                                     radio_range=ep.channel.spec.range_m,
+                                     start_x=[float(w.x[i]) for i in w.cav_ids]))
         await self.mail.wait(lambda: all((index, i) in self.ready or i in self.gone
                                          for i in w.cav_ids), self.timeout_s)
         # an agent that did not say ready (still busy with an episode it fell behind in) sits
@@ -210,29 +224,48 @@ class WorldServer:
         await self.mail.wait(reported, self.timeout_s)
         return ep.finish()
 
-    def _sense_batch(self, ep, t0: float, deadline: float) -> tuple[bytes, list[int]]:
-        """The encoded SenseBatch of the world's current tick, and the live CAVs in it."""
+    def _hears(self, ep, live: list[int]) -> dict[int, list[int]] | None:
+        """The radio medium: for each live CAV, the live CAVs within radio range along x this
+        tick (the in-process runner's candidates exactly); None with unlimited range."""
+        radio = ep.channel.spec.range_m
+        if radio is None:
+            return None
+        x = ep.world.x[live]
+        rec, snd = pairs_within_x(x, radio)
+        out: dict[int, list[int]] = {i: [] for i in live}
+        for a, b in zip(rec.tolist(), snd.tolist()):
+            out[live[a]].append(live[b])
+        return out
+
+    def _sense_batch(self, ep, t0: float, deadline: float) -> tuple[list, list[int]]:
+        """The encoded SenseBatches of the world's current tick, one per agent process with only
+        its vehicles' sensing, as [(key, bytes)], and the live CAVs."""
         w = ep.world
         sensed = ep.begin_tick()
         live = [i for i in w.cav_ids if i not in self.gone]
-        table: list = []
-        index: dict[int, int] = {}
+        hears = self._hears(ep, live)
+        groups: dict[int, list[int]] = {}
+        for i in live:
+            groups.setdefault(self.process_of.get(i, i), []).append(i)
+        out = []
+        for process, vehicles in groups.items():
+            table: list = []
+            index: dict[tuple[int, int], int] = {}
 
-        def at(o) -> int:          # every vehicle's state once (all sensed ones are exact)
-            k = index.get(o.id)
-            if k is None:
-                k = index[o.id] = len(table)
-                table.append(o)
-            return k
-        senses = []
-        for i in w.cav_ids:
-            if i in self.gone:
-                continue
-            senses.append(m.Sensed(i, at(w.observed(i)), [at(s) for s in sensed[i]]))
-        return m.encode(m.SenseBatch(tick=w.tick, episode=self.index, vehicles=table,
-                                     senses=senses, live=live,
-                                     deadline_unix=deadline,
-                                     tick_start_unix=t0 if self.realtime else 0.0)), live
+            def at(o) -> int:          # every vehicle's state once (all sensed ones are exact;
+                key = (o.id, o.lane)   # the obstacle of each zone is one more, by its lane)
+                k = index.get(key)
+                if k is None:
+                    k = index[key] = len(table)
+                    table.append(o)
+                return k
+            senses = [m.Sensed(i, at(w.observed(i)), [at(s) for s in sensed[i]],
+                               None if hears is None else hears[i]) for i in vehicles]
+            out.append((keyspace.world(self.run, "sense", process),
+                        m.encode(m.SenseBatch(tick=w.tick, episode=self.index, vehicles=table,
+                                              senses=senses, live=live, deadline_unix=deadline,
+                                              tick_start_unix=t0 if self.realtime else 0.0))))
+        return out, live
 
     async def _until(self, t: float) -> None:
         """Sleep until wall time t: the loop's timers wake up to ~1 ms late, so sleep short,
@@ -256,7 +289,8 @@ class WorldServer:
                 await self._until(t0)
                 if live != [i for i in w.cav_ids if i not in self.gone]:    # an agent died
                     batch, live = self._sense_batch(ep, t0, deadline)
-            self.bus.publish(self._sense_key, self._signed(batch))
+            for key, payload in batch:
+                self.bus.publish(key, self._signed(payload))
             self.sense_latency_ms.append((time.time() - t0) * 1000.0)
             wait_s = max(0.0, deadline - time.time()) if self.realtime else self.timeout_s
             ok = await self.mail.wait(lambda: all((tick, i) in self.commands or i in self.gone
@@ -291,7 +325,8 @@ class WorldServer:
                     next_start = time.time()
 
     def runtime_summary(self, episodes: list[int]) -> dict:
-        rej, chan, fb = Counter(self.mail.rejected), Counter(), Counter()
+        rej, chan, fb, load = Counter(self.mail.rejected), Counter(), Counter(), Counter()
+        heard_max = 0
         faults = self.transport_faults
         security = sorted({r.security for e in episodes for r in self.reports.get(e, [])})
         for e in episodes:
@@ -300,6 +335,8 @@ class WorldServer:
                 chan.update(r.channel)
                 fb.update(r.fallbacks)
                 faults += r.transport_faults
+                heard_max = max(heard_max, r.v2v.get("heard_max", 0))
+                load.update({k: v for k, v in r.v2v.items() if k != "heard_max"})
 
         def stats(name, values):
             v = np.array(values) if values else np.zeros(1)
@@ -309,6 +346,7 @@ class WorldServer:
                 **stats("command_latency", self.command_latency_ms),
                 **stats("sense_published", self.sense_latency_ms),
                 "fallbacks": dict(fb), "rejected": dict(rej), "channel": dict(chan),
+                "v2v_load": _v2v_load(load, heard_max),
                 "transport_faults": faults, "dead_vehicle_ticks": self.dead_rule_ticks,
                 "late_commands": self.late_commands, "overruns": self.overruns,
                 "security": security[0] if len(security) == 1 else security,

@@ -88,16 +88,16 @@ class AgentProcess:
         self._channel_counts: Counter = Counter()
         self._fallbacks: Counter = Counter()
         self._outbox: dict[int, list[m.Command]] = {}     # tick -> resolved commands
-        for kind in m.WIRE_KINDS:
-            bus.subscribe(keyspace.v2v(run, keyspace.ANY, kind), self.mail.on_bus)
+        self._cells: dict[object, list] = {}      # road cell ("*": all) -> its subscribers
+        self._radio: float | None = None          # this episode's radio range [m]
+        self._at: dict[int, float] = {}           # own vehicle -> its x [m] at its last tick
+        self._load: Counter = Counter()           # received, heard, vehicle_ticks, heard_max
         bus.subscribe(keyspace.world(run, "control"), self.mail.on_world)
-        bus.subscribe(keyspace.world(run, "sense"), self.mail.on_world)
+        bus.subscribe(keyspace.world(run, "sense", vehicles[0]), self.mail.on_world)
         bus.watch_liveliness(keyspace.alive(run, keyspace.ANY), self.mail.on_liveliness)
-        self._keys = {(vid, kind): keyspace.v2v(run, vid, kind)
-                      for vid in vehicles for kind in m.WIRE_KINDS}
+        self._keys: dict[tuple, str] = {}         # (vehicle, kind, cell) -> key
         self._command_key = keyspace.world(run, "command", vehicles[0])
-        bus.prepare([*self._keys.values(), self._command_key]
-                    + [keyspace.world(run, "ready", vid) for vid in vehicles])
+        bus.prepare([self._command_key] + [keyspace.world(run, "ready", vid) for vid in vehicles])
         for vid in vehicles:
             bus.liveliness(keyspace.alive(run, vid))
 
@@ -119,9 +119,13 @@ class AgentProcess:
             if isinstance(msg, m.Shutdown):
                 return
             if isinstance(msg, m.EpisodeStart):
-                self._channel_counts, self._fallbacks = Counter(), Counter()
+                self._channel_counts, self._fallbacks, self._load = Counter(), Counter(), Counter()
                 self._outbox.clear()
                 ours = [v for v in self.vehicles if v in msg.cavs]
+                self._radio = msg.radio_range
+                starts = dict(zip(msg.cavs, msg.start_x))
+                self._at = {v: starts[v] for v in ours if v in starts}
+                self._listen()        # before Ready: the first tick's States find us
                 gc.collect()
                 gc.disable()      # no collector pauses inside a tick; collect between episodes
                 try:
@@ -130,6 +134,40 @@ class AgentProcess:
                     gc.enable()
                 self.bus.publish(keyspace.world(self.run, "report", self.vehicles[0]),
                                  self._signed(self.vehicles[0], m.encode(self._report(msg.episode))))
+
+    # -- the radio: which road cells this process listens to ------------------------------
+    CELL_MARGIN_M = keyspace.CELL_M   # subscribe this far beyond the range (>90 ticks ahead)
+
+    def _wanted(self, margin_m: float) -> set | None:
+        if self._radio is None:
+            return None
+        out: set[int] = set()
+        for x in self._at.values():
+            out.update(keyspace.cells_within(x, self._radio + margin_m))
+        return out
+
+    def _listen(self) -> None:
+        """Subscribe to the road cells our vehicles' radios reach (plus a margin, so that a
+        cell is listened to long before a vehicle needs it), drop those out of reach by two
+        margins; every cell with unlimited range."""
+        need = self._wanted(self.CELL_MARGIN_M)
+        if need is None:
+            need = {keyspace.ANY}
+            keep = need
+        else:
+            keep = self._wanted(2 * self.CELL_MARGIN_M)
+        for cell in [c for c in self._cells if c not in keep]:
+            for h in self._cells.pop(cell):
+                self.bus.unsubscribe(h)
+        for cell in need:
+            if cell not in self._cells:
+                self._cells[cell] = [self.bus.subscribe(
+                    keyspace.v2v(self.run, keyspace.ANY, kind, cell), self._on_v2v)
+                    for kind in m.WIRE_KINDS]
+
+    def _on_v2v(self, key: str, payload: bytes) -> None:
+        self._load["received"] += 1
+        self.mail.on_bus(key, payload)
 
     def _signed(self, vid: int, payload: bytes) -> bytes:
         """A world-link message signed by vehicle `vid`'s key (signed runs)."""
@@ -140,8 +178,12 @@ class AgentProcess:
         network hop), and onto the bus (signed when the run is authenticated) only when a
         subscriber in another process matches: nobody else, nothing to encode or sign."""
         self.mail.store(msg)
-        key = self._keys[(msg.sender, kind)]
-        if not self.bus.has_subscribers(key):
+        cell = keyspace.cell_of(msg.x)
+        key = self._keys.get((msg.sender, kind, cell))
+        if key is None:           # a new cell: its matching status may not be known yet
+            key = self._keys[(msg.sender, kind, cell)] = keyspace.v2v(self.run, msg.sender, kind,
+                                                                      cell)
+        elif not self.bus.has_subscribers(key):
             return
         payload = m.encode(msg)
         if self.signers:
@@ -188,7 +230,8 @@ class AgentProcess:
         r = m.Report(sender=self.vehicles[0], episode=episode, vehicles=list(self.vehicles),
                      security=self.security,
                      rejected=dict(self.mail.rejected), channel=dict(self._channel_counts),
-                     fallbacks=dict(self._fallbacks), transport_faults=self.transport_faults)
+                     fallbacks=dict(self._fallbacks), transport_faults=self.transport_faults,
+                     v2v=dict(self._load))
         self.mail.rejected.clear()
         self.transport_faults = 0
         return r
@@ -202,8 +245,8 @@ class AgentProcess:
         policy = copy.copy(make_policy(start.policy))
         policy.reset(start.seed, vid)
         mail, run, to = self.mail, self.run, self.timeout_s
-        self.bus.publish(keyspace.world(run, "ready", vid),
-                         self._signed(vid, m.encode(m.Ready(sender=vid, episode=start.episode))))
+        self.bus.publish(keyspace.world(run, "ready", vid), self._signed(vid, m.encode(
+            m.Ready(sender=vid, episode=start.episode, process=self.vehicles[0]))))
         tick = 0
         while True:
             got = await mail.wait(lambda: ("sense", vid, tick) in mail.world or mail.world_lost
@@ -233,8 +276,17 @@ class AgentProcess:
         mail, to = self.mail, self.timeout_s
         state = core.sense(tick, sense.own, sense.seen)
         self._publish_v2v("state", state)
+        if self._radio is not None:
+            old = self._at.get(vid)
+            self._at[vid] = sense.own.x
+            if old is None or keyspace.cell_of(old) != keyspace.cell_of(sense.own.x):
+                self._listen()
         live = set(sense.live)          # a CAV without a live agent sends nothing
-        others = [j for j in sense.live if j != vid]
+        if sense.hears is not None:     # the radio's reach: only these States will come
+            live &= set(sense.hears) | {vid}
+        others = [j for j in sense.live if j != vid and j in live]
+        load = self._load
+        load["vehicle_ticks"] += 1
         realtime = sense.deadline_unix > 0.0
         wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
         if not await mail.wait_messages([("state", j, tick) for j in others], wait_s) \
@@ -248,10 +300,14 @@ class AgentProcess:
                                                            sense):
                 core.on_message(st, arrival)
         else:
+            heard = 0
             for j in others:
                 st = mail.v2v.get(("state", j, tick))
                 if st is not None:
                     core.hear(st)
+                    heard += 1
+            load["heard"] += heard
+            load["heard_max"] = max(load["heard_max"], heard)
         core.states_in()
         if core.decision_due:
             core.decide(policy.act(core.observation()))

@@ -1,8 +1,12 @@
 """The key space of a run (DESIGN §7): every key is built and parsed here, nowhere else.
 
-    v2x/<run>/<vehicle>/<kind>                V2V; kind: a wire struct tag (state,
-                                              parent_inputs; safe_input, gparam accepted)
-    v2x/<run>/world/sense                     the world's SenseBatch of a tick
+    v2x/<run>/cell/<cell>/<vehicle>/<kind>    V2V; cell: the road cell of the sender's
+                                              position at the message's tick (`cell_of`);
+                                              kind: a wire struct tag (state, parent_inputs;
+                                              safe_input, gparam accepted)
+    v2x/<run>/world/sense/<process>           the world's SenseBatch of a tick for one agent
+                                              process (named by its first vehicle): only its
+                                              vehicles' sensing
     v2x/<run>/world/control                   episode control (start, end, shutdown)
     v2x/<run>/world/<command|ready|report>/<sender>
     v2x/<run>/alive/<vehicle>                 liveliness tokens
@@ -10,12 +14,26 @@
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 ROOT = "v2x"
 WORLD = "world"
 ALIVE = "alive"
+CELL = "cell"
 ANY = "*"
+CELL_M = 250.0          # a road cell: this much road along x [m]
+MAX_CELL = 10 ** 6      # cells 0 .. MAX_CELL - 1 (x before the road: cell 0)
+
+
+def cell_of(x_m: float) -> int:
+    """The road cell of position x [m]."""
+    return min(max(int(math.floor(x_m / CELL_M)), 0), MAX_CELL - 1)
+
+
+def cells_within(x_m: float, reach_m: float) -> range:
+    """The cells a radio at x [m] reaching `reach_m` [m] along the road can hear."""
+    return range(cell_of(x_m - reach_m), cell_of(x_m + reach_m) + 1)
 
 
 def key(run: str, *parts) -> str:
@@ -28,9 +46,14 @@ def world(run: str, *parts) -> str:
     return key(run, WORLD, *parts)
 
 
-def v2v(run: str, vehicle, kind: str) -> str:
-    """A V2V key: `v2x/<run>/<vehicle>/<kind>` (vehicle may be `ANY`)."""
-    return key(run, vehicle, kind)
+def v2v(run: str, vehicle, kind: str, cell=ANY) -> str:
+    """A V2V key: `v2x/<run>/cell/<cell>/<vehicle>/<kind>` (vehicle, kind, cell may be `ANY`)."""
+    return key(run, CELL, cell, vehicle, kind)
+
+
+def v2v_rel(vehicle: int, kind: str, x_m: float) -> str:
+    """The tail (after `v2x/<run>/`) of the V2V key of a message sent at x [m]."""
+    return f"{CELL}/{cell_of(x_m)}/{vehicle}/{kind}"
 
 
 def alive(run: str, vehicle) -> str:
@@ -49,17 +72,32 @@ def tail(k: str) -> str:
 
 
 def area(k: str) -> str:
-    """The first chunk after `v2x/<run>/`: a vehicle id (V2V), `world` or `alive`."""
-    return tail(k).split("/", 1)[0]
+    """What a key is about: a vehicle id (V2V), `world` or `alive`."""
+    v2v = v2v_parts(k)
+    return str(v2v[0]) if v2v is not None else tail(k).split("/", 1)[0]
 
 
-@lru_cache(maxsize=4096)       # a run has a few keys per vehicle, each seen every tick
+def v2v_tail(k: str) -> str:
+    """`<vehicle>/<kind>` of a V2V key (the cell left out: what a vehicle said, wherever it
+    was), else the key's tail."""
+    v2v = v2v_parts(k)
+    return f"{v2v[0]}/{v2v[1]}" if v2v is not None else tail(k)
+
+
+@lru_cache(maxsize=65536)      # a run has a few keys per vehicle and cell
+def v2v_cell_parts(k: str) -> tuple[int, int, str] | None:
+    """(cell, sender, kind) of a V2V key, or None if `k` is not one (the kind is not checked)."""
+    parts = k.split("/")
+    if (len(parts) != 6 or parts[0] != ROOT or parts[2] != CELL or not _is_id(parts[3])
+            or not _is_id(parts[4])):
+        return None
+    return int(parts[3]), int(parts[4]), parts[5]
+
+
 def v2v_parts(k: str) -> tuple[int, str] | None:
     """(sender, kind) of a V2V key, or None if `k` is not one (the kind is not checked)."""
-    parts = k.split("/")
-    if len(parts) != 4 or parts[0] != ROOT or not _is_id(parts[2]):
-        return None
-    return int(parts[2]), parts[3]
+    p = v2v_cell_parts(k)
+    return None if p is None else (p[1], p[2])
 
 
 def last_chunk(k: str) -> str:

@@ -149,6 +149,8 @@ class Mailbox:
             return self.reject("kind-mismatch", key)
         if msg.sender != sender:
             return self.reject("sender-mismatch", key)
+        if keyspace.v2v_cell_parts(key)[0] != keyspace.cell_of(msg.x):   # said from elsewhere
+            return self.reject("cell-mismatch", key)
         if self.verifier is not None and msg.tick < self.tick - TICK_WINDOW:
             return self.reject("replay", key)
         if msg.tick > self.tick + TICKS_PER_EPISODE:    # beyond any lag of this process

@@ -108,6 +108,10 @@ class ParentInputs(msgspec.Struct, tag_field="kind", tag="parent_inputs", frozen
     def send_time(self) -> float:
         return self.safe_input.send_time
 
+    @property
+    def x(self) -> float:
+        return self.safe_input.x
+
 
 V2VMessage = Union[State, SafeInput, GParam, ParentInputs]
 V2V_KINDS = {cls.__struct_config__.tag: cls for cls in (State, SafeInput, GParam)}   # tag -> type
@@ -198,14 +202,21 @@ class EpisodeStart(_World, tag="episode_start"):
     sensing_range: Annotated[float, Meta(ge=0.0, le=1e6)]    # [m]
     policy: str
     profile: str = "provable"     # the shields' formulation: "provable" or "paper"
+    # every radio's range this episode [m] (None: unlimited) and where each CAV of `cavs`
+    # starts along x [m] (a vehicle knows where it is: its radio's first cells)
+    radio_range: Union[Annotated[float, Meta(gt=0.0, le=1e6)], None] = None
+    start_x: list[Metres] = []
 
 
 class Sensed(msgspec.Struct, array_like=True, frozen=True):
-    """One CAV's part of a SenseBatch: indices into the batch's `vehicles`."""
+    """One CAV's part of a SenseBatch: indices into the batch's `vehicles`; `hears`: the
+    radio medium's reach (the live CAVs within radio range along the road this tick, whose
+    States physically come; None: every live CAV): when a lockstep tick's hearing is over."""
 
     vehicle: int
     own: int
     seen: list[int]
+    hears: Union[list[int], None] = None
 
 
 class SenseBatch(_World, tag="sense_batch"):
@@ -232,13 +243,14 @@ class Sense(msgspec.Struct, frozen=True):
     live: list[int]
     deadline_unix: float
     tick_start_unix: float
+    hears: Union[list[int], None] = None
 
 
 def senses_of(batch: SenseBatch, vehicles) -> list[Sense]:
     """The Senses of the given CAVs in a (validated) batch."""
     table = batch.vehicles
     return [Sense(batch.tick, s.vehicle, table[s.own], [table[k] for k in s.seen],
-                  batch.live, batch.deadline_unix, batch.tick_start_unix)
+                  batch.live, batch.deadline_unix, batch.tick_start_unix, s.hears)
             for s in batch.senses if s.vehicle in vehicles]
 
 
@@ -269,6 +281,7 @@ class CommandBatch(_World, tag="command_batch"):
 class Ready(_World, tag="ready"):
     sender: int
     episode: int
+    process: Union[Count, None] = None     # its agent process (first vehicle): where its sensing goes
 
 
 class Report(_World, tag="report"):
@@ -280,6 +293,9 @@ class Report(_World, tag="report"):
     fallbacks: dict[Name, Count]
     transport_faults: Count
     security: Name = "off"
+    # V2V load: samples received from the bus, States heard by the cores, vehicle-ticks, and
+    # the most States one vehicle heard in one tick
+    v2v: dict[Name, Count] = {}
 
 
 class EpisodeEnd(_World, tag="episode_end"):

@@ -34,7 +34,8 @@ class Bus(Protocol):
     def prepare(self, keys) -> None: ...
     def publish(self, key: str, payload: bytes) -> None: ...
     def has_subscribers(self, key: str) -> bool: ...
-    def subscribe(self, keyexpr: str, handler: Handler) -> None: ...
+    def subscribe(self, keyexpr: str, handler: Handler): ...
+    def unsubscribe(self, handle) -> None: ...
     def liveliness(self, key: str) -> None: ...
     def watch_liveliness(self, keyexpr: str, handler: Callable[[str, bool], None]) -> None: ...
     def close(self) -> None: ...
@@ -185,8 +186,16 @@ class ZenohBus:
             except Exception as e:      # noqa: BLE001 - as the loop would for a callback
                 self.loop.call_exception_handler({"message": f"handler of {key}", "exception": e})
 
-    def subscribe(self, keyexpr: str, handler: Handler) -> None:
-        self._entities.append(self.session.declare_subscriber(keyexpr, self._bridge(handler)))
+    def subscribe(self, keyexpr: str, handler: Handler):
+        """Declare a subscriber; returns a handle for `unsubscribe`."""
+        sub = self.session.declare_subscriber(keyexpr, self._bridge(handler))
+        self._entities.append(sub)
+        return sub
+
+    def unsubscribe(self, handle) -> None:
+        """Undeclare a subscriber `subscribe` returned."""
+        self._entities.remove(handle)
+        handle.undeclare()
 
     def liveliness(self, key: str) -> None:
         self._entities.append(self.session.liveliness().declare_token(key))
@@ -248,8 +257,13 @@ class InMemoryBus:
     def prepare(self, keys) -> None:
         pass
 
-    def subscribe(self, keyexpr: str, handler: Handler) -> None:
-        self._subs.append((keyexpr, handler))
+    def subscribe(self, keyexpr: str, handler: Handler):
+        entry = (keyexpr, handler)
+        self._subs.append(entry)
+        return entry
+
+    def unsubscribe(self, handle) -> None:
+        self._subs.remove(handle)
 
     def liveliness(self, key: str) -> None:
         self._alive.add(key)
