@@ -447,3 +447,61 @@ def _train_throughput(controller: str, updates: int, profile: str, target_episod
             "eval_s_per_episode": eval_episode_s,
             "projected_hours": projected / 3600.0, "projected_for_episodes": target_episodes,
             "median_update_s": float(np.median([r["wall_s"] for r in rows]))}
+
+
+def bench_scale(sizes=(11, 100, 1000), faults: str = "range=300m", episodes=None,
+                distributed: int = 100, processes: int = 10, progress=None) -> dict:
+    """The corridor as the fleet grows. In-process: decision steps per second and time per
+    vehicle-tick [us] for each N (random policy, MASS, the barrier invariants on; episodes per
+    N: 5 / 2 / 1 for N <= 11 / <= 100 / more unless `episodes` says), and the per-vehicle cost
+    ratio of the largest N to the one before. Distributed (`distributed` CAVs in `processes`
+    agent processes, lockstep, signed, access rules on; 0 skips it): the States each vehicle
+    heard per tick (mean, max) against N - 1 (what all-to-all delivers), the samples each
+    process received per vehicle-tick, and its digest against the in-process run's."""
+    from simulator.runner import EpisodeConfig, run_episode
+    from v2x_mass import channel
+    from v2x_mass.policy import make_policy
+
+    spec = channel.parse(faults)
+    policy = make_policy("random")
+    out: dict = {"faults": faults, "policy": "random", "shield": "mass", "sizes": {}}
+    for n in sizes:
+        config = EpisodeConfig(traffic=f"corridor:{n}", shield="mass", faults=spec)
+        k = episodes or (5 if n <= 11 else 2 if n <= 100 else 1)
+        per_vt, steps, wall = [], 0.0, 0.0
+        for e in range(k):
+            t0 = time.perf_counter()
+            m = run_episode(2000 + e, config, policy)
+            dt = time.perf_counter() - t0
+            per_vt.append(dt / (m.ticks * m.n_cavs) * 1e6)
+            steps += m.ticks / 3
+            wall += dt
+            if progress is not None:
+                progress(f"corridor:{n} episode {e + 1}/{k}: {dt:.1f} s")
+        out["sizes"][str(n)] = {"episodes": k, "decision_steps_per_s": steps / wall,
+                                "vehicle_tick_us_median": float(np.median(per_vt)),
+                                "vehicle_tick_us": per_vt}
+    if len(sizes) >= 2:
+        a, b = out["sizes"][str(sizes[-2])], out["sizes"][str(sizes[-1])]
+        out[f"per_vehicle_cost_ratio_{sizes[-1]}_to_{sizes[-2]}"] = (
+            b["vehicle_tick_us_median"] / a["vehicle_tick_us_median"])
+    if distributed:
+        from tools.run import local_run
+        config = EpisodeConfig(traffic=f"corridor:{distributed}", shield="mass", faults=spec)
+        t0 = time.perf_counter()
+        doc = local_run(config, "random", [2000], processes=processes)
+        wall = time.perf_counter() - t0
+        inproc = run_episode(2000, config, policy).digest
+        rt = doc["runtime"]
+        load = rt["v2v_load"]
+        out["distributed"] = {
+            "cavs": distributed, "processes": rt["processes"], "mode": "lockstep",
+            "security": rt["security"], "access": rt["access"], "wall_s": wall,
+            "states_heard_per_vehicle_tick_mean": load["states_heard_per_vehicle_tick"],
+            "states_heard_per_vehicle_tick_max": load["states_heard_max"],
+            "all_to_all_per_vehicle_tick": distributed - 1,
+            "samples_received_per_vehicle_tick": load["received_per_vehicle_tick"],
+            "transport_faults": rt["transport_faults"],
+            "digest": doc["episodes"][0]["digest"], "in_process_digest": inproc,
+            "digests_equal": doc["episodes"][0]["digest"] == inproc}
+    return out

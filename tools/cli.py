@@ -434,6 +434,25 @@ def build_parser() -> argparse.ArgumentParser:
                     help="numbers of lockstep runs at once on one shared router (2 agent "
                          "processes each); '' skips them (default 1,2,4,8)")
     br.add_argument("--json", action="store_true")
+    bc = bsub.add_parser("scale", help="the corridor as the fleet grows: per-vehicle cost, "
+                         "V2V load per vehicle", description="In-process: decision steps per "
+                         "second and time per vehicle-tick on corridor:N for each N (random "
+                         "policy, MASS, invariants on), and the per-vehicle cost ratio of the "
+                         "largest N to the one before. Distributed: one lockstep episode of "
+                         "--distributed CAVs in --processes agent processes (signed, access "
+                         "rules on): the States each vehicle heard per tick (mean, max) against "
+                         "N - 1, and its digest against in-process. ~5 minutes with defaults.")
+    bc.add_argument("--sizes", default="11,100,1000", metavar="N,N,...",
+                    help="corridor sizes in CAVs (default 11,100,1000)")
+    bc.add_argument("--faults", default="range=300m", metavar="SPEC",
+                    help="the channel (default range=300m)")
+    bc.add_argument("--episodes", type=_positive, default=None,
+                    help="episodes per size (default 5 / 2 / 1 for N <= 11 / <= 100 / more)")
+    bc.add_argument("--distributed", type=int, default=100, metavar="N",
+                    help="CAVs of the distributed episode; 0 skips it (default 100)")
+    bc.add_argument("--processes", type=_positive, default=10,
+                    help="agent processes of the distributed episode (default 10)")
+    bc.add_argument("--json", action="store_true")
     bk = bsub.add_parser("seek", help="seek latency in a long MCAP recording")
     bk.add_argument("--hours", type=float, default=1.0)
     bk.add_argument("--json", action="store_true")
@@ -667,6 +686,21 @@ def cmd_bench(args) -> int:
                                    args.episodes_target, args.workers)
     elif args.bench == "seek":
         result = bench.bench_seek(args.hours)
+    elif args.bench == "scale":
+        from v2x_mass import channel
+        from simulator.scenario import ScenarioError, corridor_cavs
+        sizes = _counts(args.sizes, "--sizes", 10 ** 6)
+        try:
+            channel.parse(args.faults)
+            for n in sizes + ((args.distributed,) if args.distributed else ()):
+                corridor_cavs(f"corridor:{n}")
+        except (ValueError, ScenarioError) as e:
+            raise CliError(str(e)) from None
+        if args.distributed < 0:
+            raise CliError("--distributed must be 0 (skip) or a number of CAVs")
+        result = bench.bench_scale(sizes, args.faults, args.episodes, args.distributed,
+                                   args.processes,
+                                   progress=lambda s: print(s, file=sys.stderr, flush=True))
     elif args.bench == "runtime":
         result = bench.bench_runtime(args.episodes, concurrent=_counts(args.concurrent))
     elif args.bench == "mutants":
@@ -681,7 +715,7 @@ def cmd_bench(args) -> int:
             raise CliError(str(e)) from None
     else:
         raise CliError("v2x-mass bench: choose what to benchmark: sim | shield | train | runtime "
-                       "| seek | mutants")
+                       "| scale | seek | mutants")
     if args.json:
         print(json.dumps(result))
     else:
@@ -768,14 +802,14 @@ def cmd_falsify(args) -> int:
     return 3 if found else 0
 
 
-def _counts(text: str) -> tuple[int, ...]:
+def _counts(text: str, flag: str = "--concurrent", top: int = 16) -> tuple[int, ...]:
     """'1,2,4,8' -> (1, 2, 4, 8); '' -> ()."""
     try:
         out = tuple(int(t) for t in text.split(",") if t.strip())
     except ValueError:
-        raise CliError(f"bad --concurrent {text!r}: give e.g. 1,2,4,8") from None
-    if any(not 1 <= n <= 16 for n in out):
-        raise CliError(f"--concurrent {text!r}: each count from 1 to 16")
+        raise CliError(f"bad {flag} {text!r}: give e.g. 1,2,4,8") from None
+    if any(not 1 <= n <= top for n in out):
+        raise CliError(f"{flag} {text!r}: each count from 1 to {top}")
     return out
 
 
