@@ -10,7 +10,7 @@ import time
 import pytest
 
 from v2x_mass import messages as m
-from v2x_mass.keyspace import key as v2x_key
+from v2x_mass.keyspace import key as v2x_key, v2v as v2v_key
 from v2x_mass import security
 
 CLI = [sys.executable, "-m", "tools.cli"]
@@ -27,6 +27,12 @@ def _run(args, timeout=300):
 
 
 FLOOD_S = 1.5
+
+
+def _cell(signed: bytes) -> int:
+    """The road cell of a captured signed State (where its sender said it)."""
+    from v2x_mass.keyspace import cell_of
+    return cell_of(m.decode(security._dec_signed.decode(signed).payload).x)
 
 
 def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
@@ -66,7 +72,7 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
         bus = ZenohBus(connect=[ep], mode="client", identity=access.load_identity(keys, "agent-0"))
         spy = ZenohBus(connect=[ep], mode="client", identity=access.load_identity(keys, "recorder"))
         captured, seen = [], set()
-        bus.subscribe(v2x_key(run, 3, "state"), lambda k, p: captured.append(p))
+        bus.subscribe(v2v_key(run, 3, "state"), lambda k, p: captured.append(p))
         spy.subscribe(v2x_key(run, "**"), lambda k, p: seen.add(p))
         tokens = []          # the liveliness tokens every subscriber (the world too) is told of
         spy.watch_liveliness(v2x_key(run, "alive", "*"), lambda k, alive: tokens.append(k))
@@ -89,10 +95,10 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
                 gparam=m.GParam(x=0.0, y=0.0, sender=3, tick=10**6, seq=10**9 + 1, send_time=1.0, g=1.0)))
             # what the router must refuse: another process's vehicles, the world's keys
             refused = {
-                v2x_key(run, 5, "safe_input"): insider.wrap(0, m.encode(m.SafeInput(
-                    sender=5, tick=10**6, seq=10**9, send_time=1.0, accel=6.0, next_speed=40.0,
-                    steering=0.0))),
-                v2x_key(run, "world", "sense"): m.encode(m.SenseBatch(tick=0, vehicles=[],
+                v2v_key(run, 5, "safe_input", 0): insider.wrap(0, m.encode(m.SafeInput(
+                    x=0.0, y=0.0, sender=5, tick=10**6, seq=10**9, send_time=1.0, accel=6.0,
+                    next_speed=40.0, steering=0.0))),
+                v2x_key(run, "world", "sense", 0): m.encode(m.SenseBatch(tick=0, vehicles=[],
                                                                       senses=[])),
                 v2x_key(run, "world", "control"): m.encode(m.Shutdown(reason="forged")),
                 v2x_key(run, "world", "command", 5): m.encode(m.CommandBatch(
@@ -115,13 +121,13 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
                                                                 env.signature))
                 # one key carries at most MAX_KEY_RATE_HZ per session: 2 ms apart, all pass
                 for key, payload in (
-                        (v2x_key(run, 3, "state"), insider.wrap(env.episode, ahead)),
-                        (v2x_key(run, 3, m.BUNDLE), insider.wrap(env.episode, far)),
-                        (v2x_key(run, 3, "state"), captured[0]),                    # replay
-                        (v2x_key(run, 3, "state"), tampered),
-                        (v2x_key(run, 3, "state"), outsider.wrap(env.episode, ahead)),
-                        (v2x_key(run, 3, "state"), old_run.wrap(env.episode, ahead)),
-                        (v2x_key(run, 3, "state"), env.payload),                    # unsigned
+                        (v2v_key(run, 3, "state", 0), insider.wrap(env.episode, ahead)),
+                        (v2v_key(run, 3, m.BUNDLE, 0), insider.wrap(env.episode, far)),
+                        (v2v_key(run, 3, "state", _cell(captured[0])), captured[0]),  # replay
+                        (v2v_key(run, 3, "state", 0), tampered),
+                        (v2v_key(run, 3, "state", 0), outsider.wrap(env.episode, ahead)),
+                        (v2v_key(run, 3, "state", 0), old_run.wrap(env.episode, ahead)),
+                        (v2v_key(run, 3, "state", 0), env.payload),                    # unsigned
                         *refused.items()):
                     bus.publish(key, payload)
                     await asyncio.sleep(0.002)
@@ -138,7 +144,7 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
             t_flood, flood = time.monotonic(), 0
             while time.monotonic() - t_flood < FLOOD_S:
                 for _ in range(100):
-                    bus.publish(v2x_key(run, 3, "state"), b"\x00" * 64)
+                    bus.publish(v2v_key(run, 3, "state", 0), b"\x00" * 64)
                 flood += 100
             sent["flood"] = flood
             # a process holding the relay router's credentials may publish anything: the
@@ -151,7 +157,7 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
                 for e in range(4):
                     sense = m.encode(m.SenseBatch(tick=5, episode=e, vehicles=[me],
                                                   senses=[m.Sensed(3, 0, [])]))
-                    relay.publish(v2x_key(run, "world", "sense"), insider.wrap(e, sense))
+                    relay.publish(v2x_key(run, "world", "sense", 0), insider.wrap(e, sense))
                     relay.publish(v2x_key(run, "world", "command", 5), insider.wrap(
                         e, m.encode(m.CommandBatch(sender=5, tick=5, episode=e, commands=[
                             m.Command(sender=5, tick=5, accel=4.0, steering=0.0)]))))
@@ -251,8 +257,8 @@ def test_bad_world_messages_are_rejected_whoever_sends_them(tmp_path):
                                       "--insecure"]) for g in ("0-4", "5-10")]
     me = m.Observed(id=0, x=10.0, y=0.0, heading=0.0, speed=20.0, course=0.0, lane=1)
     forged = {
-        "world/sense": [
-            None,                                    # lane 99: encoded by hand below
+        "world/sense/0": [
+            None,                                    # lane 10**5: encoded by hand below
             *(m.encode(m.SenseBatch(tick=10**9, episode=e, vehicles=[me],
                                     senses=[m.Sensed(0, 0, [])])) for e in range(3)),
         ],
@@ -265,7 +271,7 @@ def test_bad_world_messages_are_rejected_whoever_sends_them(tmp_path):
                                              rejected={"unsigned": -993353}, channel={},
                                              fallbacks={}, transport_faults=0))],
     }
-    # a command outside the actuators' limits, and a sensing on lane 99 (encoded by hand: the
+    # a command outside the actuators' limits, and a sensing on lane 10**5 (encoded by hand: the
     # message types would not let us build them)
     import msgspec
     raw = msgspec.msgpack.Encoder()
@@ -273,15 +279,15 @@ def test_bad_world_messages_are_rejected_whoever_sends_them(tmp_path):
         "kind": "command_batch", "v": m.SCHEMA_VERSION, "sender": 0, "tick": 1, "commands": [
             {"kind": "command", "v": m.SCHEMA_VERSION, "sender": 0, "tick": 1, "accel": 1e300,
              "steering": 0.0}]}))
-    forged["world/sense"][0] = raw.encode({
+    forged["world/sense/0"][0] = raw.encode({
         "kind": "sense_batch", "v": m.SCHEMA_VERSION, "tick": 1,
-        "vehicles": [[0, 10.0, 0.0, 0.0, 20.0, 0.0, 99]], "senses": [[0, 0, []]]})
+        "vehicles": [[0, 10.0, 0.0, 0.0, 20.0, 0.0, 10**5]], "senses": [[0, 0, []]]})
 
     async def attack():
         from v2x_mass.transport import ZenohBus
         bus = ZenohBus(connect=[ep], mode="client")
         seen = []
-        bus.subscribe(v2x_key(run, 3, "state"), lambda k, p: seen.append(p))
+        bus.subscribe(v2v_key(run, 3, "state"), lambda k, p: seen.append(p))
         try:
             deadline = time.monotonic() + 60.0
             while len(seen) < 5 and time.monotonic() < deadline:
@@ -325,16 +331,16 @@ def test_cheap_checks_come_before_the_signature_and_bad_certificates_are_remembe
                            speed=20.0, course=0.0, lane=1, hl_action=1, target_lane=1))
     env = security._dec_signed.decode(signer.wrap(0, old))
     forged = security._enc.encode(security.Signed(env.cert, 0, env.payload, b"\x00" * 64))
-    mail.on_bus(v2x_key("r", 2, "state"), forged)
+    mail.on_bus(v2v_key("r", 2, "state", 0), forged)
     assert mail.rejected == {"replay": 1}
-    mail.on_bus(v2x_key("r", 2, "state"), signer.wrap(3, old))        # another episode
+    mail.on_bus(v2v_key("r", 2, "state", 0), signer.wrap(3, old))        # another episode
     assert mail.rejected == {"replay": 2}
     rogue = security.new_key()
     bad_cert = security.issue(rogue, "r", 2, k)                       # not the run's authority
     fresh = m.encode(m.State(sender=2, tick=50, seq=2, send_time=3.3, x=1.0, y=0.0, heading=0.0,
                              speed=20.0, course=0.0, lane=1, hl_action=1, target_lane=1))
-    mail.on_bus(v2x_key("r", 2, "state"), security.Signer("r", k, bad_cert).wrap(0, fresh))
-    mail.on_bus(v2x_key("r", 2, "state"), signer.wrap(0, fresh))       # the real one
+    mail.on_bus(v2v_key("r", 2, "state", 0), security.Signer("r", k, bad_cert).wrap(0, fresh))
+    mail.on_bus(v2v_key("r", 2, "state", 0), signer.wrap(0, fresh))       # the real one
     # verify on demand: nothing is checked, and nothing reaches v2v, until a wait names the key
     assert mail.rejected == {"replay": 2} and ("state", 2, 50) not in mail.v2v
     assert asyncio.run(mail.wait_messages([("state", 2, 50)], 0.1))
@@ -345,13 +351,13 @@ def test_cheap_checks_come_before_the_signature_and_bad_certificates_are_remembe
                            speed=20.0, course=0.0, lane=1, hl_action=1, target_lane=1))
     mail._claim(("state", 2, 51))
     forged = security._dec_signed.decode(signer.wrap(0, nxt))
-    mail.on_bus(v2x_key("r", 2, "state"), security._enc.encode(
+    mail.on_bus(v2v_key("r", 2, "state", 0), security._enc.encode(
         security.Signed(forged.cert, 0, forged.payload, b"\x00" * 64)))
     assert mail.rejected["bad-signature"] == 1 and ("state", 2, 51) not in mail.v2v
     far = m.encode(m.State(sender=2, tick=10**6, seq=4, send_time=4.0, x=1.0, y=0.0,
                            heading=0.0, speed=20.0, course=0.0, lane=1, hl_action=1,
                            target_lane=1))
-    mail.on_bus(v2x_key("r", 2, "state"), signer.wrap(0, far))
+    mail.on_bus(v2v_key("r", 2, "state", 0), signer.wrap(0, far))
     assert mail.rejected["tick-ahead"] == 1 and not mail._held
     # more than MAX_HELD unverified messages for one key: the rest are verified on arrival
     from v2x_mass.mailbox import MAX_HELD
@@ -361,7 +367,7 @@ def test_cheap_checks_come_before_the_signature_and_bad_certificates_are_remembe
         gparam=m.GParam(x=0.0, y=0.0, sender=2, tick=52, seq=10, send_time=1.0, g=1.0))
     bad = security._dec_signed.decode(signer.wrap(0, m.encode(bundle)))
     for _ in range(MAX_HELD + 3):
-        mail.on_bus(v2x_key("r", 2, m.BUNDLE), security._enc.encode(
+        mail.on_bus(v2v_key("r", 2, m.BUNDLE, 0), security._enc.encode(
             security.Signed(bad.cert, 0, bad.payload, b"\x00" * 64)))
     assert len(mail._held[(m.BUNDLE, 2, 52)]) == MAX_HELD
     assert mail.rejected["bad-signature"] == 1 + 3
@@ -370,6 +376,6 @@ def test_cheap_checks_come_before_the_signature_and_bad_certificates_are_remembe
     real = signer.wrap(0, m.encode(bundle))
     assert not asyncio.run(mail.wait_messages([("gparam", 2, 52)], 0.05))
     assert mail.rejected["bad-signature"] == 1 + 3 + MAX_HELD
-    mail.on_bus(v2x_key("r", 2, m.BUNDLE), real)
+    mail.on_bus(v2v_key("r", 2, m.BUNDLE, 0), real)
     assert mail.v2v[("safe_input", 2, 52)] == bundle.safe_input
     assert mail.v2v[("gparam", 2, 52)] == bundle.gparam
