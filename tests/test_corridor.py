@@ -190,8 +190,9 @@ def test_cell_keys_and_a_message_said_from_another_cell_is_rejected():
 
 
 def test_a_distributed_corridor_hears_only_its_neighbourhood_with_in_process_digests():
-    """20 CAVs on three merge zones in 2 agent processes (signed, access rules on), lockstep,
-    radios of 200 m: the digest of the in-process run, and each vehicle's core heard exactly
+    """20 CAVs on three merge zones in 2 agent processes (signed, access rules on), each behind
+    the relay router of its stretch of road, lockstep, radios of 200 m: the digest of the
+    in-process run, and each vehicle's core heard exactly
     the CAVs within range along the road at each tick (no more: the cells it did not listen to
     never reached it; no fewer: the cells it moved into as it drove were listened to in time)."""
     import json
@@ -199,7 +200,8 @@ def test_a_distributed_corridor_hears_only_its_neighbourhood_with_in_process_dig
     import sys
     args = ["--traffic", "corridor:20", "--faults", "range=200m", "--seed", "5",
             "--policy", "random", "--json"]
-    p = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--processes", "2"] + args,
+    p = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--processes", "2",
+                        "--routers", "2"] + args,
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     doc = json.loads(p.stdout)
@@ -220,6 +222,7 @@ def test_a_distributed_corridor_hears_only_its_neighbourhood_with_in_process_dig
                          lambda e: None if e.done else count(e))
     assert doc["episodes"][0]["digest"] == ep.finish().digest
     rt = doc["runtime"]
+    assert rt["routers"] == 3 and rt["access"] == "zenoh-usrpwd-acl"
     assert rt["transport_faults"] == 0 and rt["rejected"] == {}
     load = rt["v2v_load"]
     assert load["vehicle_ticks"] == len(heard) == 20 * 300

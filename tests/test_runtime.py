@@ -179,9 +179,9 @@ def test_fuzzed_messages_are_rejected_and_change_nothing():
             }
             for _ in range(40):
                 for name, p in payloads.items():
-                    k = keyspace.key(run, 5 if name == "spoofed" else 2, "state")
+                    k = keyspace.v2v(run, 5 if name == "spoofed" else 2, "state", 0)
                     bus.publish(k, p)
-                    bus.publish(keyspace.key(run, 3, "safe_input"), p)
+                    bus.publish(keyspace.v2v(run, 3, "safe_input", 0), p)
                 bus.publish(keyspace.world(run, "command", 1), b"\xc1" * 30)
                 await asyncio.sleep(0.1)
         finally:

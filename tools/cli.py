@@ -179,6 +179,11 @@ def build_parser() -> argparse.ArgumentParser:
     group = run.add_mutually_exclusive_group()
     group.add_argument("--processes", type=_positive, help="agent processes (default: one per CAV)")
     group.add_argument("--agents-per-process", type=_positive, metavar="K")
+    run.add_argument("--routers", type=int, default=0, metavar="K",
+                     help="relay routers besides the world's, each serving a stretch of the road "
+                          "(the agent processes in contiguous blocks of vehicles, so along a "
+                          "corridor, connect to their stretch's; each relay connects to the "
+                          "world's router); default 0")
     run.add_argument("--timeout", type=_seconds, default=10.0, help="seconds before a missing "
                      "message is a transport fault (default 10)")
     run.add_argument("--json", action="store_true")
@@ -876,6 +881,8 @@ def cmd_run(args) -> int:
     config = _config(args)
     if config.shield == "cs":
         raise CliError("--shield cs is a centralised supervisor; use it with `simulate`")
+    if not 0 <= args.routers <= 16:
+        raise CliError(f"--routers {args.routers}: from 0 to 16 relay routers")
     _check_policy(args.policy)
     if args.policy == "best":
         from v2x_mass.policy import best_bundled
@@ -895,7 +902,7 @@ def cmd_run(args) -> int:
                            timeout_s=args.timeout, secure=not args.insecure,
                            realtime=args.mode == "realtime", record=args.record,
                            progress=episode_done, tick_progress=lambda: prog.advance(task),
-                           live=_live(args))
+                           live=_live(args), routers=args.routers)
     rtm = doc["runtime"]
     rtm["degraded"] = degradations(rtm)
     doc["files"] = [args.record] if args.record else []

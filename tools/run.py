@@ -141,13 +141,14 @@ def local_run(config, policy: str, seeds: list[int], processes: int | None = Non
               per_process: int | None = None, *, timeout_s: float = 10.0, secure: bool = True,
               realtime: bool = False, record: str | None = None, progress=None,
               tick_progress=None, live: tuple[str, int] | None = None,
-              access_control: bool = True, per_tick: bool = False) -> dict:
+              access_control: bool = True, per_tick: bool = False, routers: int = 0) -> dict:
     """A distributed run on this host: the world here, the agents in processes of their own
     (`groups_of`), on a fresh loopback endpoint; with `secure`, V2V signed with fresh keys of
     this run (removed afterwards) and the world's router admitting only the run's identities
     (`v2x_mass.access`; `access_control=False`: an open router, signatures only, for measuring
-    what the access rules cost; `per_tick`: as `world_main`). Returns the run document
-    (`runtime.processes` included)."""
+    what the access rules cost; `per_tick`: as `world_main`; `routers`: that many relay routers,
+    each serving a stretch of the road — the agent processes in contiguous blocks of vehicles,
+    so along the corridor — each connected to the world's router: `spawn_routers`). Returns the run document (`runtime.processes`, `runtime.routers` included)."""
     import shutil
     import tempfile
     from pathlib import Path
@@ -166,17 +167,50 @@ def local_run(config, policy: str, seeds: list[int], processes: int | None = Non
         if access_control:
             acc.write_access(Path(keys), run_id, groups)
             access = acc.load_access(Path(keys), run_id)
+    relays: list = []
+
+    def start():
+        ends = [endpoint] * len(groups)
+        if routers:
+            eps = [f"tcp/127.0.0.1:{free_port()}" for _ in range(routers)]
+            relays.extend(spawn_routers(eps, endpoint, access.folder if access else None))
+            ends = [eps[k * routers // len(groups)] for k in range(len(groups))]
+        return spawn_agents(run_id, ends, groups, timeout_s, keys)
     try:
         doc = asyncio.run(world_main(
             config, policy, seeds, run_id, [endpoint], [], vehicles, timeout_s,
-            start_agents=lambda: spawn_agents(run_id, endpoint, groups, timeout_s, keys),
-            progress=progress, realtime=realtime, record=record, tick_progress=tick_progress,
-            live=live, access=access, keys=keys, per_tick=per_tick))
+            start_agents=start, progress=progress, realtime=realtime, record=record,
+            tick_progress=tick_progress, live=live, access=access, keys=keys,
+            per_tick=per_tick))
     finally:
+        for p in relays:
+            p.terminate()
+        for p in relays:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
         if keys:
             shutil.rmtree(keys, ignore_errors=True)
     doc["runtime"]["processes"] = len(groups)
+    doc["runtime"]["routers"] = 1 + routers
     return doc
+
+
+def spawn_routers(endpoints: list[str], world: str, keys: str | None) -> list:
+    """Relay routers listening on `endpoints`, each connected to the world's router (a star:
+    every stretch one router hop from the world, two from another stretch; a graph with
+    cycles, each relay also connected to the previous one, lost States in our runs)."""
+    procs = []
+    for k, ep in enumerate(endpoints):
+        connect = [world]
+        args = [sys.executable, "-m", "tools.cli", "router", "--listen", ep]
+        for c in connect:
+            args += ["--connect", c]
+        args += ["--keys", keys] if keys else ["--insecure"]
+        procs.append(subprocess.Popen(args, stdin=subprocess.DEVNULL, start_new_session=True))
+    return procs
 
 
 def _reap(procs) -> list[int]:
@@ -199,14 +233,16 @@ def _reap(procs) -> list[int]:
     return codes
 
 
-def spawn_agents(run_id: str, connect: str, groups: list[list[int]], timeout_s: float,
+def spawn_agents(run_id: str, connect, groups: list[list[int]], timeout_s: float,
                  keys: str | None = None) -> list:
+    """One agent process per group, connected to `connect` (an endpoint, or one per group)."""
     env = dict(os.environ)
     extra = ["--keys", keys] if keys else ["--insecure"]
+    ends = [connect] * len(groups) if isinstance(connect, str) else list(connect)
     procs = []
-    for g in groups:
+    for g, end in zip(groups, ends):
         p = subprocess.Popen(
-            [sys.executable, "-m", "tools.cli", "spawn", "--run", run_id, "--connect", connect,
+            [sys.executable, "-m", "tools.cli", "spawn", "--run", run_id, "--connect", end,
              "--vehicles", ",".join(map(str, g)), "--timeout", str(timeout_s)] + extra,
             env=env, stdin=subprocess.DEVNULL, start_new_session=True)
         p.vehicles = list(g)          # for the run's report of agents that died
