@@ -65,21 +65,21 @@ out = {}
 async def main():
     try:       # another run's certificate and credentials
         (await ZenohBus.open(connect=[ep], mode="client", connect_timeout_s=2.0,
-                             identity=access.load_identity(rogue, "agent-4"))).close()
+                             identity=access.load_identity(rogue, "agent-9"))).close()
         out["rogue-ca"] = "session"
     except ConnectionError:
         out["rogue-ca"] = "refused"
-    # agent-0's certificate with agent-4's password: a session, and no right to speak for 4
-    mixed = dataclasses.replace(access.load_identity(keys, "agent-4"),
+    # agent-0's certificate with agent-9's password: a session, and no right to speak for 9
+    mixed = dataclasses.replace(access.load_identity(keys, "agent-9"),
                                 tls=access.load_identity(keys, "agent-0").tls)
     bus = await ZenohBus.open(connect=[ep], mode="client", identity=mixed)
     spy = await ZenohBus.open(connect=[ep], mode="client",
                               identity=access.load_identity(keys, "recorder"))
     seen = []
-    spy.subscribe("v2x/mh/4/**", lambda k, p: seen.append(p))
+    spy.subscribe("v2x/mh/cell/*/9/**", lambda k, p: seen.append(p))
     await asyncio.sleep(0.5)
     for _ in range(5):
-        bus.publish("v2x/mh/4/state", b"forged")
+        bus.publish("v2x/mh/cell/0/9/state", b"forged")
         await asyncio.sleep(0.05)
     await asyncio.sleep(0.5)
     out["mixed-delivered"] = len([p for p in seen if p == b"forged"])
@@ -91,8 +91,8 @@ c = zenoh.Config()
 for k, v in (("mode", "client"), ("scouting/multicast/enabled", False), ("connect/endpoints", [ep]),
              ("transport/link/tls", {"root_ca_certificate": keys + "/tls-ca.pem",
                                      "verify_name_on_connect": False}),
-             ("transport/auth/usrpwd", {"user": "agent-4",
-                                        "password": access.load_identity(keys, "agent-4").password})):
+             ("transport/auth/usrpwd", {"user": "agent-9",
+                                        "password": access.load_identity(keys, "agent-9").password})):
     c.insert_json5(k, json.dumps(v))
 try:
     zenoh.open(c).close()
@@ -109,27 +109,30 @@ def test_run_across_two_namespaces(two_hosts, tmp_path):
     common name and user name together; the relay logs in to the world's router and trusts it by
     its certificate), agents with signed V2V (`--keys`). A client holding another run's
     certificate, or the right password without a certificate, gets no session; one with another
-    process's certificate and its own password cannot speak for its vehicles."""
+    process's certificate and its own password cannot speak for its vehicles. The road: a
+    corridor of two merge zones with 300 m radios, one zone's agents on each host (the router of
+    each stretch), the digest of the in-process run."""
     a, b = ADDR
+    road = ["--traffic", "corridor:18", "--faults", "range=300m"]
     keys, rogue = tmp_path / "keys", tmp_path / "rogue"
     for folder in (keys, rogue):
         made = subprocess.run(CLI + ["keys", "create", "--out", str(folder), "--run", "mh",
-                                     "--vehicles", "0-8", "--groups", "0-3;4-8"],
+                                     "--vehicles", "0-17", "--groups", "0-8;9-17"],
                               capture_output=True, text=True, timeout=60)
         assert made.returncode == 0, made.stderr
-    world = _in(NS[0], "world", "--run", "mh", "--listen", f"tls/{a}:7471", "--vehicles", "0-8",
-                "--seed", "3", "--shield", "mass", "--keys", str(keys), "--json", stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE, text=True)
+    world = _in(NS[0], "world", "--run", "mh", "--listen", f"tls/{a}:7471", "--vehicles", "0-17",
+                "--seed", "3", "--shield", "mass", *road, "--keys", str(keys), "--json",
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     router = _in(NS[1], "router", "--listen", f"tls/{b}:7472", "--connect", f"tls/{a}:7471",
                  "--keys", str(keys), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(1.0)
     probe = subprocess.run(["ip", "netns", "exec", NS[1], sys.executable, "-c", PROBE,
                             f"tls/{b}:7472", str(keys), str(rogue)],
                            capture_output=True, text=True, timeout=60)
-    agents = [_in(NS[0], "spawn", "--run", "mh", "--connect", f"tls/{a}:7471", "--vehicles", "0-3",
+    agents = [_in(NS[0], "spawn", "--run", "mh", "--connect", f"tls/{a}:7471", "--vehicles", "0-8",
                   "--keys", str(keys)),
-              _in(NS[1], "spawn", "--run", "mh", "--connect", f"tls/{b}:7472", "--vehicles", "4-8",
-                  "--keys", str(keys))]
+              _in(NS[1], "spawn", "--run", "mh", "--connect", f"tls/{b}:7472", "--vehicles",
+                  "9-17", "--keys", str(keys))]
     try:
         out, err = world.communicate(timeout=300)
         assert world.returncode == 0, err[-2000:]
@@ -146,7 +149,7 @@ def test_run_across_two_namespaces(two_hosts, tmp_path):
         "rogue-ca": "refused", "mixed-delivered": 0, "no-certificate": "refused"}
     doc = json.loads(out)
     local = subprocess.run(CLI + ["simulate", "--seed", "3", "--shield", "mass", "--policy", "best",
-                                  "--json"],
+                                  *road, "--json"],
                            capture_output=True, text=True, timeout=120)
     assert doc["episodes"][0]["digest"] == json.loads(local.stdout)["episodes"][0]["digest"]
     assert doc["runtime"]["transport_faults"] == 0
