@@ -1,9 +1,9 @@
 """The world as a process: the simulated world (`simulator.world`) behind a per-tick barrier
 over a bus.
 
-Per tick it publishes every live CAV's sensing (own state, sensed vehicles, the list of live
-CAVs) in one `SenseBatch` (no observation: each CAV computes its own from what it knows),
-waits until every live CAV's `Command` of the tick has arrived (in one `CommandBatch` per agent process), and
+Per tick it publishes each agent process's CAVs' sensing (own state, sensed vehicles, the list
+of live CAVs, and with finite radios each CAV's radio reach) in one `SenseBatch` on that
+process's key (no observation: each CAV computes its own from what it knows), waits until every live CAV's `Command` of the tick has arrived (in one `CommandBatch` per agent process), and
 integrates. The same `Episode` code as the in-process runner does the sensing, stepping and
 metrics, so both modes give the same digest.
 

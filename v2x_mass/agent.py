@@ -1,10 +1,12 @@
 """The asyncio shell around vehicle cores: one process hosts one or more CAV agents.
 
 A thin driver of the vehicle core's tick protocol (`vehicle.VehicleCore`), per tick and vehicle:
-1. wait for the world's sensing of this tick (all CAVs' in one `SenseBatch`); `core.sense` ->
-   publish `State`;
-2. wait until every expected CAV's State of this tick has physically arrived (or its agent is
-   dead); `core.hear` each (lockstep: the core's channel decides in virtual time) or, in
+1. wait for the world's sensing of this tick (this process's CAVs' in one `SenseBatch`);
+   `core.sense` -> publish `State` on the road cell of its position (and listen to new cells
+   when the vehicle entered one: `_listen`);
+2. wait until every expected CAV's State of this tick has physically arrived — the live CAVs
+   within the radio's reach (`Sense.hears`), all live CAVs with unlimited radios — (or its
+   agent is dead); `core.hear` each (lockstep: the core's channel decides in virtual time) or, in
    real-time mode, admit by the wall clock (`Inbox.admit_realtime`); `core.states_in`;
 3. on decision ticks the policy picks a meta-action from the core's own observation;
 4. `core.prepare` -> parents; wait for each live parent's SafeInput and GParam of this tick
