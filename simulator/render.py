@@ -17,8 +17,9 @@ from v2x_mass import roadmap
 from v2x_mass.dynamics import DT_S
 
 
-def build_highway_road(np_random=None):
-    """A highway-env Road (network + obstacle) with the road map's lanes and indices."""
+def build_highway_road(np_random=None, zones: int = 1):
+    """A highway-env Road (network + obstacles) with the road map's lanes of `zones` merge zones
+    (zone 0 keeps the reference's lane names, zone k's carry k: "a3-b3-0")."""
     from highway_env.road.lane import LineType, SineLane, StraightLane
     from highway_env.road.road import Road, RoadNetwork
     from highway_env.vehicle.objects import Obstacle
@@ -26,19 +27,24 @@ def build_highway_road(np_random=None):
     c, s, n = LineType.CONTINUOUS_LINE, LineType.STRIPED, LineType.NONE
     lines = {0: (c, c), 1: (c, s), 2: (c, c), 3: (c, c), 4: (c, c), 5: (n, c)}
     net = RoadNetwork()
-    for ln in roadmap.LANES:
-        a, b, _ = ln.name.split("-")
-        if ln.sine:
-            lane = SineLane([ln.x0, ln.y], [ln.x1, ln.y], roadmap.SINE_AMPLITUDE_M,
-                            roadmap.SINE_PULSATION_PER_M, roadmap.SINE_PHASE_RAD,
-                            line_types=lines[ln.id], forbidden=ln.forbidden)
-        else:
-            lane = StraightLane([ln.x0, ln.y], [ln.x1, ln.y], line_types=lines[ln.id],
-                                forbidden=ln.forbidden)
-        net.add_lane(a, b, lane)
+    for zone in range(zones):
+        tag = str(zone) if zone else ""
+        for local in range(roadmap.LANES_PER_ZONE):
+            ln = roadmap.info(roadmap.lane_id(zone, local))
+            a, b, _ = ln.name.split("-")
+            if ln.sine:
+                lane = SineLane([ln.x0, ln.y], [ln.x1, ln.y], roadmap.SINE_AMPLITUDE_M,
+                                roadmap.SINE_PULSATION_PER_M, roadmap.SINE_PHASE_RAD,
+                                line_types=lines[local], forbidden=ln.forbidden)
+            else:
+                lane = StraightLane([ln.x0, ln.y], [ln.x1, ln.y], line_types=lines[local],
+                                    forbidden=ln.forbidden)
+            net.add_lane(a + tag, b + tag, lane)
     road = Road(network=net, np_random=np_random or np.random.default_rng(0),
                 record_history=False)
-    road.objects.append(Obstacle(road, [roadmap.OBSTACLE_X_M, roadmap.OBSTACLE_Y_M]))
+    for zone in range(zones):
+        road.objects.append(Obstacle(road, [roadmap.OBSTACLE_X_M + roadmap.zone_offset_m(zone),
+                                            roadmap.OBSTACLE_Y_M]))
     return road
 
 
@@ -108,6 +114,8 @@ class Renderer:
 
         u = self.u
         if self._vehicles is None:
+            if world.zones > 1:           # a corridor: every zone's road and obstacle
+                u.road = build_highway_road(zones=world.zones)
             self._vehicles = []
             for i in range(world.n):
                 cls = MDPVehicle if world.is_cav[i] else IDMVehicle
