@@ -182,8 +182,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--routers", type=int, default=0, metavar="K",
                      help="relay routers besides the world's, each serving a stretch of the road "
                           "(the agent processes in contiguous blocks of vehicles, so along a "
-                          "corridor, connect to their stretch's; each relay connects to the "
-                          "world's router); default 0")
+                          "corridor, connect to their stretch's); default 0")
+    run.add_argument("--router-topology", default="star", metavar="star|line",
+                     help="star: every relay connects to the world's router; line: each to the "
+                          "previous stretch's (the first to the world's); default star")
     run.add_argument("--timeout", type=_seconds, default=10.0, help="seconds before a missing "
                      "message is a transport fault (default 10)")
     run.add_argument("--json", action="store_true")
@@ -883,6 +885,8 @@ def cmd_run(args) -> int:
         raise CliError("--shield cs is a centralised supervisor; use it with `simulate`")
     if not 0 <= args.routers <= 16:
         raise CliError(f"--routers {args.routers}: from 0 to 16 relay routers")
+    if args.router_topology not in rt.ROUTER_TOPOLOGIES:
+        raise CliError(f"unknown --router-topology {args.router_topology!r}; choose star or line")
     _check_policy(args.policy)
     if args.policy == "best":
         from v2x_mass.policy import best_bundled
@@ -902,7 +906,8 @@ def cmd_run(args) -> int:
                            timeout_s=args.timeout, secure=not args.insecure,
                            realtime=args.mode == "realtime", record=args.record,
                            progress=episode_done, tick_progress=lambda: prog.advance(task),
-                           live=_live(args), routers=args.routers)
+                           live=_live(args), routers=args.routers,
+                           router_topology=args.router_topology)
     rtm = doc["runtime"]
     rtm["degraded"] = degradations(rtm)
     doc["files"] = [args.record] if args.record else []

@@ -34,11 +34,15 @@ def free_port() -> int:
 
 
 def groups_of(vehicles: list[int], processes: int | None, per_process: int | None) -> list[list[int]]:
+    """The agent processes' vehicles: contiguous blocks of ids (on a corridor ids run zone by
+    zone, so a process holds a stretch of road and listens to few cells), as even as possible."""
     if per_process:
         return [vehicles[i:i + per_process] for i in range(0, len(vehicles), per_process)]
     n = processes or len(vehicles)
     n = max(1, min(n, len(vehicles)))
-    return [vehicles[k::n] for k in range(n)]
+    base, extra = divmod(len(vehicles), n)          # the first `extra` blocks one larger
+    starts = [k * base + min(k, extra) for k in range(n + 1)]
+    return [vehicles[starts[k]:starts[k + 1]] for k in range(n)]
 
 
 def max_cavs(config, seeds: list[int]) -> int:
@@ -141,14 +145,15 @@ def local_run(config, policy: str, seeds: list[int], processes: int | None = Non
               per_process: int | None = None, *, timeout_s: float = 10.0, secure: bool = True,
               realtime: bool = False, record: str | None = None, progress=None,
               tick_progress=None, live: tuple[str, int] | None = None,
-              access_control: bool = True, per_tick: bool = False, routers: int = 0) -> dict:
+              access_control: bool = True, per_tick: bool = False, routers: int = 0,
+              router_topology: str = "star") -> dict:
     """A distributed run on this host: the world here, the agents in processes of their own
     (`groups_of`), on a fresh loopback endpoint; with `secure`, V2V signed with fresh keys of
     this run (removed afterwards) and the world's router admitting only the run's identities
     (`v2x_mass.access`; `access_control=False`: an open router, signatures only, for measuring
     what the access rules cost; `per_tick`: as `world_main`; `routers`: that many relay routers,
     each serving a stretch of the road — the agent processes in contiguous blocks of vehicles,
-    so along the corridor — each connected to the world's router: `spawn_routers`). Returns the run document (`runtime.processes`, `runtime.routers` included)."""
+    so along the corridor — connected as `router_topology` says: `spawn_routers`). Returns the run document (`runtime.processes`, `runtime.routers` included)."""
     import shutil
     import tempfile
     from pathlib import Path
@@ -173,7 +178,8 @@ def local_run(config, policy: str, seeds: list[int], processes: int | None = Non
         ends = [endpoint] * len(groups)
         if routers:
             eps = [f"tcp/127.0.0.1:{free_port()}" for _ in range(routers)]
-            relays.extend(spawn_routers(eps, endpoint, access.folder if access else None))
+            relays.extend(spawn_routers(eps, endpoint, access.folder if access else None,
+                                        router_topology))
             ends = [eps[k * routers // len(groups)] for k in range(len(groups))]
         return spawn_agents(run_id, ends, groups, timeout_s, keys)
     try:
@@ -198,13 +204,22 @@ def local_run(config, policy: str, seeds: list[int], processes: int | None = Non
     return doc
 
 
-def spawn_routers(endpoints: list[str], world: str, keys: str | None) -> list:
-    """Relay routers listening on `endpoints`, each connected to the world's router (a star:
-    every stretch one router hop from the world, two from another stretch; a graph with
-    cycles, each relay also connected to the previous one, lost States in our runs)."""
+ROUTER_TOPOLOGIES = ("star", "line")
+
+
+def spawn_routers(endpoints: list[str], world: str, keys: str | None,
+                  topology: str = "star") -> list:
+    """Relay routers listening on `endpoints`. "star": each connected to the world's router
+    (every stretch one router hop from the world, two from any other stretch); "line": each
+    connected to the previous stretch's (the first to the world's: neighbouring stretches one
+    hop apart, the far end k hops from the world). A graph with cycles (a line whose relays
+    also connect to the world) lost States in our runs, so neither has one."""
+    if topology not in ROUTER_TOPOLOGIES:
+        raise ValueError(f"unknown router topology {topology!r}; choose "
+                         f"{' or '.join(ROUTER_TOPOLOGIES)}")
     procs = []
     for k, ep in enumerate(endpoints):
-        connect = [world]
+        connect = [endpoints[k - 1]] if k and topology == "line" else [world]
         args = [sys.executable, "-m", "tools.cli", "router", "--listen", ep]
         for c in connect:
             args += ["--connect", c]
@@ -289,7 +304,7 @@ async def router_main(listen: list[str], connect: list[str], access=None) -> Non
     from v2x_mass.transport import ZenohBus
 
     if access is not None:
-        access = access.on(listen)
+        access = access.on(listen, connect)
     bus = ZenohBus(listen=listen, connect=connect, mode="router", access=access,
                    identity=access.router_identity() if access else None)
     stop = asyncio.Event()

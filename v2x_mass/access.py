@@ -34,6 +34,7 @@ Files (in the keys folder; passwords random, 128 bits, files mode 0600):
 
 from __future__ import annotations
 
+import hashlib
 import json
 import secrets
 from dataclasses import dataclass, replace
@@ -82,10 +83,20 @@ class Access:
     world_zid: str                          # the Zenoh id of the world's router (hex)
     relay: bool = False                     # the rules of a relay router (else the world's)
     tls: bool = False                       # the router's endpoints are all TLS
+    upstream: tuple[str, ...] = ()          # a relay's connect endpoints (other relays' too)
 
-    def on(self, listen) -> "Access":
-        """These rules for a router listening on `listen` (all tls/: certificates required)."""
-        return replace(self, tls=tls.all_tls(listen))
+    def on(self, listen, connect=()) -> "Access":
+        """These rules for a router listening on `listen` (all tls/: certificates required) and
+        connecting to `connect`."""
+        return replace(self, tls=tls.all_tls(listen), upstream=tuple(connect))
+
+    def relay_zid(self, endpoint: str) -> str:
+        """The Zenoh id of the relay router listening on `endpoint`: derived from the run's
+        world id and the endpoint, so that a relay connecting to another (a line of stretches)
+        knows whom it reached, as every relay knows the world's router (`world_zid`)."""
+        h = int.from_bytes(hashlib.sha256(f"{self.world_zid}|{endpoint}".encode()).digest()[:8],
+                           "big")
+        return f"{h >> 2 | 1 << 62:x}"
 
     @property
     def mechanism(self) -> str:
@@ -129,6 +140,14 @@ class Access:
             subjects.append({"id": "world-router", "zids": [self.world_zid]})
             subjects.append({"id": "world-router-tls", "cert_common_names": [tls.WORLD]})
             trusted += ["world-router", "world-router-tls"]
+            ups = [self.relay_zid(e) for e in self.upstream]
+            if ups:               # the relays this one connects to (a line of stretches)
+                subjects.append({"id": "upstream-relays", "zids": ups})
+                trusted.append("upstream-relays")
+                if self.tls:
+                    subjects.append({"id": "upstream-relays-tls",
+                                     "cert_common_names": [ROUTER]})
+                    trusted.append("upstream-relays-tls")
         policies = [{"rules": ["read", "deliver", "deliver-alive"],
                      "subjects": [s["id"] for s in subjects]},
                     {"rules": ["relay"], "subjects": trusted}]
@@ -244,3 +263,5 @@ def zenoh_auth(config, identity: Identity | None = None, access: Access | None =
         config.insert_json5("downsampling", json.dumps(access.rate_limits()))
         if not access.relay:
             config.insert_json5("id", json.dumps(access.world_zid))
+        elif listen:
+            config.insert_json5("id", json.dumps(access.relay_zid(list(listen)[0])))
