@@ -25,7 +25,7 @@ import math
 import numpy as np
 
 from v2x_mass import roadmap
-from v2x_mass.geometry import pairs_within_x
+from v2x_mass.geometry import pairs_ahead_of
 from v2x_mass.dynamics import A_MIN_MPS2, DT_S, LENGTH_M, WIDTH_M
 from v2x_mass.shield import OBSTACLE_PASS_GAP_M, STANDSTILL_GAP_M, TAU_S
 
@@ -72,15 +72,9 @@ def pair_margins(world) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     x, y, h, v, lane = world.x, world.y, world.heading, world.speed, world.lane
     course = h + np.arctan(0.5 * np.tan(world.steering))
     xe, ye, he, ve, le = x[ids], y[ids], h[ids], v[ids], lane[ids]
-    row = np.full(world.n, -1)
-    row[ids] = np.arange(len(ids))
-    a, f = pairs_within_x(x, LOOKAHEAD_M)        # the pairs within the lookahead, by (ego, front)
-    a, f = a[row[a] >= 0], f[row[a] >= 0]
-    e_idx = row[a]
+    e_idx, a, f = pairs_ahead_of(x, ids, LOOKAHEAD_M)   # within the lookahead, by (ego, front)
     dx = x[f] - x[a]
-    la = lane[a]
-    nxt = np.where(la % roadmap.LANES_PER_ZONE == roadmap.MERGE_LANE, -1, roadmap.next_lanes(la))
-    in_lane = (lane[f] == la) | (lane[f] == nxt)
+    in_lane = roadmap.on_path(lane[a], lane[f])
     overlap = np.abs(y[f] - y[a]) < (_extent_y(h[a], LENGTH_M, WIDTH_M)
                                      + _extent_y(h[f], LENGTH_M, WIDTH_M))
     pick = (dx > 0) & (dx < LOOKAHEAD_M) & (in_lane | overlap) & ~world.crashed[f]

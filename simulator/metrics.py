@@ -13,7 +13,7 @@ from dataclasses import dataclass, asdict
 import numpy as np
 
 from v2x_mass import roadmap
-from v2x_mass.geometry import pairs_within_x
+from v2x_mass.geometry import pairs_ahead_of
 from v2x_mass.dynamics import LENGTH_M
 
 from .invariants import InvariantMonitor
@@ -27,16 +27,11 @@ def gaps_ahead_m(x, y, lane, ids, obstacle: tuple[float, float] | None) -> np.nd
     (of all in x, y, lane) on its lane or its next lane (not on the merge lane), capped at 60 m;
     or to `obstacle` (x, y) [m] if it is nearer ahead within |dy| <= 2 m (None: ignored)."""
     x, y, lane, ids = np.asarray(x), np.asarray(y), np.asarray(lane), np.asarray(ids)
-    row = np.full(len(x), -1)
-    row[ids] = np.arange(len(ids))
-    a, f = pairs_within_x(x, HEADWAY_CAP_M)      # beyond the cap a front does not count
-    a, f = a[row[a] >= 0], f[row[a] >= 0]
-    la = lane[a]
-    nxt = np.where(la % roadmap.LANES_PER_ZONE == roadmap.MERGE_LANE, -1, roadmap.next_lanes(la))
+    r, a, f = pairs_ahead_of(x, ids, HEADWAY_CAP_M)    # beyond the cap a front does not count
     dx = x[f] - x[a]
-    ok = ((lane[f] == la) | (lane[f] == nxt)) & (dx > 0)
+    ok = roadmap.on_path(lane[a], lane[f]) & (dx > 0)
     d = np.full(len(ids), HEADWAY_CAP_M)
-    np.minimum.at(d, row[a[ok]], dx[ok])
+    np.minimum.at(d, r[ok], dx[ok])
     if obstacle is not None:
         dxo = obstacle[0] - x[ids]
         near = (dxo > 0) & (np.abs(obstacle[1] - y[ids]) <= OBSTACLE_WINDOW_M)

@@ -48,6 +48,17 @@ class EpisodeConfig:
                                   # (paper-time; `v2x_mass.paper_shield.parse_profile`)
 
 
+def radio_reach(x_m, range_m: float) -> list[list[int]]:
+    """The radio medium of finite range: for each transmitter position x [m] (index k), the
+    indices of the others within `range_m` along x, ascending — the candidates a receiver's
+    radio physically gets (its inbox then decides by the exact distance), in O(N log N + pairs).
+    The in-process runner hears these; the world process tells each agent the same."""
+    rec, snd = pairs_within_x(np.asarray(x_m, dtype=float), range_m)
+    bounds = np.searchsorted(rec, np.arange(len(x_m) + 1))
+    snd = snd.tolist()
+    return [snd[bounds[k]:bounds[k + 1]] for k in range(len(x_m))]
+
+
 class Episode:
     """One episode, advanced one decision (3 ticks) at a time."""
 
@@ -146,14 +157,10 @@ class Episode:
                         core.hear(st)
                 core.states_in()
             return
-        # radios of finite range: only the pairs within range along x are candidates (the
-        # receiver's inbox decides the exact distance), so a tick costs O(N log N + pairs)
-        xs = np.array([st.x for st in states])
-        rec, snd = pairs_within_x(xs, self.channel.spec.range_m)
-        ids = w.cav_ids
-        for k, r in enumerate(ids):
+        reach = radio_reach([st.x for st in states], self.channel.spec.range_m)
+        for r, heard in zip(w.cav_ids, reach):
             core = cores[r]
-            for j in snd[np.searchsorted(rec, k):np.searchsorted(rec, k, "right")].tolist():
+            for j in heard:
                 core.hear(states[j])
             core.states_in()
 

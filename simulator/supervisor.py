@@ -65,7 +65,8 @@ class PrioritySupervisor:
             p = 0.5 * math.log(d[i] / (TAU_S * v)) if v > 0 else 0.0
             lane = int(world.lane[i])
             if roadmap.is_merge_lane(lane):
-                p += -0.5 - (100.0 - (roadmap.MERGE_END_M - roadmap.local_x(lane, world.x[i]))) / 100.0
+                room = roadmap.MERGE_END_M - roadmap.local_x(lane, world.x[i])
+                p += -0.5 - (100.0 - room) / 100.0
             prio[i] = p + rng.uniform(0.0, 0.001)
         predicted: dict[int, list] = {}
 

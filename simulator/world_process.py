@@ -3,8 +3,9 @@ over a bus.
 
 Per tick it publishes each agent process's CAVs' sensing (own state, sensed vehicles, the list
 of live CAVs, and with finite radios each CAV's radio reach) in one `SenseBatch` on that
-process's key (no observation: each CAV computes its own from what it knows), waits until every live CAV's `Command` of the tick has arrived (in one `CommandBatch` per agent process), and
-integrates. The same `Episode` code as the in-process runner does the sensing, stepping and
+process's key (no observation: each CAV computes its own from what it knows), waits until
+every live CAV's `Command` of the tick has arrived (in one `CommandBatch` per agent process),
+and integrates. The same `Episode` code as the in-process runner does the sensing, stepping and
 metrics, so both modes give the same digest.
 
 In real-time mode ticks start every 1/15 s of wall time; Sense carries the tick's wall deadline
@@ -30,11 +31,10 @@ from v2x_mass import control
 from v2x_mass import keyspace
 from v2x_mass import messages as m
 from v2x_mass.dynamics import A_MIN_MPS2, DT_S
-from v2x_mass.geometry import pairs_within_x
 from v2x_mass.mailbox import Mailbox
 
 from .invariants import reported_exception
-from .runner import Episode, EpisodeConfig
+from .runner import Episode, EpisodeConfig, radio_reach
 
 
 def _v2v_load(load: Counter, heard_max: int) -> dict:
@@ -230,12 +230,8 @@ class WorldServer:
         radio = ep.channel.spec.range_m
         if radio is None:
             return None
-        x = ep.world.x[live]
-        rec, snd = pairs_within_x(x, radio)
-        out: dict[int, list[int]] = {i: [] for i in live}
-        for a, b in zip(rec.tolist(), snd.tolist()):
-            out[live[a]].append(live[b])
-        return out
+        reach = radio_reach(ep.world.x[live], radio)
+        return {i: [live[j] for j in heard] for i, heard in zip(live, reach)}
 
     def _sense_batch(self, ep, t0: float, deadline: float) -> tuple[list, list[int]]:
         """The encoded SenseBatches of the world's current tick, one per agent process with only

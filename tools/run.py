@@ -153,7 +153,8 @@ def local_run(config, policy: str, seeds: list[int], processes: int | None = Non
     (`v2x_mass.access`; `access_control=False`: an open router, signatures only, for measuring
     what the access rules cost; `per_tick`: as `world_main`; `routers`: that many relay routers,
     each serving a stretch of the road — the agent processes in contiguous blocks of vehicles,
-    so along the corridor — connected as `router_topology` says: `spawn_routers`). Returns the run document (`runtime.processes`, `runtime.routers` included)."""
+    so along the corridor — connected as `router_topology` says: `spawn_routers`). Returns
+    the run document (`runtime.processes`, `runtime.routers` included)."""
     import shutil
     import tempfile
     from pathlib import Path
@@ -225,7 +226,22 @@ def spawn_routers(endpoints: list[str], world: str, keys: str | None,
             args += ["--connect", c]
         args += ["--keys", keys] if keys else ["--insecure"]
         procs.append(subprocess.Popen(args, stdin=subprocess.DEVNULL, start_new_session=True))
+        if topology == "line":        # the next relay connects to this one: let it listen first
+            _wait_listening(ep, procs[-1])
     return procs
+
+
+def _wait_listening(endpoint: str, proc, timeout_s: float = 30.0) -> None:
+    """Until something accepts TCP connections at `endpoint` (tcp/ or tls/ HOST:PORT), or the
+    process died, or `timeout_s` passed (then the relay's own retries take over)."""
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.1)
 
 
 def _reap(procs) -> list[int]:

@@ -381,30 +381,28 @@ class Inbox:
             return None
         return math.hypot(msg.x - own[0], msg.y - own[1])
 
-    def hears(self, msg) -> bool:
-        """Whether the message reaches this receiver's radio at all (range): one out of range
-        is not received, as if never sent (no counter)."""
-        return self.channel.in_range(self.distance_m(msg))
-
     def deadline(self, tick: int) -> float:
         return tick * self.dt + self.channel.spec.deadline
 
-    def _latency(self, msg) -> float | None:
-        """The channel's latency [s] for this message to this receiver, or None (counted lost)."""
+    def _latency(self, msg, distance_m: float | None) -> float | None:
+        """The channel's latency [s] for this message to this receiver, or None (counted lost).
+        A message out of radio range is not received at all: the callers ask `in_range` first
+        (no counter: as if never sent)."""
         lat = self.channel.decide(msg.sender, self.receiver, type(msg).__struct_config__.tag,
-                                  msg.tick, self.distance_m(msg))
+                                  msg.tick, distance_m)
         if lat is None:
             self.counts["lost"] += 1
         return lat
 
-    def _arrival(self, msg) -> float | None:
-        lat = self._latency(msg)
+    def _arrival(self, msg, distance_m: float | None) -> float | None:
+        lat = self._latency(msg, distance_m)
         return None if lat is None else msg.send_time + lat
 
     def receive_state(self, msg) -> None:
-        if not self.hears(msg):
+        d = self.distance_m(msg)
+        if not self.channel.in_range(d):
             return
-        arrival = self._arrival(msg)
+        arrival = self._arrival(msg, d)
         if arrival is not None:
             self._states.append((arrival, msg))
 
@@ -418,12 +416,13 @@ class Inbox:
 
     def admit(self, msg, tick: int) -> float | None:
         """Arrival time of this tick's SafeInput/GParam, or None if lost or late."""
-        if not self.hears(msg):
+        d = self.distance_m(msg)
+        if not self.channel.in_range(d):
             return None
         if msg.tick != tick:
             self.counts["late"] += 1
             return None
-        arrival = self._arrival(msg)
+        arrival = self._arrival(msg, d)
         if arrival is None:
             return None
         if arrival > self.deadline(tick) + 1e-12:
@@ -438,9 +437,10 @@ class Inbox:
         that time plus the channel's latency is before the tick's wall deadline. Returns (the
         wall time [s] from which it may be used, its virtual arrival [s]), or None if it is lost
         or late; the driver waits until the first before handing it to the core."""
-        if not self.hears(msg):
+        d = self.distance_m(msg)
+        if not self.channel.in_range(d):
             return None
-        lat = self._latency(msg)
+        lat = self._latency(msg, d)
         if lat is None:
             return None
         at = received_unix + lat

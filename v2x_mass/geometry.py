@@ -55,3 +55,15 @@ def pairs_within_x(x, reach_m: float):
     i, j = i[keep], j[keep]
     k = np.lexsort((j, i))
     return i[k], j[k]
+
+
+def pairs_ahead_of(x, ids, reach_m: float):
+    """(row, ego, other) index arrays of the pairs of `pairs_within_x` whose ego is one of `ids`
+    (row: the ego's position in `ids`), sorted by ego then other."""
+    import numpy as np
+    ids = np.asarray(ids)
+    row = np.full(len(x), -1)
+    row[ids] = np.arange(len(ids))
+    a, f = pairs_within_x(x, reach_m)
+    keep = row[a] >= 0
+    return row[a[keep]], a[keep], f[keep]

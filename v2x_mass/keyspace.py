@@ -77,13 +77,6 @@ def area(k: str) -> str:
     return str(v2v[0]) if v2v is not None else tail(k).split("/", 1)[0]
 
 
-def v2v_tail(k: str) -> str:
-    """`<vehicle>/<kind>` of a V2V key (the cell left out: what a vehicle said, wherever it
-    was), else the key's tail."""
-    v2v = v2v_parts(k)
-    return f"{v2v[0]}/{v2v[1]}" if v2v is not None else tail(k)
-
-
 @lru_cache(maxsize=65536)      # a run has a few keys per vehicle and cell
 def v2v_cell_parts(k: str) -> tuple[int, int, str] | None:
     """(cell, sender, kind) of a V2V key, or None if `k` is not one (the kind is not checked)."""

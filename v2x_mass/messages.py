@@ -281,7 +281,7 @@ class CommandBatch(_World, tag="command_batch"):
 class Ready(_World, tag="ready"):
     sender: int
     episode: int
-    process: Union[Count, None] = None     # its agent process (first vehicle): where its sensing goes
+    process: Union[Count, None] = None     # its agent process (first vehicle): its sensing's key
 
 
 class Report(_World, tag="report"):

@@ -81,7 +81,7 @@ LANES: tuple[Lane, ...] = (
     Lane(5, "b-c-1", MERGE_START_M, MERGE_END_M, LANE_WIDTH_M, False, True, 2),
 )
 N_LANES = LANES_PER_ZONE * MAX_ZONES     # valid lane ids: 0 .. N_LANES - 1
-LOCAL_RAMP_LANES = frozenset({3, 4, 5})  # a CAV still here has not merged
+FIRST_RAMP_LANE = 3                      # zone-local lanes 3, 4, 5: the ramp (not merged yet)
 MERGE_LANE = 5                           # zone-local id of the merge lane
 MAIN_MERGE_LANE = 1                      # zone-local id of the main road's merge section
 _SIDE = {(1, +1): 5, (5, -1): 1}         # (local lane, direction) -> local lane beside it
@@ -108,22 +108,13 @@ def zone_offset_m(zone: int) -> float:
     return zone * ZONE_LENGTH_M
 
 
-def is_valid(lane: int) -> bool:
-    return 0 <= lane < N_LANES
-
-
 def is_ramp(lane: int) -> bool:
     """On a ramp lane (not merged yet)."""
-    return lane % LANES_PER_ZONE >= 3
+    return lane % LANES_PER_ZONE >= FIRST_RAMP_LANE
 
 
 def is_merge_lane(lane: int) -> bool:
     return lane % LANES_PER_ZONE == MERGE_LANE
-
-
-def merge_lane_of(lane: int) -> int:
-    """The merge lane of `lane`'s zone."""
-    return lane_id(zone_of(lane), MERGE_LANE)
 
 
 def main_merge_lane_of(lane: int) -> int:
@@ -158,29 +149,37 @@ def next_lane(lane: int) -> int:
     return info(lane).next
 
 
-_LOCAL_NEXT = np.array([ln.next for ln in LANES])
+@lru_cache(maxsize=1)
+def _next_table() -> np.ndarray:
+    return np.array([next_lane(lane) for lane in range(N_LANES)])
 
 
 def next_lanes(lanes: np.ndarray) -> np.ndarray:
     """Vectorised `next_lane` for an integer array of lane ids."""
-    zone, ln = np.divmod(np.asarray(lanes, dtype=np.int64), LANES_PER_ZONE)
-    out = zone * LANES_PER_ZONE + _LOCAL_NEXT[ln]
-    onward = (ln == 2) & (zone + 1 < MAX_ZONES)
-    return np.where(onward, (zone + 1) * LANES_PER_ZONE, out)
+    return _next_table()[np.asarray(lanes, dtype=np.int64)]
+
+
+def on_path(ego_lanes: np.ndarray, lanes: np.ndarray) -> np.ndarray:
+    """Vectorised: whether each of `lanes` is its ego's lane or the ego lane's next lane (not
+    through the merge lane: it ends at the obstacle) — where the headway metric and the barrier
+    invariants look for a front."""
+    ego_lanes = np.asarray(ego_lanes)
+    nxt = np.where(ego_lanes % LANES_PER_ZONE == MERGE_LANE, -1, next_lanes(ego_lanes))
+    return (lanes == ego_lanes) | (lanes == nxt)
 
 
 def is_ramp_array(lanes: np.ndarray) -> np.ndarray:
     """Vectorised `is_ramp`."""
-    return np.asarray(lanes) % LANES_PER_ZONE >= 3
+    return np.asarray(lanes) % LANES_PER_ZONE >= FIRST_RAMP_LANE
 
 
 def _walk(start: int) -> list[int]:
+    """`start` and the lanes after it on its path, up to DOWNSTREAM_ZONES zones on."""
     out = [start]
-    while next_lane(out[-1]) != out[-1] and len(out) < 4 * (DOWNSTREAM_ZONES + 1):
-        nxt = next_lane(out[-1])
-        if zone_of(nxt) > zone_of(start) + DOWNSTREAM_ZONES:
-            break
+    nxt = next_lane(start)
+    while nxt != out[-1] and zone_of(nxt) <= zone_of(start) + DOWNSTREAM_ZONES:
         out.append(nxt)
+        nxt = next_lane(nxt)
     return out
 
 

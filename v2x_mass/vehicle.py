@@ -588,7 +588,8 @@ class VehicleCore:
                              shield.STANDSTILL_GAP_M + shield.yield_buffer(own.speed, o.speed))
         ob = self.known.get(OBSTACLE_ID)
         if ob is not None and ob.x > own.x and (
-                roadmap.local(own.lane) in (4, 5) or abs(ob.y - own.y) < hy_e + ob.width / 2 + LATERAL_MARGIN_M):
+                roadmap.local(own.lane) in (4, 5)
+                or abs(ob.y - own.y) < hy_e + ob.width / 2 + LATERAL_MARGIN_M):
             out[OBSTACLE_ID] = (ob, "obstacle", False, shield.OBSTACLE_PASS_GAP_M)
             if roadmap.is_ramp(t.lane):     # staying on the ramp: stop short of it
                 out[OBSTACLE_STOP_KEY] = (ob, "obstacle-stop", True, shield.OBSTACLE_STOP_GAP_M)
