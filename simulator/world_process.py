@@ -114,6 +114,9 @@ class WorldServer:
         self.realtime = realtime          # wall-clock 15 Hz ticks with wall deadlines
         self.late_commands = 0
         self.overruns = 0
+        # per episode: (ticks, their wall time [s], this process's CPU time over them [s]: the
+        # world and the router it hosts)
+        self.tick_costs: dict[int, tuple[int, float, float]] = {}
         bus.subscribe(keyspace.world(run, "command", keyspace.ANY), self._on_world)
         bus.subscribe(keyspace.world(run, "ready", keyspace.ANY), self._on_world)
         bus.subscribe(keyspace.world(run, "report", keyspace.ANY), self._on_world)
@@ -212,10 +215,12 @@ class WorldServer:
         self.gone.this_episode.update(i for i in w.cav_ids if (index, i) not in self.ready)
         gc.collect()
         gc.disable()          # no collector pauses inside a tick; collect between episodes
+        wall0, cpu0 = time.perf_counter(), time.process_time()
         try:
             await self._ticks(ep, spec, time.time())
         finally:
             gc.enable()
+        self.tick_costs[index] = (w.tick, time.perf_counter() - wall0, time.process_time() - cpu0)
         self._control(m.EpisodeEnd(episode=index))
 
         def reported():
@@ -322,7 +327,7 @@ class WorldServer:
 
     def runtime_summary(self, episodes: list[int]) -> dict:
         rej, chan, fb, load = Counter(self.mail.rejected), Counter(), Counter(), Counter()
-        heard_max = 0
+        heard_max, agents_cpu = 0, 0.0
         faults = self.transport_faults
         security = sorted({r.security for e in episodes for r in self.reports.get(e, [])})
         for e in episodes:
@@ -332,6 +337,7 @@ class WorldServer:
                 fb.update(r.fallbacks)
                 faults += r.transport_faults
                 heard_max = max(heard_max, r.v2v.get("heard_max", 0))
+                agents_cpu += r.cpu_s
                 load.update({k: v for k, v in r.v2v.items() if k != "heard_max"})
 
         def stats(name, values):
@@ -343,10 +349,25 @@ class WorldServer:
                 **stats("sense_published", self.sense_latency_ms),
                 "fallbacks": dict(fb), "rejected": dict(rej), "channel": dict(chan),
                 "v2v_load": _v2v_load(load, heard_max),
+                "cpu": self._cpu(episodes, agents_cpu, load),
                 "transport_faults": faults, "dead_vehicle_ticks": self.dead_rule_ticks,
                 "late_commands": self.late_commands, "overruns": self.overruns,
                 "security": security[0] if len(security) == 1 else security,
                 "access": "off" if self.access is None else self.access.mechanism}
+
+    def _cpu(self, episodes: list[int], agents_cpu_s: float, load: Counter) -> dict:
+        """What the ticks cost in CPU time, per tick [ms]: the agent processes (every thread,
+        Zenoh's included, from their reports) and this process (the world and its router;
+        relay routers and recorders in processes of their own are not counted); `cores_busy`:
+        both over the ticks' wall time (at the machine's core count the ticks are CPU-bound);
+        `received_per_tick`: V2V samples delivered to agent processes per tick."""
+        costs = [self.tick_costs[e] for e in episodes if e in self.tick_costs]
+        ticks = max(sum(c[0] for c in costs), 1)
+        wall, world = sum(c[1] for c in costs), sum(c[2] for c in costs)
+        return {"agents_ms_per_tick": agents_cpu_s / ticks * 1e3,
+                "world_ms_per_tick": world / ticks * 1e3,
+                "cores_busy": (agents_cpu_s + world) / wall if wall > 0 else 0.0,
+                "received_per_tick": load.get("received", 0) / ticks}
 
     def shutdown(self, reason: str = "done") -> None:
         self._control(m.Shutdown(reason=reason))

@@ -3,6 +3,7 @@
 import asyncio
 import json
 import math
+import os
 import signal
 import socket
 import subprocess
@@ -112,6 +113,13 @@ def test_one_process_per_cav_and_nothing_left_behind():
     assert dist["episodes"][0]["digest"] == local["episodes"][0]["digest"]
     assert dist["runtime"]["processes"] == dist["episodes"][0]["n_cavs"]
     assert _children_gone(before)
+    # what the ticks cost: every agent process reported its CPU time, and all of them with
+    # the world's fit in the machine's cores; every State and parent bundle crossed the bus
+    cpu, load = dist["runtime"]["cpu"], dist["runtime"]["v2v_load"]
+    assert cpu["agents_ms_per_tick"] > 0 and cpu["world_ms_per_tick"] > 0, cpu
+    assert 0 < cpu["cores_busy"] <= os.cpu_count() + 0.5, cpu
+    n = dist["episodes"][0]["n_cavs"]
+    assert cpu["received_per_tick"] == pytest.approx(load["received_per_vehicle_tick"] * n)
 
 
 def _world_and_agents(run, port, vehicles, extra=()):
@@ -226,8 +234,10 @@ def test_asyncio_shell_over_the_in_memory_bus_equals_simulate(simulated_20):
 
 
 def _spawned(parent: subprocess.Popen) -> list:
+    """The agent processes of a `run`: forked by its launcher (a fork server, the run's child),
+    so the run's grandchildren."""
     return [c for c in psutil.Process(parent.pid).children(recursive=True)
-            if "spawn" in c.cmdline()]
+            if c.ppid() != parent.pid]
 
 
 def test_failures_are_reported_as_failures():
@@ -257,9 +267,11 @@ def test_failures_are_reported_as_failures():
     while len(_spawned(p)) < 9 and time.monotonic() < deadline:
         time.sleep(0.2)
     time.sleep(2.0)
+    agents = _spawned(p)
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=30)
     assert p.returncode == 143 and err.strip().splitlines()[-1] == "v2x-mass: terminated"
+    assert len(agents) >= 9 and not [a for a in agents if a.is_running()]
     assert _children_gone(before)
     assert set(glob.glob(f"{tempfile.gettempdir()}/v2x-mass-keys-*")) == keys_before
 

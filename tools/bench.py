@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -179,7 +183,7 @@ def bench_runtime(episodes: int = 3, probe_rounds: int = 300,
 
     keep = ("tick_latency_p50_ms", "tick_latency_p99_ms", "tick_latency_max_ms",
             "command_latency_p50_ms", "command_latency_p99_ms", "sense_published_p50_ms",
-            "late_commands", "overruns", "transport_faults", "security", "access")
+            "late_commands", "overruns", "transport_faults", "security", "access", "cpu")
     layouts = (("one_process", 1, seeds), ("two_processes", 2, seeds),
                ("process_per_agent", 11, seeds[:1]))
     # plain (open router, nothing signed); signed (open router); secure (signed, and the
@@ -197,10 +201,12 @@ def bench_runtime(episodes: int = 3, probe_rounds: int = 300,
             row = {"episode_s": r["wall_s"] / len(seeds),
                    "ratio_to_inprocess": r["wall_s"] / len(seeds) / inproc,
                    "tick_latency_p50_ms": r["tick_latency_p50_ms"],
-                   "tick_latency_p99_ms": r["tick_latency_p99_ms"]}
+                   "tick_latency_p99_ms": r["tick_latency_p99_ms"], "cpu": r["cpu"]}
             if processes > 1:
                 row["by_depth"] = latency_by_depth(r["tick_latency_ms"], depths)
             out[f"lockstep_{label}{suffix}"] = row
+    out["main_job"] = main_job()
+    out["cpu_bound"] = cpu_bound(out["lockstep_process_per_agent_secure"], probe=out["probe"])
     out.update(crypto_costs())
     for k in ("tick_latency_p50_ms", "tick_latency_p99_ms", "command_latency_p99_ms"):
         out[k] = out["realtime_one_process"][k]
@@ -222,6 +228,41 @@ def bench_runtime(episodes: int = 3, probe_rounds: int = 300,
     if concurrent:
         out["concurrent"] = concurrent_runs(concurrent)
     return out
+
+
+def main_job(runs: int = 2) -> list[dict]:
+    """The README's main job, `v2x-mass run --json` (one dense episode, the defaults: one agent
+    process per CAV, signed, the router's access rules), as a user runs it: the command's wall
+    time, start-up and exit included, and the episode's (`wall_s` of its document) [s]."""
+    out = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        p = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--json"],
+                           capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if p.returncode != 0:
+            raise RuntimeError(f"the main job failed (exit {p.returncode}): "
+                               f"{p.stderr.strip().splitlines()[-1:]}")
+        rt = json.loads(p.stdout)["runtime"]
+        out.append({"command_s": wall, "episode_s": rt["wall_s"],
+                    "around_episode_s": wall - rt["wall_s"], "cpu": rt["cpu"]})
+    return out
+
+
+def cpu_bound(row: dict, probe: dict, processes: int = 11) -> dict:
+    """Whether a lockstep layout's ticks are bound by this machine's cores: the CPU time the
+    processes spend per tick over the cores there are gives the fastest tick the machine can
+    run, whatever the transport's latency; against the probe, the CPU an agent process spends
+    per tick beside a relay's per round."""
+    cores = os.cpu_count() or 1
+    cpu = row["cpu"]
+    per_tick = cpu["agents_ms_per_tick"] + cpu["world_ms_per_tick"]
+    return {"cores": cores, "cpu_ms_per_tick": per_tick,
+            "fastest_tick_ms": per_tick / cores, "tick_p50_ms": row["tick_latency_p50_ms"],
+            "cores_busy": cpu["cores_busy"],
+            "agent_process_cpu_ms_per_tick": cpu["agents_ms_per_tick"] / processes,
+            "relay_cpu_ms_per_round": probe["cpu_ms_per_relay_round"],
+            "received_per_tick": cpu["received_per_tick"]}
 
 
 def concurrent_runs(counts=(1, 2, 4, 8)) -> dict:

@@ -23,8 +23,9 @@ RATE_HZ = 15.0
 WARMUP_ROUNDS = 20
 
 
-def _relay(i: int, endpoint: str, run: str, ready) -> None:
-    """One relay process (spawned): forward probe/<run>/<i> to probe/<run>/<i+1> until 'stop'."""
+def _relay(i: int, endpoint: str, run: str, ready, cpu) -> None:
+    """One relay process (spawned): forward probe/<run>/<i> to probe/<run>/<i+1> until 'stop';
+    `cpu` (a shared double): the process's CPU time from ready to stop [s], every thread."""
     from v2x_mass.transport import ZenohBus
 
     async def main():
@@ -38,10 +39,12 @@ def _relay(i: int, endpoint: str, run: str, ready) -> None:
             if payload == b"stop":
                 done.set()
         bus.subscribe(f"probe/{run}/{i}", on)
+        cpu0 = time.process_time()
         ready.set()
         try:
             await done.wait()
         finally:
+            cpu.value = time.process_time() - cpu0
             bus.close()
     asyncio.run(main())
 
@@ -60,7 +63,8 @@ async def _probe(processes: int, rounds: int) -> dict:
     router = ZenohBus(listen=[endpoint], mode="router")
     ctx = mp.get_context("spawn")
     ready = [ctx.Event() for _ in range(processes)]
-    procs = [ctx.Process(target=_relay, args=(i, endpoint, run, ready[i]), daemon=True)
+    cpu = [ctx.Value("d", 0.0) for _ in range(processes)]
+    procs = [ctx.Process(target=_relay, args=(i, endpoint, run, ready[i], cpu[i]), daemon=True)
              for i in range(processes)]
     driver = None
     try:
@@ -96,6 +100,10 @@ async def _probe(processes: int, rounds: int) -> dict:
     v = np.array(out)
     hops = processes + 1
     p50 = float(np.median(v))
+    relayed = (rounds + WARMUP_ROUNDS + 1) * processes        # every relay, every round, stop
     return {"processes": processes, "hops": hops, "rounds": rounds,
             "chain_p50_ms": p50, "chain_p99_ms": float(np.percentile(v, 99)),
-            "per_hop_p50_ms": p50 / hops}
+            "per_hop_p50_ms": p50 / hops,
+            # a relay process's CPU time per round: one message in, one out, and its session's
+            # and loop's upkeep between rounds (every thread) [ms]
+            "cpu_ms_per_relay_round": sum(c.value for c in cpu) / relayed * 1e3}

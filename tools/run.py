@@ -1,7 +1,8 @@
 """`v2x-mass run | spawn | world`: the distributed runtime from the command line.
 
-`run` starts the world in this process and one agent process per CAV (or K CAVs per process),
-all on loopback Zenoh, runs the episodes in lockstep and prints the same document as
+`run` starts the world in this process and one agent process per CAV (or K CAVs per process;
+forked from a launcher that imported the agents' modules once: `AgentProc`), all on loopback
+Zenoh, runs the episodes in lockstep and prints the same document as
 `simulate` plus the runtime's counters. `spawn` starts only agents and `world` only the world,
 against given endpoints, so that one run can span hosts.
 """
@@ -264,21 +265,75 @@ def _reap(procs) -> list[int]:
     return codes
 
 
+# what an agent process imports (torch never): imported once by the launcher
+AGENT_MODULES = ("tools.cli", "v2x_mass.agent", "v2x_mass.access", "v2x_mass.security",
+                 "v2x_mass.transport", "zenoh")
+
+
+def _launcher():
+    """multiprocessing's fork server, its Python having imported `AGENT_MODULES` once: an agent
+    process is forked from it with its imports done (a fresh `python -m tools.cli spawn`
+    spends 0.3 s of CPU importing them; ten of them 1.5 s of a 2-core machine). The fork
+    server is single-threaded Python that has opened no Zenoh session; every agent opens its
+    own after the fork."""
+    import multiprocessing as mp
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(list(AGENT_MODULES))
+    return ctx
+
+
+def _forked_agent(argv: list[str], env: dict, cwd: str) -> None:
+    """In the forked agent process: `v2x-mass spawn ARGV` as its own process would run it, in
+    a session of its own (a terminal's Ctrl-C reaches the world only), with the parent's
+    environment and folder of the moment it was started; its exit code is spawn's."""
+    os.setsid()
+    os.chdir(cwd)
+    os.environ.clear()
+    os.environ.update(env)
+    from tools.cli import main
+    sys.exit(main(argv))
+
+
+class AgentProc:
+    """An agent process forked from the launcher, with the part of `subprocess.Popen` that
+    the run uses (poll, wait, terminate, kill, returncode: negative for a signal)."""
+
+    def __init__(self, argv: list[str], vehicles: list[int]):
+        self.vehicles = list(vehicles)        # for the run's report of agents that died
+        self._p = _launcher().Process(target=_forked_agent,
+                                      args=(argv, dict(os.environ), os.getcwd()))
+        self._p.start()
+        self.pid = self._p.pid
+
+    @property
+    def returncode(self) -> int | None:
+        return self._p.exitcode
+
+    def poll(self) -> int | None:
+        return self._p.exitcode
+
+    def wait(self, timeout: float | None = None) -> int:
+        self._p.join(timeout)
+        if self._p.exitcode is None:
+            raise subprocess.TimeoutExpired(f"agent of vehicles {self.vehicles}", timeout)
+        return self._p.exitcode
+
+    def terminate(self) -> None:
+        self._p.terminate()
+
+    def kill(self) -> None:
+        self._p.kill()
+
+
 def spawn_agents(run_id: str, connect, groups: list[list[int]], timeout_s: float,
                  keys: str | None = None) -> list:
-    """One agent process per group, connected to `connect` (an endpoint, or one per group)."""
-    env = dict(os.environ)
+    """One agent process per group (forked from the launcher), connected to `connect` (an
+    endpoint, or one per group)."""
     extra = ["--keys", keys] if keys else ["--insecure"]
     ends = [connect] * len(groups) if isinstance(connect, str) else list(connect)
-    procs = []
-    for g, end in zip(groups, ends):
-        p = subprocess.Popen(
-            [sys.executable, "-m", "tools.cli", "spawn", "--run", run_id, "--connect", end,
-             "--vehicles", ",".join(map(str, g)), "--timeout", str(timeout_s)] + extra,
-            env=env, stdin=subprocess.DEVNULL, start_new_session=True)
-        p.vehicles = list(g)          # for the run's report of agents that died
-        procs.append(p)
-    return procs
+    return [AgentProc(["spawn", "--run", run_id, "--connect", end, "--vehicles",
+                       ",".join(map(str, g)), "--timeout", str(timeout_s)] + extra, g)
+            for g, end in zip(groups, ends)]
 
 
 async def agents_main(run_id: str, vehicles: list[int], listen: list[str], connect: list[str],

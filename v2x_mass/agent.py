@@ -130,12 +130,14 @@ class AgentProcess:
                 self._listen()        # before Ready: the first tick's States find us
                 gc.collect()
                 gc.disable()      # no collector pauses inside a tick; collect between episodes
+                cpu0 = time.process_time()
                 try:
                     await asyncio.gather(*(self.drive(v, msg) for v in ours))
                 finally:
                     gc.enable()
+                report = self._report(msg.episode, time.process_time() - cpu0)
                 self.bus.publish(keyspace.world(self.run, "report", self.vehicles[0]),
-                                 self._signed(self.vehicles[0], m.encode(self._report(msg.episode))))
+                                 self._signed(self.vehicles[0], m.encode(report)))
 
     # -- the radio: which road cells this process listens to ------------------------------
     CELL_MARGIN_M = keyspace.CELL_M   # subscribe this far beyond the range (>90 ticks ahead)
@@ -227,13 +229,14 @@ class AgentProcess:
             out.append((msg, arrival))
         return out
 
-    def _report(self, episode: int) -> m.Report:
-        """This episode's counters (rejections since the last report included)."""
+    def _report(self, episode: int, cpu_s: float) -> m.Report:
+        """This episode's counters (rejections since the last report included); `cpu_s`: this
+        process's CPU time over the episode [s]."""
         r = m.Report(sender=self.vehicles[0], episode=episode, vehicles=list(self.vehicles),
                      security=self.security,
                      rejected=dict(self.mail.rejected), channel=dict(self._channel_counts),
                      fallbacks=dict(self._fallbacks), transport_faults=self.transport_faults,
-                     v2v=dict(self._load))
+                     v2v=dict(self._load), cpu_s=cpu_s)
         self.mail.rejected.clear()
         self.transport_faults = 0
         return r

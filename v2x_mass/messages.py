@@ -296,6 +296,7 @@ class Report(_World, tag="report"):
     # V2V load: samples received from the bus, States heard by the cores, vehicle-ticks, and
     # the most States one vehicle heard in one tick
     v2v: dict[Name, Count] = {}
+    cpu_s: Seconds = 0.0     # the agent process's CPU time over the episode, all its threads [s]
 
 
 class EpisodeEnd(_World, tag="episode_end"):
