@@ -67,3 +67,47 @@ def test_zenoh_matches_the_same_cases():
     for n, (expr, key, expected) in enumerate(CASES):
         assert (f"t{n}/{key}" in got) is expected, (expr, key)
         assert seen[n] is expected, (expr, key)       # the matching status agrees
+
+
+
+def test_a_router_linked_to_another_reaches_its_clients():
+    """A world router that connects to a shared router (as `v2x-mass world --connect` does)
+    reaches a client of the shared router as soon as it sees that client's liveliness token:
+    what it publishes then arrives. (Opened without Zenoh's scouting wait, such a router
+    published into the void in about half the tries, for good: `transport.zenoh_config`.)"""
+    ports = []
+    for _ in range(5):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+    shared, worlds = f"tcp/127.0.0.1:{ports[0]}", [f"tcp/127.0.0.1:{p}" for p in ports[1:]]
+
+    async def main():
+        hub = ZenohBus(listen=[shared], mode="router")
+        client = ZenohBus(connect=[shared], mode="client")
+        got: list[str] = []
+        client.subscribe("*/control", lambda key, p: got.append(key))
+        client.liveliness("agent/alive")
+        routers, seen = [], {}
+        try:
+            for k, ep in enumerate(worlds):
+                r = ZenohBus(listen=[ep], connect=[shared], mode="router")
+                r.watch_liveliness("agent/*", lambda key, alive, k=k: seen.setdefault(k, alive))
+                routers.append(r)
+            deadline = time.monotonic() + 10.0
+            while len(seen) < len(worlds) and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
+            for k, r in enumerate(routers):
+                r.publish(f"w{k}/control", b"start")
+            while len(got) < len(worlds) and time.monotonic() < deadline:
+                await asyncio.sleep(0.02)
+            return seen, sorted(got)
+        finally:
+            for r in routers:
+                r.close()
+            client.close()
+            hub.close()
+
+    seen, got = asyncio.run(main())
+    assert len(seen) == len(worlds), seen
+    assert got == [f"w{k}/control" for k in range(len(worlds))]

@@ -79,9 +79,14 @@ def zenoh_config(listen=(), connect=(), mode: str = "peer", identity=None, acces
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("scouting/multicast/enabled", "false")
-    # a router (or peer) otherwise waits 500 ms in `open` for scouting replies that, with
-    # multicast off, never come (measured: a router opened in 0.50 s, with this in 0.005 s)
-    c.insert_json5("scouting/delay", "0")
+    if mode == "router" and not connect:
+        # a router that connects to nothing otherwise waits 500 ms in `open` for scouting
+        # replies that, with multicast off, never come (measured: opened in 0.50 s, with this
+        # in 0.005 s). One that connects keeps the wait: without it, a world router linked to
+        # a shared one saw the shared router's clients (their liveliness) but never their
+        # subscriptions, and published into the void (every vehicle of a run sat out in 2 of 4
+        # concurrent runs of `bench runtime`; tests/test_transport.py)
+        c.insert_json5("scouting/delay", "0")
     c.insert_json5("scouting/gossip/enabled", "true")
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
