@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -985,6 +986,10 @@ def _emit(doc: dict, args, title: str) -> None:
               f"p99 {rt['tick_latency_p99_ms']:.2f} ms (commands in at the world: p99 "
               f"{rt['command_latency_p99_ms']:.2f} ms); security {rt.get('security', 'off')}, "
               f"access {rt.get('access', 'off')}")
+        cpu = rt["cpu"]
+        print(f"CPU per tick: agents {cpu['agents_ms_per_tick']:.1f} ms, world and its "
+              f"router {cpu['world_ms_per_tick']:.1f} ms; {cpu['cores_busy']:.2f} of "
+              f"{os.cpu_count()} cores busy over the ticks")
         print(runtime_problems(rt))
 
 
