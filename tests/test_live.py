@@ -30,7 +30,10 @@ def _free_port() -> int:
 
 
 async def _watch(port: int, deadline: float) -> dict:
-    """Connect, subscribe to /scene and /vehicle/0/shield, collect one message of each."""
+    """Connect, subscribe to /scene and /vehicle/0/shield, collect one message of each. A topic
+    whose data has not come 2 s after its subscription is subscribed again: the Foxglove
+    server can advertise a new channel a moment before it accepts subscriptions to it
+    ("attempted to subscribe to unknown channel", about one try in three on a loaded machine)."""
     while True:
         try:
             ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"])
@@ -39,21 +42,34 @@ async def _watch(port: int, deadline: float) -> dict:
             if time.monotonic() > deadline:
                 raise
             await asyncio.sleep(0.2)
+    wanted = ("/scene", "/vehicle/0/shield")
     got: dict = {"channels": {}}
-    subscribed: dict[int, str] = {}
+    subscribed: dict[int, str] = {}           # subscription id -> topic
+    asked: dict[str, float] = {}              # topic -> when it was last subscribed to
+
+    async def subscribe(topic: str) -> None:
+        sub = len(subscribed) + 1
+        subscribed[sub] = topic
+        asked[topic] = time.monotonic()
+        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+            {"id": sub, "channelId": got["channels"][topic]["id"]}]}))
+
     async with ws:
-        while time.monotonic() < deadline and not {"/scene", "/vehicle/0/shield"} <= set(got):
-            raw = await asyncio.wait_for(ws.recv(), max(0.1, deadline - time.monotonic()))
+        while time.monotonic() < deadline and not set(wanted) <= set(got):
+            for topic in wanted:
+                if topic in asked and topic not in got and time.monotonic() - asked[topic] > 2.0:
+                    await subscribe(topic)
+            try:
+                raw = await asyncio.wait_for(ws.recv(), max(0.1, min(1.0, deadline - time.monotonic())))
+            except asyncio.TimeoutError:
+                continue
             if isinstance(raw, str):
                 op = json.loads(raw)
                 if op["op"] == "advertise":
                     for ch in op["channels"]:
                         got["channels"][ch["topic"]] = ch
-                        if ch["topic"] in ("/scene", "/vehicle/0/shield") and ch["id"] not in subscribed.values():
-                            sub = len(subscribed) + 1
-                            subscribed[sub] = ch["topic"]
-                            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                                {"id": sub, "channelId": ch["id"]}]}))
+                        if ch["topic"] in wanted and ch["topic"] not in asked:
+                            await subscribe(ch["topic"])
                 continue
             assert raw[0] == 0x01                                 # message data
             sub, log_ns = struct.unpack_from("<IQ", raw, 1)

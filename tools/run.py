@@ -265,8 +265,10 @@ def _reap(procs) -> list[int]:
     return codes
 
 
-# what an agent process imports (torch never): imported once by the launcher
-AGENT_MODULES = ("tools.cli", "v2x_mass.agent", "v2x_mass.access", "v2x_mass.security",
+# what an agent process imports (torch never): imported once by the launcher. Not tools.cli:
+# a forked process first runs its parent's main module again as `__mp_main__` (multiprocessing's
+# rule), and for `python -m tools.cli` runpy warns when that module is already imported
+AGENT_MODULES = ("v2x_mass.agent", "v2x_mass.access", "v2x_mass.security", "v2x_mass.policy",
                  "v2x_mass.transport", "zenoh")
 
 
@@ -275,7 +277,8 @@ def _launcher():
     process is forked from it with its imports done (a fresh `python -m tools.cli spawn`
     spends 0.3 s of CPU importing them; ten of them 1.5 s of a 2-core machine). The fork
     server is single-threaded Python that has opened no Zenoh session; every agent opens its
-    own after the fork."""
+    own after the fork. As with any multiprocessing start method but fork, a script that
+    starts a run (`local_run`) must guard its top level with `if __name__ == "__main__":`."""
     import multiprocessing as mp
     ctx = mp.get_context("forkserver")
     ctx.set_forkserver_preload(list(AGENT_MODULES))
