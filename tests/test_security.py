@@ -186,8 +186,11 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
     assert rej.get("replay", 0) + rej.get("stale-seq", 0) > 0, rej
     # the flood (not an envelope: "unsigned") reached the one process that does not host
     # vehicle 3 at the router's rate
-    assert sent["flood"] >= 10_000, sent
-    assert rej["unsigned"] <= access.MAX_KEY_RATE_HZ * FLOOD_S * 1.5, (sent, rej)
+    # (a flood at least twice what the rate limit may let through, so that the limit shows:
+    # 10,000+ on a quiet machine, 9,400 with a training run and a second test suite beside it)
+    let_through = access.MAX_KEY_RATE_HZ * FLOOD_S * 1.5
+    assert sent["flood"] >= 2 * let_through, sent
+    assert rej["unsigned"] <= let_through, (sent, rej)
     assert doc["runtime"]["security"] == "ecdsa-p256"
     assert doc["runtime"]["access"] == "zenoh-usrpwd-acl"
     assert all(e["collisions"] == 0 for e in doc["episodes"])
