@@ -192,8 +192,7 @@ def test_cell_keys_and_a_message_said_from_another_cell_is_rejected():
 def test_a_distributed_corridor_hears_only_its_neighbourhood_with_in_process_digests():
     """20 CAVs on three merge zones in 2 agent processes (signed, access rules on), each behind
     the relay router of its stretch of road (a line: world - stretch 0 - stretch 1), lockstep,
-    radios of 200 m: the digest of the
-    in-process run, and each vehicle's core heard exactly
+    radios of 200 m: the digest of the in-process run, and each vehicle's core heard exactly
     the CAVs within range along the road at each tick (no more: the cells it did not listen to
     never reached it; no fewer: the cells it moved into as it drove were listened to in time)."""
     import json

@@ -206,7 +206,8 @@ def bench_runtime(episodes: int = 3, probe_rounds: int = 300,
                 row["by_depth"] = latency_by_depth(r["tick_latency_ms"], depths)
             out[f"lockstep_{label}{suffix}"] = row
     out["main_job"] = main_job()
-    out["cpu_bound"] = cpu_bound(out["lockstep_process_per_agent_secure"], probe=out["probe"])
+    out["cpu_bound"] = cpu_bound(out["lockstep_process_per_agent_secure"], out["probe"],
+                                 processes=out["agents"])
     out.update(crypto_costs())
     for k in ("tick_latency_p50_ms", "tick_latency_p99_ms", "command_latency_p99_ms"):
         out[k] = out["realtime_one_process"][k]
@@ -249,7 +250,7 @@ def main_job(runs: int = 2) -> list[dict]:
     return out
 
 
-def cpu_bound(row: dict, probe: dict, processes: int = 11) -> dict:
+def cpu_bound(row: dict, probe: dict, processes: int) -> dict:
     """Whether a lockstep layout's ticks are bound by this machine's cores: the CPU time the
     processes spend per tick over the cores there are gives the fastest tick the machine can
     run, whatever the transport's latency; against the probe, the CPU an agent process spends

@@ -313,7 +313,7 @@ class AgentProc:
         return self._p.exitcode
 
     def poll(self) -> int | None:
-        return self._p.exitcode
+        return self.returncode
 
     def wait(self, timeout: float | None = None) -> int:
         self._p.join(timeout)
