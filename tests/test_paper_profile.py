@@ -7,7 +7,9 @@ vehicle core running the profile (abort at any time, parents, no promise claimed
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import pytest
 
@@ -180,3 +182,43 @@ def test_the_core_aborts_a_lane_change_at_any_tick():
 def test_an_unknown_profile_is_refused():
     with pytest.raises(ValueError, match="unknown profile 'fast'"):
         VehicleCore(1, "mass", profile="fast")
+
+
+REFERENCE_CALLS = Path(__file__).parent / "data" / "reference-paper-calls.jsonl"
+
+
+def reference_scene(r: dict) -> ps.Scene:
+    off = ps.VIRTUAL_OFFSET_M
+
+    def other(d, virtual_x):
+        if d is None:
+            return ps.virtual(virtual_x)
+        if "accel" in d:                     # MASS: the parent's applied safe input and g
+            return ps.Other(d["x"], d["vx"], d["accel"], d["g"])
+        return ps.Other(d["x"], d["vx"])
+
+    return ps.Scene(r["mode"], r["x"], r["speed"], r["vx"], r["g"], r["nominal_accel"],
+                    other(r["leader"], r["x"] + off), other(r["adjacent"], r["x"] + off),
+                    other(r["adjacent_rear"], r["x"] - off), r["constrain_adj"], True)
+
+
+def test_the_port_gives_the_reference_calls_outputs():
+    """Shield calls recorded in the authors' paper-time env (hkbharath/MARL-MASS at 77c365c,
+    `tools/reference_env`: rule and random policies, MASS and HSS, seeds 9200-9207): our
+    closed form gives the reference's safe acceleration (cvxopt solves to about 2.4e-3 m/s^2 at
+    a bound), its lane-change permission and its `collaborate_adj`, call by call. The fixture
+    holds calls whose adjacent row binds: there the permission is decided within 2e-15 m, and
+    without `PERMISSION_TOL_M` the port refuses lane changes the reference allows."""
+    recs = [json.loads(line) for line in REFERENCE_CALLS.read_text().splitlines()]
+    assert {r["mode"] for r in recs} == {"mass", "hss"} and len(recs) > 150
+    binding = 0
+    for r in recs:
+        s = reference_scene(r)
+        out = ps.solve(s)
+        where = f"seed {r['seed']}, {r['mode']} at x={r['x']:.2f}"
+        assert abs(out.accel - r["out_accel"]) < 5e-3, where
+        assert out.lane_change_ok == r["lane_change_ok"], where
+        if r["mode"] == "mass":
+            assert out.collaborate_adj == r["collaborate_adj"], where
+        binding += s.constrain_adj and "lona" in out.active
+    assert binding >= 20            # the fixture exercises the permission's tolerance

@@ -27,7 +27,11 @@ Per CAV and tick (`select`, `constrain_adjacent`, `solve`):
   obstacle: 0, 0; the rear: +6 m/s^2, g 1).
 * **Permission**, every shielded tick, at the ego's safe input: h_lona(x) >= 0, its one-step
   invariance, h_lonr(x) >= 0 and its invariance; otherwise the lane change is aborted at any
-  time (the CAV steers back to its current lane).
+  time (the CAV steers back to its current lane). The invariance holds within
+  `PERMISSION_TOL_M`: where MASS's adjacent row binds, the reference's interior-point solution
+  lies just inside it and the permission holds, while the closed form lands on the row.
+* **Parity** with the authors' code is checked call by call on shield calls recorded in their
+  env (`tools/reference_env`, `tests/data/reference-paper-calls.jsonl`).
 * **Hysteresis** (MASS): `collaborate_adj` = the invariance of h_lona at the safe input (tolerance
   1e-6), used at the next tick: `constrain_adj` = collaborate_adj and (the adjacent leader's
   requested lane is the ego's lane, or the ego's requested lane is the adjacent leader's).
@@ -64,6 +68,10 @@ APPROACH_HEADING_RAD = 0.037
 OBSTACLE_LEAD_DY_M = 2.0
 OBSTACLE_ADJ_DY_M = 4.0
 COLLABORATE_TOL = 1e-6
+# The reference solves the QP with cvxopt's interior-point method, which stops 1e-10..1e-8 m
+# inside a binding row; its permission then holds (>= 0, no tolerance). The closed form lands on
+# the row, +-2e-15 m, so the permission accepts a row's own boundary within this tolerance [m].
+PERMISSION_TOL_M = 1e-9
 UNSHIELDED_TICKS = 2                # the reference shields from its third history entry
 MIN_VX_MPS = 1.0
 MIN_COEF = 1e-3 * DT_S
@@ -304,10 +312,10 @@ def solve(s: Scene) -> PaperResult:
     ego_move = s.g * u * DT_S
     lona_next = h_lona + pr.moves["lona"] - ego_move
     lonr_next = h_lonr + ego_move - pr.moves["lonr"]
-    reason = "ok"
-    if not (h_lona >= 0.0 and lona_next + (eta - 1.0) * h_lona >= 0.0):
+    reason, tol = "ok", PERMISSION_TOL_M
+    if not (h_lona >= 0.0 and lona_next + (eta - 1.0) * h_lona >= -tol):
         reason = "adjacent-front"
-    elif not (h_lonr >= 0.0 and lonr_next + (eta - 1.0) * h_lonr >= 0.0):
+    elif not (h_lonr >= 0.0 and lonr_next + (eta - 1.0) * h_lonr >= -tol):
         reason = "adjacent-rear"
     collaborate = s.mode == "mass" and lona_next + (eta - 1.0) * h_lona >= -COLLABORATE_TOL
     # what the applied acceleration is taken of (paper-time HSS: the speed)
