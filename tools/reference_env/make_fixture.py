@@ -3,7 +3,8 @@ outputs: from each dump (a fixed-seed numpy Generator) up to K calls of each kin
 row on, the lane change refused, the rest), plus up to K calls whose adjacent row binds within
 1e-9 m of its boundary (where the permission's tolerance matters). Left out: calls where
 cvxopt stopped outside a binding adjacent row (margin in (-1e-7, 0) m at its own solution): there
-the reference's permission is decided by the solver's rounding (1 in about 10,000 calls).
+the reference's permission is decided by the solver's rounding (8 of the 17,170 MASS calls
+recorded; 3 of them changed the permission).
 
     python tools/reference_env/make_fixture.py K DUMP.jsonl ... > tests/data/reference-paper-calls.jsonl
 """
