@@ -1,8 +1,10 @@
-"""The paper profile (`--profile paper`): the paper-time HSS/MASS against hand-built scenes.
+"""The paper profile (`--profile paper`): the paper-time HSS/MASS against hand-built scenes and
+against shield calls recorded in the authors' env.
 
-Parity with the reference's numbers (spec §3.5's live QP dump), the lane-change permission's
-truth table, the `constrain_adj` hysteresis, the standstill and first-tick switches, and the
-vehicle core running the profile (abort at any time, parents, no promise claimed).
+Parity with the reference's numbers (spec §3.5's live QP dump, and the recorded calls), the
+lane-change permission's truth table, the `constrain_adj` hysteresis, the standstill and
+first-tick switches, and the vehicle core running the profile (abort at any time, parents, no
+promise claimed).
 """
 
 from __future__ import annotations
@@ -205,7 +207,7 @@ def reference_scene(r: dict) -> ps.Scene:
 def test_the_port_gives_the_reference_calls_outputs():
     """Shield calls recorded in the authors' paper-time env (hkbharath/MARL-MASS at 77c365c,
     `tools/reference_env`: rule and random policies, MASS and HSS, seeds 9200-9207): our
-    closed form gives the reference's safe acceleration (cvxopt solves to about 2.4e-3 m/s^2 at
+    closed form gives the reference's safe acceleration (cvxopt is off by up to 2.8e-3 m/s^2 at
     a bound), its lane-change permission and its `collaborate_adj`, call by call. The fixture
     holds calls whose adjacent row binds: there the permission is decided within 2e-15 m, and
     without `PERMISSION_TOL_M` the port refuses lane changes the reference allows."""
