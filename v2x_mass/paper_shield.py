@@ -27,7 +27,7 @@ Per CAV and tick (`select`, `constrain_adjacent`, `solve`):
   obstacle: 0, 0; the rear: +6 m/s^2, g 1).
 * **Permission**, every shielded tick, at the ego's safe input: h_lona(x) >= 0, its one-step
   invariance, h_lonr(x) >= 0 and its invariance; otherwise the lane change is aborted at any
-  time (the CAV steers back to its current lane). The invariance holds within
+  time (the CAV steers back to its current lane). h_lona's invariance holds within
   `PERMISSION_TOL_M`: where MASS's adjacent row binds, the reference's interior-point solution
   lies just inside it and the permission holds, while the closed form lands on the row.
 * **Parity** with the authors' code is checked call by call on shield calls recorded in their
@@ -70,7 +70,7 @@ OBSTACLE_ADJ_DY_M = 4.0
 COLLABORATE_TOL = 1e-6
 # The reference solves the QP with cvxopt's interior-point method, which stops 1e-10..1e-8 m
 # inside a binding row; its permission then holds (>= 0, no tolerance). The closed form lands on
-# the row, +-2e-15 m, so the permission accepts a row's own boundary within this tolerance [m].
+# the row, +-2e-15 m, so the permission accepts that row's own boundary within this tolerance [m].
 PERMISSION_TOL_M = 1e-9
 UNSHIELDED_TICKS = 2                # the reference shields from its third history entry
 MIN_VX_MPS = 1.0
@@ -310,14 +310,15 @@ def solve(s: Scene) -> PaperResult:
     if dv in (lo, hi):
         active.append("bound")
     ego_move = s.g * u * DT_S
-    lona_next = h_lona + pr.moves["lona"] - ego_move
-    lonr_next = h_lonr + ego_move - pr.moves["lonr"]
-    reason, tol = "ok", PERMISSION_TOL_M
-    if not (h_lona >= 0.0 and lona_next + (eta - 1.0) * h_lona >= -tol):
+    # one-step invariance margins h(x+) - (1 - eta) h(x) [m]; only h_lona can be a QP row
+    lona_margin = h_lona + pr.moves["lona"] - ego_move + (eta - 1.0) * h_lona
+    lonr_margin = h_lonr + ego_move - pr.moves["lonr"] + (eta - 1.0) * h_lonr
+    reason = "ok"
+    if not (h_lona >= 0.0 and lona_margin >= -PERMISSION_TOL_M):
         reason = "adjacent-front"
-    elif not (h_lonr >= 0.0 and lonr_next + (eta - 1.0) * h_lonr >= -tol):
+    elif not (h_lonr >= 0.0 and lonr_margin >= 0.0):
         reason = "adjacent-rear"
-    collaborate = s.mode == "mass" and lona_next + (eta - 1.0) * h_lona >= -COLLABORATE_TOL
+    collaborate = s.mode == "mass" and lona_margin >= -COLLABORATE_TOL
     # what the applied acceleration is taken of (paper-time HSS: the speed)
     ref = s.speed if s.mode == "hss" else (pr.vx_clamped if s.standstill_trap else s.vx)
     return PaperResult(accel=(u - ref) / DT_S, next_vx=u, slack=eps,
