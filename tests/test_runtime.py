@@ -96,14 +96,32 @@ def test_the_paper_profile_runs_distributed_with_the_same_digests():
 
 def test_realtime_mode_gives_the_same_digest_when_nothing_is_late():
     """Wall-clock 15 Hz with wall deadlines: with every agent in one process nothing is late
-    on this machine, and the run is then the same as in virtual time."""
+    on an idle machine, and the run is then the same as in virtual time.
+
+    A shared machine can stall a tick past its 50 ms deadline (CI once saw one tick's 11
+    commands late). Such an attempt must say it was degraded, not report success; the test
+    takes up to three attempts and needs one with nothing late, whose digest must match."""
     args = ["--seed", "5", "--shield", "mass", "--policy", "random"]
-    dist = _json(["run", "--mode", "realtime", "--processes", "1"] + args)
-    rt = dist["runtime"]
-    assert rt["mode"] == "realtime" and rt["late_commands"] == 0, rt
-    assert rt["dead_vehicle_ticks"] == 0 and rt["channel"].get("late", 0) == 0, rt
-    local = _json(["simulate"] + args)
-    assert dist["episodes"][0]["digest"] == local["episodes"][0]["digest"]
+    local = _json(["simulate"] + args)["episodes"][0]["digest"]
+    seen = []
+    for _ in range(3):
+        p = subprocess.run(CLI + ["run", "--mode", "realtime", "--processes", "1", "--json"]
+                           + args, capture_output=True, text=True, timeout=600)
+        assert p.returncode in (0, 3), p.stderr[-2000:]
+        dist = json.loads(p.stdout)
+        rt = dist["runtime"]
+        assert rt["mode"] == "realtime", rt
+        late = (rt["late_commands"] + rt["dead_vehicle_ticks"] + rt["overruns"]
+                + rt["channel"].get("late", 0))
+        seen.append(late)
+        if late:                                   # a stalled tick: said, with exit 3
+            assert p.returncode == 3 and rt["degraded"], (p.returncode, rt)
+            assert "degraded run" in p.stderr, p.stderr[-500:]
+            continue
+        assert p.returncode == 0 and not rt["degraded"], rt
+        assert dist["episodes"][0]["digest"] == local
+        return
+    pytest.fail(f"every real-time attempt had late commands or messages: {seen}")
 
 
 def test_one_process_per_cav_and_nothing_left_behind():
