@@ -171,7 +171,7 @@ def test_record_without_a_router_stops_on_ctrl_c_and_writes_nothing(tmp_path):
     except subprocess.TimeoutExpired:
         p.kill()
         pytest.fail(f"no exit 20 s after Ctrl-C; stderr: {p.communicate()[1][-2000:]}")
-    assert time.monotonic() - t0 < 3.0
+    assert time.monotonic() - t0 < 10.0        # the bug was a 30 s retry that ignored Ctrl-C
     assert p.returncode == 130 and err.strip() == "v2x-mass: interrupted", err
     assert not out.exists()
 

@@ -169,10 +169,32 @@ def _finish(world, agents, timeout=240, code=0):
     return json.loads(out)
 
 
+def _await_states(port: int, run: str, vehicles, n: int = 3, timeout_s: float = 60.0):
+    """Block until `n` States of each of `vehicles` have crossed the world's router at `port`:
+    their agents have joined and the episode is under way (a fixed sleep is not that on a
+    loaded machine)."""
+    from v2x_mass.transport import ZenohBus
+
+    async def wait():
+        bus = ZenohBus(connect=[f"tcp/127.0.0.1:{port}"], mode="client")
+        got = {v: 0 for v in vehicles}
+        try:
+            for v in vehicles:
+                bus.subscribe(keyspace.v2v(run, v, "state"),
+                              lambda k, p, v=v: got.__setitem__(v, got[v] + 1))
+            deadline = time.monotonic() + timeout_s
+            while min(got.values()) < n and time.monotonic() < deadline:
+                await asyncio.sleep(0.02)
+        finally:
+            bus.close()
+        assert min(got.values()) >= n, f"States per vehicle in {timeout_s} s: {got}"
+    asyncio.run(wait())
+
+
 def test_killed_agent_is_noticed_and_the_episode_completes():
     port = _free_port()
     world, agents = _world_and_agents("killtest", port, 9)   # seed 3: 9 CAVs
-    time.sleep(4.0)                                           # mid-episode
+    _await_states(port, "killtest", [4])                      # mid-episode
     agents[4].send_signal(signal.SIGKILL)
     doc = _finish(world, agents, code=3)
     ep = doc["episodes"][0]
@@ -212,7 +234,7 @@ def test_fuzzed_messages_are_rejected_and_change_nothing():
                 await asyncio.sleep(0.1)
         finally:
             bus.close()
-    time.sleep(1.0)
+    _await_states(port, run, range(9))  # every receiver has joined: the fuzz lands in the run
     asyncio.run(fuzz())
     doc = _finish(world, agents, code=3)
     rej = doc["runtime"]["rejected"]
@@ -293,8 +315,9 @@ def test_failures_are_reported_as_failures():
     assert _children_gone(before)
     assert set(glob.glob(f"{tempfile.gettempdir()}/v2x-mass-keys-*")) == keys_before
 
-    world, agents = _world_and_agents("lost", _free_port(), 9)
-    time.sleep(4.0)
+    port = _free_port()
+    world, agents = _world_and_agents("lost", port, 9)
+    _await_states(port, "lost", range(9))    # every agent has joined, or it could not lose it
     world.send_signal(signal.SIGKILL)
     world.wait(timeout=10)
     t0 = time.monotonic()

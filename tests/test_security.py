@@ -186,10 +186,12 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
     assert rej.get("replay", 0) + rej.get("stale-seq", 0) > 0, rej
     # the flood (not an envelope: "unsigned") reached the one process that does not host
     # vehicle 3 at the router's rate
-    # (a flood at least twice what the rate limit may let through, so that the limit shows:
-    # 10,000+ on a quiet machine, 9,400 with a training run and a second test suite beside it)
+    # (a flood 1.5 times what the rate limit may let through, so that the limit shows: without
+    # it, every flooded message would be counted, 50 % above the bound. 10,000+ are sent on a
+    # quiet machine, 9,400 with a training run and a second test suite beside it; the bound is
+    # 4,500, so 6,750 are needed)
     let_through = access.MAX_KEY_RATE_HZ * FLOOD_S * 1.5
-    assert sent["flood"] >= 2 * let_through, sent
+    assert sent["flood"] >= 1.5 * let_through, sent
     assert rej["unsigned"] <= let_through, (sent, rej)
     assert doc["runtime"]["security"] == "ecdsa-p256"
     assert doc["runtime"]["access"] == "zenoh-usrpwd-acl"

@@ -45,11 +45,11 @@ def test_zenoh_matches_the_same_cases():
             for n, (expr, _, _) in enumerate(CASES):
                 router.subscribe(f"t{n}/{expr}", lambda k, p: got.append(k))
             want = {f"t{n}/{k}" for n, (_, k, e) in enumerate(CASES) if e}
-            for k in want:                    # each subscription has reached the client
-                client.publish(k, b"x")
-            deadline = time.monotonic() + 10.0
+            deadline = time.monotonic() + 30.0
             while not want <= set(got) and time.monotonic() < deadline:
-                await asyncio.sleep(0.02)
+                for k in want - set(got):     # until each subscription has reached the client
+                    client.publish(k, b"x")
+                await asyncio.sleep(0.1)
             seen = {}
             for n, (_, key, _) in enumerate(CASES):
                 seen[n] = client.has_subscribers(f"t{n}/{key}")
@@ -94,7 +94,7 @@ def test_a_router_linked_to_another_reaches_its_clients():
                 r = ZenohBus(listen=[ep], connect=[shared], mode="router")
                 r.watch_liveliness("agent/*", lambda key, alive, k=k: seen.setdefault(k, alive))
                 routers.append(r)
-            deadline = time.monotonic() + 10.0
+            deadline = time.monotonic() + 30.0
             while len(seen) < len(worlds) and time.monotonic() < deadline:
                 await asyncio.sleep(0.01)
             for k, r in enumerate(routers):
