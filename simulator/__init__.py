@@ -1,5 +1,6 @@
-"""The world: highway-env on-ramp merging, physics, collisions, metrics, rewards, rendering,
-the in-process runner and the PettingZoo environment."""
+"""The world (our reimplementation of highway-env's on-ramp merge), physics, collisions,
+metrics, rewards, rendering (highway-env's viewer), the in-process runner and the PettingZoo
+environment."""
 
 
 def make_env(*args, **kwargs):

@@ -6,7 +6,7 @@ The first line of defence sits in the router itself (Zenoh `transport/auth/usrpw
 Identities of a run, created with its keys (`v2x-mass keys create`, or `run`'s temporary keys):
 
     agent-<k>   one per agent process, k its first vehicle; may publish its own vehicles' V2V
-                keys (`v2x/<run>/<v>/*`), their ready keys, its command batch and report
+                keys (`v2x/<run>/cell/*/<v>/*`), their ready keys, its command batch and report
                 (`world/command/<k>`, `world/report/<k>`) and its vehicles' liveliness tokens
     recorder    read-only: subscribes to everything, publishes nothing
     router      a relay router of another host (trusted infrastructure: it forwards anything of
