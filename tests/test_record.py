@@ -115,6 +115,12 @@ def test_export_json_and_headway_events(tmp_path):
     # the JSON copy reads back: the same events, and it still verifies bit for bit
     again = json.loads(_run(["inspect", str(out), "--json"]).stdout)
     assert again["events"] == doc["events"]
+    # every message under its own kind's schema (world/control carries three kinds)
+    assert again["per_kind"] == doc["per_kind"] and {"episode_start", "episode_end"} <= set(
+        doc["per_kind"]), (again["per_kind"], doc["per_kind"])
+    with out.open("rb") as fh:
+        for schema, ch, msg in make_reader(fh).iter_messages():
+            assert schema.name == ch.metadata["kind"] == json.loads(msg.data)["kind"], ch.topic
     v = _run(["replay", str(out), "--verify", "--json"])
     assert v.returncode == 0 and json.loads(v.stdout)["identical"]
 

@@ -323,15 +323,16 @@ def export_json(src: str | Path, dst: str | Path) -> int:
         schemas = {kind: w.register_schema(kind, "jsonschema",
                                            msgspec.json.encode(msgspec.json.schema(cls)))
                    for kind, cls in KINDS.items()}
-        channels: dict[str, int] = {}
-        for key, kind, log_ns, data in records:
+        channels: dict[tuple[str, str], int] = {}     # one per (key, kind), as the recorder's:
+        for key, kind, log_ns, data in records:     # world/control carries three kinds
             if kind not in KINDS:
                 continue
             data = inner_payload(data)
             msg = m.decode(data) if kind in m.KEY_KINDS else m.decode_world(data)
-            ch = channels.get(key)
+            ch = channels.get((key, kind))
             if ch is None:
-                ch = channels[key] = w.register_channel(key, "json", schemas[kind], {"kind": kind})
+                ch = channels[key, kind] = w.register_channel(key, "json", schemas[kind],
+                                                              {"kind": kind})
             w.add_message(ch, log_time=log_ns, data=msgspec.json.encode(msg), publish_time=log_ns)
             n += 1
         w.finish()
