@@ -31,6 +31,7 @@ def _one_line_exit_2(p, needle):
     (["simulate", "--faults", "latency=gamma:nan:10ms"], "gamma shape"),
     (["simulate", "--faults", "drop=0.1," * 8000], "at most 4096"),
     (["replay", "x.mcap", "--rate", "1e-300", "--connect", "tcp/127.0.0.1:9"], "0.001 to 1000"),
+    (["evaluate", "--controller", "marl-mass", "--checkpoint", "OUT"], "not found"),
 ])
 def test_oversized_or_non_finite_input_is_refused_at_once(args, needle, tmp_path):
     t0 = time.monotonic()
@@ -38,6 +39,13 @@ def test_oversized_or_non_finite_input_is_refused_at_once(args, needle, tmp_path
     _one_line_exit_2(p, needle)
     assert time.monotonic() - t0 < 30          # (the 80 KB fault spec once took 16 s to parse)
     assert not (tmp_path / "k").exists()       # nothing written
+
+
+def test_a_run_folder_before_its_first_evaluation_is_one_line(tmp_path):
+    """`evaluate --checkpoint` on a training run that has not yet written its best actor."""
+    (tmp_path / "metrics.csv").write_text("episode\n")
+    _one_line_exit_2(_run("evaluate", "--controller", "marl-mass", "--checkpoint",
+                          str(tmp_path)), "no actor-best.npz yet")
 
 
 def _recording(path, **metadata):

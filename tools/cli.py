@@ -206,13 +206,13 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--connect", action="append", required=True, metavar="ENDPOINT")
     _add_keys_args(rc, "the recorder logs in as the run's read-only identity "
                        "(identity-recorder.json)")
-    rc.add_argument("file")
+    rc.add_argument("file", help="the MCAP file to write")
 
     rp = sub.add_parser("replay", help="re-publish a recording, or verify it bit for bit",
                         description="Re-publish a recording onto Zenoh (exact bytes), or with "
                                     "--verify re-simulate it from its recorded settings and "
                                     "compare every V2V message bit for bit.")
-    rp.add_argument("file")
+    rp.add_argument("file", help="an MCAP recording (`record` or `run --record`)")
     rp.add_argument("--verify", action="store_true")
     rp.add_argument("--rate", type=_rate, default=1.0,
                     help="1 = recorded pace, 0 = as fast as possible, else 0.001 to 1000 "
@@ -220,21 +220,22 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--from", dest="t_from", type=int, default=None, metavar="TICK")
     rp.add_argument("--to", dest="t_to", type=int, default=None, metavar="TICK")
     rp.add_argument("--only", default=None, help="a message kind (state, ...) or a vehicle id")
-    rp.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    rp.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                    help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     rp.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
     rp.add_argument("--json", action="store_true")
 
     ip = sub.add_parser("inspect", help="summarise a recording: counts, drops, events")
-    ip.add_argument("file")
+    ip.add_argument("file", help="an MCAP recording")
     ip.add_argument("--json", action="store_true")
 
     ex = sub.add_parser("export", help="a JSON-encoded copy of a recording (for Foxglove)")
-    ex.add_argument("file")
-    ex.add_argument("out")
+    ex.add_argument("file", help="an MCAP recording (msgpack messages)")
+    ex.add_argument("out", help="the JSON-encoded MCAP copy to write")
 
     df = sub.add_parser("diff", help="the first divergent message of two recordings")
-    df.add_argument("a")
-    df.add_argument("b")
+    df.add_argument("a", help="the first MCAP recording")
+    df.add_argument("b", help="the second MCAP recording (exit 1 if they differ)")
     df.add_argument("--json", action="store_true")
 
     sp = sub.add_parser("spawn", help="start agents only (for runs that span hosts)",
@@ -316,8 +317,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="evaluate a trained policy (same JSON as simulate)",
                         description="Evaluate an actor: greedy actions by default (--sample "
                                     "samples, as the reference does).")
-    ev.add_argument("--controller", help="the controller whose shield to run")
-    ev.add_argument("--checkpoint", help="an actor .npz or a run folder")
+    ev.add_argument("--controller",
+                    help="the controller whose shield to run: marl-mass | marl-mass-wdr | "
+                         "marl-hss-wcr | marl-hss | marl-cs | unsafe; without --checkpoint, its "
+                         "bundled policy (seed 0). Give --controller, --checkpoint or both")
+    ev.add_argument("--checkpoint", help="an actor .npz or a run folder of `train` (its "
+                                         "actor-best.npz); default: the bundled policy")
     ev.add_argument("--episodes", type=_positive, default=100)
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--sample", action="store_true", help="sample actions instead of argmax")
@@ -355,7 +360,8 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("--controller", default=None, help="use a controller's shield and bundled policy")
     fl.add_argument("--shield", default="mass")
     fl.add_argument("--policy", default="best")
-    fl.add_argument("--episodes", type=_positive, default=20)
+    fl.add_argument("--episodes", type=_positive, default=20,
+                    help="episodes per cell (default 20)")
     fl.add_argument("--seed", type=int, default=0)
     fl.add_argument("--workers", type=_positive, default=2)
     fl.add_argument("--out", required=True)
@@ -392,7 +398,9 @@ def build_parser() -> argparse.ArgumentParser:
     fz.add_argument("--shield", nargs="+", default=["hss", "mass"],
                     help="shields to falsify (default: hss mass)")
     fz.add_argument("--budget", type=_positive, default=1000,
-                    help="scenarios per shield (default 1000; at least 92, two generations)")
+                    help="scenarios per shield (default 1000; at least 92, two generations): "
+                         "the search runs whole generations, so it evaluates a few more "
+                         "(1000 gives 1,050)")
     fz.add_argument("--seed", type=int, default=0, help="seed of the search (default 0)")
     fz.add_argument("--ticks", type=_positive, default=300,
                     help="ticks per scenario (default 300, a whole episode; 15 ticks = 1 s)")
@@ -1219,7 +1227,12 @@ def cmd_evaluate(args) -> int:
     if path is None:
         from v2x_mass.policy import bundled_path
         path = bundled_path(args.controller, 0)
+    elif not path.exists():
+        raise CliError(f"checkpoint {path} not found (a run folder of `train`, or an actor .npz)")
     if path.is_dir():
+        if not (path / "actor-best.npz").exists():
+            raise CliError(f"run folder {path} has no actor-best.npz yet (`train` writes it at "
+                           "its first evaluation)")
         path = path / "actor-best.npz"
     faults, rng = _awareness(args)
     profile = _profile(args)
