@@ -107,4 +107,7 @@ def test_a_live_run_streams_ticks_to_a_websocket_client():
     # the run's own messages are advertised on their keys with the export's JSON schemas
     states = [c for t, c in got["channels"].items() if t.endswith("/state")]
     assert states and states[0]["encoding"] == "json" and states[0]["schemaEncoding"] == "jsonschema"
+    # world/control carries three kinds: one channel (the SDK's rule), the union's schema
+    control = [c for t, c in got["channels"].items() if t.endswith("/world/control")]
+    assert control and control[0]["schemaName"] == "control", list(got["channels"])
     assert run.returncode == 130 and "interrupted" in err

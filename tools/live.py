@@ -10,7 +10,10 @@ The world process starts a Foxglove server (`foxglove-sdk`) and publishes, as th
   next speed, fallback, slack;
 * `/vehicle/<id>/messages` (JSON, every tick): V2V messages seen from it so far, per kind;
 * every message of the run on its own key, JSON-encoded with the kind's JSON schema: the
-  topics and schemas of `v2x-mass export`, so a layout made for a recording works live.
+  topics and schemas of `v2x-mass export`, so a layout made for a recording works live. One
+  key carries three kinds (`world/control`: EpisodeStart, EpisodeEnd, Shutdown); the export has
+  a channel per kind on it, as MCAP allows, but the SDK wants one channel per topic, so live it
+  is one channel with the union's schema (`control`).
 Agents never import this module; the world imports it only with `--live`.
 """
 
@@ -21,10 +24,13 @@ import threading
 
 import msgspec
 
-from v2x_mass import messages as m, roadmap, topology
+from typing import Union
+
+from v2x_mass import keyspace, messages as m, roadmap, topology
 from v2x_mass.dynamics import DT_S
 
 DEFAULT_PORT = 8765
+CONTROL = Union[m.EpisodeStart, m.EpisodeEnd, m.Shutdown]    # what world/control carries
 COLOURS = {"main": (0.16, 0.47, 0.85), "ramp": (0.95, 0.55, 0.1), "hdv": (0.6, 0.6, 0.6),
            "obstacle": (0.1, 0.1, 0.1), "crashed": (0.85, 0.1, 0.1),
            "arrow": (0.1, 0.7, 0.3)}
@@ -74,9 +80,12 @@ class LiveView:
                     self.commands[cmd.sender] = cmd
             ch = self._channels.get(key)
             if ch is None:
+                control = keyspace.tail(key) == f"{keyspace.WORLD}/control"
+                schema = self._schema("control", CONTROL) if control else \
+                    self._schema(kind, KINDS[kind])
                 ch = self._channels[key] = self._fg.Channel(
-                    key, message_encoding="json", schema=self._schema(kind, KINDS[kind]),
-                    metadata={"kind": kind})
+                    key, message_encoding="json", schema=schema,
+                    metadata={"kind": "control" if control else kind})
         ch.log(msgspec.json.encode(msg))
 
     def _schema(self, kind: str, cls):
