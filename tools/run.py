@@ -77,6 +77,8 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
         if live:
             from tools.live import LiveView
             view = LiveView(*live)
+            print(f"live: Foxglove, Open connection, ws://{live[0]}:{view.port}",
+                  file=sys.stderr, flush=True)
         if record:
             from tools.record import Recorder
             recorder = Recorder(record, {
@@ -381,6 +383,10 @@ async def router_main(listen: list[str], connect: list[str], access=None) -> Non
         access = access.on(listen, connect)
     bus = ZenohBus(listen=listen, connect=connect, mode="router", access=access,
                    identity=access.router_identity() if access else None)
+    print(f"router: listening on {', '.join(listen) or 'nothing'}"
+          + (f", connected to {', '.join(connect)}" if connect else "")
+          + ("" if access else " (open: --insecure)") + "; Ctrl-C stops it",
+          file=sys.stderr, flush=True)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
