@@ -680,8 +680,8 @@ def _print_table(doc: dict, title: str) -> None:
         print("invariants: braking barrier broken on "
               f"{s['barrier_violations']} (tick, CAV, front) pairs, gap below tau v + d0 on "
               f"{s['gap_violations']}, announced speed not applied "
-              f"{'(not observed)' if s['announce_mismatches'] is None else s['announce_mismatches']}"
-              f" times")
+              + ("- (no CAV announced a speed)" if s["announce_mismatches"] is None
+                 else f"{s['announce_mismatches']} times"))
 
 
 def cmd_bench(args) -> int:
