@@ -218,7 +218,7 @@ def record_scenario(sc: Scenario, path: str | Path) -> dict:
     rec = Recorder(path, {"run": "falsify", "seeds": json.dumps([sc.seed]), "shield": sc.shield,
                           "policy": "random", "faults": sc.faults, "scenario": sc.to_json()})
     try:
-        rec.on_sample(keyspace.world("falsify", "control"), m.encode(m.EpisodeStart(
+        rec.on_sample(keyspace.control("falsify"), m.encode(m.EpisodeStart(
             run="falsify", episode=0, seed=sc.seed, cavs=[], shield=sc.shield, faults=sc.faults,
             sensing_range=PERCEPTION_M, policy="random")))
         return run_scenario(sc, lambda key, data: rec.on_sample(keyspace.key("falsify", key), data))

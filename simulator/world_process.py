@@ -123,7 +123,7 @@ class WorldServer:
         bus.watch_liveliness(keyspace.alive(run, keyspace.ANY), self._on_alive)
         bus.liveliness(keyspace.alive(run, keyspace.WORLD))    # its loss ends the agents
         self.process_of: dict[int, int] = {}       # vehicle -> its agent process (first vehicle)
-        bus.prepare([keyspace.world(run, "control")])
+        bus.prepare([keyspace.control(run)])
 
     def _on_alive(self, key: str, alive: bool) -> None:
         vid = keyspace.vehicle_of_token(key)
@@ -192,7 +192,7 @@ class WorldServer:
         return payload if self.signer is None else self.signer.wrap(self.index, payload)
 
     def _control(self, msg) -> None:
-        self.bus.publish(keyspace.world(self.run, "control"), self._signed(m.encode(msg)))
+        self.bus.publish(keyspace.control(self.run), self._signed(m.encode(msg)))
 
     async def episode(self, index: int, seed: int):
         ep = self.current = Episode(seed, self.config)

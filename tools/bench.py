@@ -383,7 +383,7 @@ def _make_seek_recording(p, episodes: int) -> None:
                        "shield": "mass", "policy": "random"})
     for e in range(episodes):
         ep = Episode(e, EpisodeConfig(shield="mass"))
-        rec.on_sample(keyspace.world("bench", "control"), m.encode(m.EpisodeStart(
+        rec.on_sample(keyspace.control("bench"), m.encode(m.EpisodeStart(
             run="bench", episode=e, seed=e, cavs=list(ep.world.cav_ids), shield="mass",
             faults="", sensing_range=PERCEPTION_M, policy="random")))
         ep.tap = lambda key, data: rec.on_sample(keyspace.key("bench", key), data)

@@ -80,12 +80,11 @@ class LiveView:
                     self.commands[cmd.sender] = cmd
             ch = self._channels.get(key)
             if ch is None:
-                control = keyspace.tail(key) == f"{keyspace.WORLD}/control"
-                schema = self._schema("control", CONTROL) if control else \
-                    self._schema(kind, KINDS[kind])
+                name, cls = ((keyspace.CONTROL, CONTROL) if keyspace.is_control(key)
+                             else (kind, KINDS[kind]))
                 ch = self._channels[key] = self._fg.Channel(
-                    key, message_encoding="json", schema=schema,
-                    metadata={"kind": "control" if control else kind})
+                    key, message_encoding="json", schema=self._schema(name, cls),
+                    metadata={"kind": name})
         ch.log(msgspec.json.encode(msg))
 
     def _schema(self, kind: str, cls):

@@ -94,7 +94,7 @@ class AgentProcess:
         self._radio: float | None = None          # this episode's radio range [m]
         self._at: dict[int, float] = {}           # own vehicle -> its x [m] at its last tick
         self._load: Counter = Counter()           # received, heard, vehicle_ticks, heard_max
-        bus.subscribe(keyspace.world(run, "control"), self.mail.on_world)
+        bus.subscribe(keyspace.control(run), self.mail.on_world)
         bus.subscribe(keyspace.world(run, "sense", vehicles[0]), self.mail.on_world)
         bus.watch_liveliness(keyspace.alive(run, keyspace.ANY), self.mail.on_liveliness)
         self._keys: dict[tuple, str] = {}         # (vehicle, kind, cell) -> key

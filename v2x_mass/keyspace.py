@@ -21,6 +21,7 @@ ROOT = "v2x"
 WORLD = "world"
 ALIVE = "alive"
 CELL = "cell"
+CONTROL = "control"     # world/control: EpisodeStart, EpisodeEnd, Shutdown
 ANY = "*"
 CELL_M = 250.0          # a road cell: this much road along x [m]
 MAX_CELL = 10 ** 6      # cells 0 .. MAX_CELL - 1 (x before the road: cell 0)
@@ -44,6 +45,16 @@ def key(run: str, *parts) -> str:
 def world(run: str, *parts) -> str:
     """A world-link key: `v2x/<run>/world/<parts...>`."""
     return key(run, WORLD, *parts)
+
+
+def control(run: str) -> str:
+    """The episode-control key: `v2x/<run>/world/control`."""
+    return world(run, CONTROL)
+
+
+def is_control(k: str) -> bool:
+    """Whether `k` is a run's episode-control key (the one key that carries several kinds)."""
+    return tail(k) == f"{WORLD}/{CONTROL}"
 
 
 def v2v(run: str, vehicle, kind: str, cell=ANY) -> str:
