@@ -111,14 +111,16 @@ def test_realtime_mode_gives_the_same_digest_when_nothing_is_late():
         dist = json.loads(p.stdout)
         rt = dist["runtime"]
         assert rt["mode"] == "realtime", rt
-        late = (rt["late_commands"] + rt["dead_vehicle_ticks"] + rt["overruns"]
-                + rt["channel"].get("late", 0))
-        seen.append(late)
-        if late:                                   # a stalled tick: said, with exit 3
+        stalled = rt["late_commands"] + rt["dead_vehicle_ticks"] + rt["overruns"]
+        late_v2v = rt["channel"].get("late", 0)   # used a tick later, aged: not a degradation
+        seen.append((stalled, late_v2v))
+        if stalled:                                # a stalled tick: said, with exit 3
             assert p.returncode == 3 and rt["degraded"], (p.returncode, rt)
             assert "degraded run" in p.stderr, p.stderr[-500:]
             continue
         assert p.returncode == 0 and not rt["degraded"], rt
+        if late_v2v:                               # another run than virtual time's
+            continue
         assert dist["episodes"][0]["digest"] == local
         return
     pytest.fail(f"every real-time attempt had late commands or messages: {seen}")
