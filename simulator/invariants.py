@@ -62,13 +62,15 @@ def braking_run_margin(gap_m, ego_speed, front_speed, front_share, d0_m) -> np.n
     return worst
 
 
-def pair_margins(world) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def pair_margins(world, exclude=frozenset()) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                      np.ndarray]:
     """(ego ids, front ids (-1 the obstacle), barrier margins [m], gap margins [m]) of every
     ego/front pair the invariant covers at the world's current state. The braking run is
     simulated for the pairs that could hold the minimum or break the barrier; for the others
     (whose lower bound exceeds both) the barrier margin reported is its upper bound, the gap
-    margin now."""
-    ids = np.array([i for i in world.cav_ids if not world.crashed[i]], dtype=np.int64)
+    margin now. `exclude`: CAVs not checked as egos (insiders; they stay fronts)."""
+    ids = np.array([i for i in world.cav_ids if not world.crashed[i] and i not in exclude],
+                   dtype=np.int64)
     x, y, h, v, lane = world.x, world.y, world.heading, world.speed, world.lane
     course = h + np.arctan(0.5 * np.tan(world.steering))
     xe, ye, he, ve, le = x[ids], y[ids], h[ids], v[ids], lane[ids]
@@ -118,8 +120,10 @@ def reported_exception(slack: float, fallback: str | None) -> bool:
 class InvariantMonitor:
     """Accumulates one episode's invariant metrics, tick by tick (after the world moved)."""
 
-    def __init__(self, world):
+    def __init__(self, world, exclude=frozenset()):
+        """`exclude`: CAVs outside the promise (insiders), never checked as egos."""
         self.world = world
+        self.exclude = frozenset(exclude)
         self.min_barrier_m = math.inf
         self.min_gap_margin_m = math.inf
         self.barrier_violations = 0      # (tick, ego, front) with the braking barrier broken
@@ -130,11 +134,15 @@ class InvariantMonitor:
         self.first_violation: dict | None = None
 
     def after_tick(self, explained: set[int] | None = None,
-                   announced: dict[int, float] | None = None) -> None:
+                   announced: dict[int, float] | None = None,
+                   caps: dict[int, float] | None = None) -> None:
         """Check the state the world just reached. `explained`: the CAVs whose last shield call
-        reported slack or a fallback; `announced`: each CAV's announced next speed [m/s]."""
+        reported slack or a fallback; `announced`: each CAV's broadcast next speed [m/s] (its
+        SafeInput as its children received it); `caps`: the yield commitments [m/s] the CAVs
+        broadcast in their States of the tick. A speed other than announced, or above a
+        commitment, is an announce mismatch."""
         w = self.world
-        egos, fronts, barrier, gapm = pair_margins(w)
+        egos, fronts, barrier, gapm = pair_margins(w, self.exclude)
         if len(barrier):
             self.min_barrier_m = min(self.min_barrier_m, float(barrier.min()))
             self.min_gap_margin_m = min(self.min_gap_margin_m, float(gapm.min()))
@@ -153,6 +161,8 @@ class InvariantMonitor:
             self.unexplained_violations = 0
         if announced is not None:
             err = [abs(float(w.speed[i]) - u) for i, u in announced.items() if not w.crashed[i]]
+            err += [max(0.0, float(w.speed[i]) - c) for i, c in (caps or {}).items()
+                    if not w.crashed[i]]
             self.announce_mismatches = (self.announce_mismatches or 0) + sum(
                 1 for e in err if e > 1e-9)
             self.max_announce_error_mps = max([self.max_announce_error_mps, *err])

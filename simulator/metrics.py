@@ -8,7 +8,8 @@ at decisions (after each decision's 3 ticks) as the paper; `min_headway_tick_s` 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, asdict
+from collections import Counter
+from dataclasses import dataclass, asdict, field
 
 import numpy as np
 
@@ -45,9 +46,10 @@ def time_headways_s(gaps_m, speed, heading) -> np.ndarray:
     return (np.asarray(gaps_m) - LENGTH_M) / np.maximum(vx, 1.0)
 
 
-def headways(world) -> np.ndarray:
-    """Time headway [s] of every CAV (in `world.cav_ids` order)."""
-    ids = np.asarray(world.cav_ids)
+def headways(world, exclude=()) -> np.ndarray:
+    """Time headway [s] of every CAV (in `world.cav_ids` order) but those in `exclude` (an
+    insider's own headway is not the promise's)."""
+    ids = np.asarray([i for i in world.cav_ids if i not in exclude])
     d = gaps_ahead_m(world.x, world.y, world.lane, ids,
                      (world.obstacle_x(world.x[ids]), world.obstacle.y))
     return time_headways_s(d, world.speed[ids], world.heading[ids])
@@ -73,6 +75,9 @@ class EpisodeMetrics:
     unexplained_violations: int | None = None
     announce_mismatches: int | None = None
     team_reward: float | None = None     # the episode's team reward (evaluations that ask)
+    # misbehaviour the CAVs found in their neighbours' announcements (`v2x_mass.plausibility`)
+    misbehaviour_reports: int = 0
+    misbehaviour_by_reason: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -81,22 +86,29 @@ class EpisodeMetrics:
 class MetricsRecorder:
     """Accumulates one episode's metrics tick by tick."""
 
-    def __init__(self, world, invariants: bool = True):
-        """`invariants=False`: no barrier invariants (training rollouts; their fields are None)."""
+    def __init__(self, world, invariants: bool = True, exclude=()):
+        """`invariants=False`: no barrier invariants (training rollouts; their fields are None).
+        `exclude`: CAVs outside the promise (insiders): their own headways and barriers are not
+        counted; what they broadcast still is."""
         self.world = world
-        self.invariants = InvariantMonitor(world) if invariants else None
+        self.exclude = frozenset(exclude)
+        self.invariants = InvariantMonitor(world, self.exclude) if invariants else None
+        self.reports: Counter = Counter()
         self.min_tick = np.inf
         self.min_decision = np.inf
         self.speeds: list[float] = []
 
     def after_tick(self, decision_boundary: bool, explained: set[int] | None = None,
-                   announced: dict[int, float] | None = None) -> None:
-        """After the world moved: headways, speeds and the invariants (`explained`, `announced`
-        as `InvariantMonitor.after_tick`)."""
+                   announced: dict[int, float] | None = None,
+                   caps: dict[int, float] | None = None, reports=()) -> None:
+        """After the world moved: headways, speeds and the invariants (`explained`, `announced`,
+        `caps` as `InvariantMonitor.after_tick`); `reports`: this tick's MisbehaviourReports."""
         w = self.world
         if self.invariants is not None:
-            self.invariants.after_tick(explained, announced)
-        h = float(headways(w).min())
+            self.invariants.after_tick(explained, announced, caps)
+        for r in reports:
+            self.reports[r.reason] += 1
+        h = float(headways(w, self.exclude).min(initial=np.inf))
         self.min_tick = min(self.min_tick, h)
         if decision_boundary:
             self.min_decision = min(self.min_decision, h)
@@ -114,7 +126,9 @@ class MetricsRecorder:
             min_headway_tick_s=float(self.min_tick), mean_speed_mps=float(np.mean(self.speeds)),
             merge_percent=float(w.merge_percent()), ticks=int(w.tick), digest=w.digest,
             **(self.invariants.summary() if self.invariants is not None
-               else dict.fromkeys(InvariantMonitor.SUMMARY_KEYS)))
+               else dict.fromkeys(InvariantMonitor.SUMMARY_KEYS)),
+            misbehaviour_reports=sum(self.reports.values()),
+            misbehaviour_by_reason=dict(sorted(self.reports.items())))
 
 
 def summarise(episodes: list[EpisodeMetrics]) -> dict:
@@ -134,6 +148,9 @@ def summarise(episodes: list[EpisodeMetrics]) -> dict:
         "gap_violations": sum(e.gap_violations for e in episodes),
         "unexplained_violations": _sum_known(e.unexplained_violations for e in episodes),
         "announce_mismatches": _sum_known(e.announce_mismatches for e in episodes),
+        "misbehaviour_reports": sum(e.misbehaviour_reports for e in episodes),
+        "misbehaviour_by_reason": dict(sorted(sum(
+            (Counter(e.misbehaviour_by_reason) for e in episodes), Counter()).items())),
     }
 
 

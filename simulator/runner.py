@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from v2x_mass import channel as chan
+from v2x_mass import insider as ins
 from v2x_mass import keyspace, topology
 from v2x_mass.geometry import pairs_within_x
 from v2x_mass.dynamics import DT_S, TICKS_PER_DECISION, TICKS_PER_EPISODE
@@ -46,6 +47,7 @@ class EpisodeConfig:
     sensing_range: float = PERCEPTION_M   # onboard sensor range [m]; 0: V2V-only awareness
     profile: str = "provable"     # the shields: "provable" (the promise) or "paper[:switches]"
                                   # (paper-time; `v2x_mass.paper_shield.parse_profile`)
+    insider: tuple = ()           # insider attacks (`v2x_mass.insider.parse`): CAVs that lie
 
 
 def radio_reach(x_m, range_m: float) -> list[list[int]]:
@@ -84,13 +86,20 @@ class Episode:
                                      inbox=chan.Inbox(self.channel, i, DT_S),
                                      profile=config.profile)
                       for i in self.world.cav_ids}
-        self.metrics = MetricsRecorder(self.world, invariants)
+        self.liars = {}
+        for a in config.insider:
+            if a.vehicle not in self.cores:
+                raise ConfigError(f"--insider: vehicle {a.vehicle} is no CAV of this episode "
+                                  f"(its CAVs: {', '.join(map(str, self.world.cav_ids))})")
+            self.liars[a.vehicle] = ins.Liar(a, seed)
+        self.metrics = MetricsRecorder(self.world, invariants, exclude=self.liars)
         self.supervisor = None
         if config.shield == "cs":
             from .supervisor import PrioritySupervisor
             self.supervisor = PrioritySupervisor()
         self.done = False
         self._sensed_tick = -1   # the tick whose sensing and States the cores have
+        self._caps: dict[int, float] = {}   # the yield commitments broadcast this tick
         self.tap = None          # optional (key tail, wire bytes) hook for every V2V message
 
     @property
@@ -120,19 +129,23 @@ class Episode:
 
     def end_tick(self, commands: dict[int, tuple[float, float]],
                  announced: dict[int, float] | None = None,
-                 explained: set[int] | None = None) -> None:
+                 explained: set[int] | None = None, caps: dict[int, float] | None = None,
+                 reports=()) -> None:
         """Integrate the CAVs' commands, record metrics, detect the episode's end.
 
         `announced`: each shielded CAV's announced next speed, `explained`: the CAVs whose shield
         reported slack or a fallback (the invariants check the world applied the announcements
-        and count the barrier exceptions the shields did not report; ignored without a shield)."""
+        and count the barrier exceptions the shields did not report; ignored without a shield);
+        `caps`: the yield commitments broadcast this tick; `reports`: this tick's
+        MisbehaviourReports."""
         if self.config.shield not in ("hss", "mass"):
-            announced = explained = None
+            announced = explained = caps = None
         elif self.profile == "paper":     # no braking barrier to explain exceptions of
             explained = None
         w = self.world
         w.step(commands)
-        self.metrics.after_tick(w.tick % TICKS_PER_DECISION == 0, explained, announced)
+        self.metrics.after_tick(w.tick % TICKS_PER_DECISION == 0, explained, announced, caps,
+                                reports)
         if w.any_cav_crashed or w.tick >= TICKS_PER_EPISODE:
             self.done = True
 
@@ -146,6 +159,10 @@ class Episode:
         sensed = self.begin_tick()
         cores = self.cores
         states = [cores[i].sense(tick, w.observed(i), sensed[i]) for i in w.cav_ids]
+        liars = self.liars
+        if liars:
+            states = [liars[st.sender].state(st) if st.sender in liars else st for st in states]
+        self._caps = {st.sender: st.speed_cap for st in states if st.speed_cap is not None}
         if self.tap is not None:
             for st in states:
                 self.tap(keyspace.v2v_rel(st.sender, "state", st.x), encode(st))
@@ -179,6 +196,10 @@ class Episode:
                 for msg in published.get(p, ()):
                     core.hear(msg)
             cmd, si, gp = core.resolve()
+            liar = self.liars.get(i)
+            if liar is not None:
+                si, gp = liar.inputs(si, gp, core.own.speed)
+                cmd = liar.command(cmd)
             if self.tap is not None:          # as an agent publishes them
                 self.tap(keyspace.v2v_rel(i, BUNDLE, si.x),
                          encode(ParentInputs(safe_input=si, gparam=gp)))
@@ -187,7 +208,8 @@ class Episode:
             announced[i] = si.next_speed
         explained = {i for i, c in cores.items()
                      if reported_exception(c.diagnostics.slack, c.diagnostics.fallback)}
-        self.end_tick(commands, announced, explained)
+        reports = [r for i in w.cav_ids for r in cores[i].take_reports()]
+        self.end_tick(commands, announced, explained, self._caps, reports)
 
     def finish(self) -> EpisodeMetrics:
         return self.metrics.finish()

@@ -327,6 +327,7 @@ class WorldServer:
 
     def runtime_summary(self, episodes: list[int]) -> dict:
         rej, chan, fb, load = Counter(self.mail.rejected), Counter(), Counter(), Counter()
+        mis = Counter()
         heard_max, agents_cpu = 0, 0.0
         faults = self.transport_faults
         security = sorted({r.security for e in episodes for r in self.reports.get(e, [])})
@@ -337,6 +338,7 @@ class WorldServer:
                 fb.update(r.fallbacks)
                 faults += r.transport_faults
                 heard_max = max(heard_max, r.v2v.get("heard_max", 0))
+                mis.update(x.reason for x in r.misbehaviour)
                 agents_cpu += r.cpu_s
                 load.update({k: v for k, v in r.v2v.items() if k != "heard_max"})
 
@@ -348,6 +350,7 @@ class WorldServer:
                 **stats("command_latency", self.command_latency_ms),
                 **stats("sense_published", self.sense_latency_ms),
                 "fallbacks": dict(fb), "rejected": dict(rej), "channel": dict(chan),
+                "misbehaviour": dict(sorted(mis.items())),
                 "v2v_load": _v2v_load(load, heard_max),
                 "cpu": self._cpu(episodes, agents_cpu, load),
                 "transport_faults": faults, "dead_vehicle_ticks": self.dead_rule_ticks,

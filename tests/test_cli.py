@@ -26,9 +26,11 @@ def test_simulate_json_document():
     assert set(doc["summary"]) == {"episodes", "crashed_episodes", "collisions", "min_headway_s",
                                    "min_headway_tick_s", "mean_speed_mps", "merge_percent",
                                    "min_barrier_m", "barrier_violations", "gap_violations",
-                                   "unexplained_violations", "announce_mismatches"}
+                                   "unexplained_violations", "announce_mismatches",
+                                   "misbehaviour_reports", "misbehaviour_by_reason"}
     s = doc["summary"]
     assert s["barrier_violations"] == s["gap_violations"] == s["announce_mismatches"] == 0
+    assert s["misbehaviour_reports"] == 0       # honest CAVs: no false positive
     assert s["min_barrier_m"] >= 0 and doc["episodes"][0]["min_barrier_m"] >= s["min_barrier_m"]
     again = json.loads(run("simulate", "--episodes", "2", "--seed", "3", "--json").stdout)
     assert [e["digest"] for e in again["episodes"]] == [e["digest"] for e in doc["episodes"]]

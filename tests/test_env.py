@@ -30,10 +30,12 @@ def test_episode_info_and_spaces():
     assert set(ep) == {"seed", "n_cavs", "n_ramp_cavs", "collisions", "min_headway_s",
                        "min_headway_tick_s", "mean_speed_mps", "merge_percent", "ticks", "digest",
                        "min_barrier_m", "min_gap_margin_m", "barrier_violations", "gap_violations",
-                       "unexplained_violations", "announce_mismatches", "team_reward"}
+                       "unexplained_violations", "announce_mismatches", "team_reward",
+                       "misbehaviour_reports", "misbehaviour_by_reason"}
     assert ep["collisions"] == 0 and ep["seed"] == 4
     assert ep["team_reward"] is None      # filled only by evaluations that ask for it
     assert ep["barrier_violations"] == 0 and ep["announce_mismatches"] == 0
+    assert ep["misbehaviour_reports"] == 0 and ep["misbehaviour_by_reason"] == {}
 
 
 def test_reward_against_hand_computed_values():

@@ -69,12 +69,16 @@ def test_closing_fast_on_a_braking_front_keeps_the_barrier(shield):
 
 
 def test_a_leader_breaking_its_announcement_is_detected():
-    """MASS's premise (a parent applies the safe input it announced) is checked: a leader that
-    brakes harder than it announced is counted, and its follower's barrier is what breaks."""
+    """A leader that brakes harder than it announced is counted by the observer and seen by its
+    follower (announce-vs-sensed); the follower's barrier holds: it takes every front worst case
+    whatever it announced (`shield.barrier_terms`): the scene starts inside the barrier, and
+    every violation is one the follower's shield reported (strongest braking)."""
     ep = _episode([(0, 100.0, 25.0), (0, 119.0, 25.0)], "mass")
     _run(ep, lambda k: {0: control.FASTER, 1: control.IDLE}, 6, forced={1: -12.5})
     inv = ep.metrics.invariants
     assert inv.announce_mismatches > 0
+    assert inv.unexplained_violations == 0 and ep.world.collisions == 0
+    assert not ep.cores[0].trusted(1)
 
 
 @pytest.mark.parametrize("shield", ["hss", "mass"])

@@ -196,10 +196,11 @@ def _gap_for(ego_v, front_v, front_next):
     return hi
 
 
-def test_the_mass_permission_waits_for_the_adjacent_fronts_announced_input():
-    """A merger closing fast on an adjacent front: refused at the front's worst case, allowed
-    once the front (a parent) announces it keeps its speed; refused again, and the lane change
-    aborted, when that announcement is missing."""
+def test_the_mass_permission_never_takes_the_adjacent_front_at_its_word():
+    """A merger closing fast on an adjacent front, at a gap between the front's worst case and
+    its announced input: refused, and the lane change aborted, although the front (a parent)
+    announces it keeps its speed. A front that announced so and then braked at the maximum would
+    leave the merger inside its braking barrier; the permission takes it worst case (as HSS)."""
     from v2x_mass.messages import GParam
     worst = shield.worst_case_next_speed(20.0)
     d = (_gap_for(30.0, 20.0, worst) + _gap_for(30.0, 20.0, 20.0)) / 2   # between the two
@@ -207,16 +208,16 @@ def test_the_mass_permission_waits_for_the_adjacent_fronts_announced_input():
     front = _obs(2, 360.0 + d, lane=1, speed=20.0)
     msgs = (SafeInput(x=0.0, y=0.0, sender=2, tick=0, seq=1, send_time=0.0, accel=0.0, next_speed=20.0,
                       steering=0.0), GParam(x=0.0, y=0.0, sender=2, tick=0, seq=2, send_time=0.0, g=1.0))
-    core = VehicleCore(1, "mass")
-    assert 2 in _merger_tick(core, 0, merger, [front], msgs)
-    assert core.diagnostics.lane_change == "ok-cooperative" and core.targets.lane == 1
-    quiet = VehicleCore(1, "mass")
-    _merger_tick(quiet, 0, merger, [front], ())
-    assert quiet.diagnostics.lane_change == "adjacent-front" and quiet.targets.lane == 5
-    assert all(f.role != "target-front" for f in quiet.last_call[2])   # it stays in lane
-    hss = VehicleCore(1, "hss")
-    _merger_tick(hss, 0, merger, [front], msgs)
-    assert hss.diagnostics.lane_change == "adjacent-front"           # HSS: worst case only
+    for mode in ("mass", "hss"):
+        core = VehicleCore(1, mode)
+        _merger_tick(core, 0, merger, [front], msgs)
+        assert core.diagnostics.lane_change == "adjacent-front" and core.targets.lane == 5
+        assert all(f.role != "target-front" for f in core.last_call[2])   # it stays in lane
+    # and at a gap the worst case allows, it goes
+    ok = VehicleCore(1, "mass")
+    _merger_tick(ok, 0, merger, [_obs(2, 360.0 + _gap_for(30.0, 20.0, worst) + 0.5, lane=1,
+                                      speed=20.0)], msgs)
+    assert ok.diagnostics.lane_change == "ok" and ok.targets.lane == 1
 
 
 def test_a_yielding_rear_commits_not_to_accelerate_and_the_merger_takes_it_at_its_word():

@@ -130,12 +130,36 @@ def _add_awareness_args(p: argparse.ArgumentParser) -> None:
                    help=f"onboard sensor range in m (default {PERCEPTION_M:g}); 0 = V2V-only "
                         "awareness (the policy's observation and the shield both see only what "
                         "the CAV sensed or heard)")
+    p.add_argument("--insider", default="", metavar="SPEC",
+                   help="one or more insiders: CAVs with valid keys that lie, 'V:ATTACK[=ARG]' "
+                        "joined by ';' (e.g. '3:next-speed=100', '2:announce-accel'); attacks: "
+                        "const-pos, pos-offset, random-pos, const-speed, speed-offset, "
+                        "random-speed, eventual-stop, data-replay, next-speed, announce-accel, "
+                        "speed-cap, gparam (what each does: python -c 'import v2x_mass.insider "
+                        "as i; help(i)'); simulate only for now; default none")
+
+
+INSIDER_COMMANDS = ("simulate",)      # the commands that take --insider
+
+
+def _insider(args) -> tuple:
+    """The parsed --insider attacks (empty: none); one line and exit 2 when malformed."""
+    from v2x_mass import insider
+    text = getattr(args, "insider", "") or ""
+    if text and args.command not in INSIDER_COMMANDS:
+        raise CliError(f"--insider is not supported by {args.command} yet "
+                       f"(only by {', '.join(INSIDER_COMMANDS)})")
+    try:
+        return insider.parse(text)
+    except insider.InsiderError as e:
+        raise CliError(str(e)) from None
 
 
 def _awareness(args):
     """(FaultSpec, sensing range [m]) from --faults and --sensing-range, validated."""
     from v2x_mass import channel
     from v2x_mass.observation import PERCEPTION_M
+    _insider(args)          # refused by the commands that do not take it
     try:
         faults = channel.parse(getattr(args, "faults", ""))
     except channel.FaultSpecError as e:
@@ -589,6 +613,7 @@ def cmd_simulate(args) -> int:
     from v2x_mass.policy import make_policy
 
     config = _config(args)
+    _check_insiders(config, args.seed, args.episodes)
     policy = make_policy(args.policy)
     episodes = []
     frames: list = []
@@ -616,6 +641,44 @@ def cmd_simulate(args) -> int:
         _print_table(doc, f"simulate {_what(args)}")
         if args.video:
             print(f"wrote {args.video} ({len(frames)} frames, the first episode)")
+    return _simulate_exit(doc["summary"], config)
+
+
+def _check_insiders(config, seed: int, episodes: int) -> None:
+    """Every --insider vehicle is a CAV of every episode to run (one line, exit 2, else)."""
+    from simulator.scenario import generate
+    for a in config.insider:
+        for s in range(seed, seed + episodes):
+            if not any(sp.is_cav and sp.id == a.vehicle
+                       for sp in generate(config.traffic, s, config.mixed)):
+                raise CliError(f"--insider: vehicle {a.vehicle} is no CAV of the episode with "
+                               f"seed {s}")
+
+
+EXIT_PROMISE_BROKEN = 5   # the promise was offered and broken (a collision, a headway < 0.5 s
+                          # or a barrier violation no shield reported)
+
+
+def promise_offered(config) -> bool:
+    """The promise holds for the provable profile's shields with sensing on."""
+    return (config.shield in ("hss", "mass") and config.profile == "provable"
+            and config.sensing_range > 0)
+
+
+def _simulate_exit(s: dict, config) -> int:
+    """0; EXIT_PROMISE_BROKEN when an offered promise broke; EXIT_DEGRADED when a CAV found
+    misbehaviour (an insider's lie): each said on stderr."""
+    if promise_offered(config) and s.get("episodes") and (
+            s["collisions"] or s["min_headway_tick_s"] < 0.5 or s["unexplained_violations"]):
+        print(f"v2x-mass: promise broken: {s['collisions']} collisions, min headway/tick "
+              f"{s['min_headway_tick_s']:.3f} s, {s['unexplained_violations']} unexplained "
+              f"barrier violations (exit {EXIT_PROMISE_BROKEN})", file=sys.stderr)
+        return EXIT_PROMISE_BROKEN
+    if s.get("misbehaviour_reports"):
+        reasons = ", ".join(f"{k} {n}" for k, n in s["misbehaviour_by_reason"].items())
+        print(f"v2x-mass: degraded run: {s['misbehaviour_reports']} misbehaviour reports "
+              f"({reasons}) (exit {EXIT_DEGRADED})", file=sys.stderr)
+        return EXIT_DEGRADED
     return 0
 
 
@@ -624,7 +687,8 @@ def _what(args) -> str:
     return (f"shield={args.shield} policy={args.policy} traffic={args.traffic} "
             f"faults={args.faults or 'none'} sensing={args.sensing_range:g} m "
             f"profile={args.profile} "
-            f"seeds={args.seed}..{args.seed + args.episodes - 1}")
+            + (f"insider={args.insider} " if getattr(args, "insider", "") else "")
+            + f"seeds={args.seed}..{args.seed + args.episodes - 1}")
 
 
 def _config(args):
@@ -641,7 +705,8 @@ def _config(args):
         raise CliError(f"unknown shield {args.shield!r}; choose one of {', '.join(SHIELDS)}")
     faults, rng = _awareness(args)
     return EpisodeConfig(traffic=args.traffic, shield=args.shield, mixed=args.mixed,
-                         faults=faults, sensing_range=rng, profile=_profile(args))
+                         faults=faults, sensing_range=rng, profile=_profile(args),
+                         insider=_insider(args))
 
 
 def _print_table(doc: dict, title: str) -> None:
@@ -682,6 +747,9 @@ def _print_table(doc: dict, title: str) -> None:
               f"{s['gap_violations']}, announced speed not applied "
               + ("- (no CAV announced a speed)" if s["announce_mismatches"] is None
                  else f"{s['announce_mismatches']} times"))
+    if s.get("misbehaviour_reports"):
+        print(f"misbehaviour reports: {s['misbehaviour_reports']} ("
+              + ", ".join(f"{k} {n}" for k, n in s["misbehaviour_by_reason"].items()) + ")")
 
 
 def cmd_bench(args) -> int:
@@ -940,6 +1008,10 @@ def degradations(rt: dict) -> list[str]:
     bad = {k: n for k, n in rt.get("rejected", {}).items() if k not in STALE_REASONS}
     if bad:
         out.append(f"{sum(bad.values())} rejected messages")
+    mis = rt.get("misbehaviour", {})
+    if mis:
+        out.append(f"{sum(mis.values())} misbehaviour reports ("
+                   + ", ".join(f"{k} {n}" for k, n in mis.items()) + ")")
     for group, code in sorted(rt.get("agent_exits", {}).items()):
         out.append(f"the agent process of vehicles {group} exited with {code}")
     return out

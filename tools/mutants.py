@@ -76,7 +76,7 @@ MUTANTS = (
     Mutant("obstacle-row-dropped", "v2x_mass/vehicle.py",
            'out[OBSTACLE_ID] = (ob, "obstacle", False, shield.OBSTACLE_PASS_GAP_M)', "pass"),
     Mutant("lane-changes-never-aborted", "v2x_mass/vehicle.py",
-           "if not ok and not deferred:     # abort", "if False:     # abort"),
+           "            if not ok:     # abort", "            if False:     # abort"),
     Mutant("no-virtual-front", "v2x_mass/vehicle.py",
            "        if links.leader is None:   # unknown", "        if False:   # unknown"),
     Mutant("stale-parent-messages-used", "v2x_mass/vehicle.py",

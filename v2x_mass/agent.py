@@ -89,6 +89,7 @@ class AgentProcess:
         self.transport_faults = 0
         self._channel_counts: Counter = Counter()
         self._fallbacks: Counter = Counter()
+        self._misbehaviour: list = []     # this episode's MisbehaviourReports (its vehicles')
         self._outbox: dict[int, list[m.Command]] = {}     # tick -> resolved commands
         self._cells: dict[object, list] = {}      # road cell ("*": all) -> its subscribers
         self._radio: float | None = None          # this episode's radio range [m]
@@ -236,7 +237,9 @@ class AgentProcess:
                      security=self.security,
                      rejected=dict(self.mail.rejected), channel=dict(self._channel_counts),
                      fallbacks=dict(self._fallbacks), transport_faults=self.transport_faults,
-                     v2v=dict(self._load), cpu_s=cpu_s)
+                     v2v=dict(self._load), cpu_s=cpu_s,
+                     misbehaviour=self._misbehaviour[:m.MAX_REPORTS])
+        self._misbehaviour = []
         self.mail.rejected.clear()
         self.transport_faults = 0
         return r
@@ -334,6 +337,7 @@ class AgentProcess:
                 if msg is not None:
                     core.hear(msg)
         (accel, steer), si, gp = core.resolve()
+        self._misbehaviour.extend(core.take_reports())
         self._publish_v2v(m.BUNDLE, m.ParentInputs(safe_input=si, gparam=gp))
         d = core.diagnostics
         if d.fallback:

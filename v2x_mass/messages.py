@@ -21,11 +21,11 @@ from msgspec import Meta
 from . import roadmap
 from .dynamics import A_MAX_MPS2, A_MIN_MPS2, LENGTH_M, MAX_STEERING_RAD, WIDTH_M
 
-SCHEMA_VERSION = 8      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only;
+SCHEMA_VERSION = 9      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only;
                         # 4: EpisodeStart.profile; 5: State.speed_cap (yield commitments);
                         # 6: SenseBatch.episode, CommandBatch.episode; 7: ParentInputs;
                         # 8: every V2V message carries its sender's position, geo keys
-                        # (road cells), EpisodeStart.radio_range
+                        # (road cells), EpisodeStart.radio_range; 9: MisbehaviourReport
 
 # constrained numbers (a bound also rejects NaN; a finite bound rejects inf)
 Count = Annotated[int, Meta(ge=0)]
@@ -284,6 +284,17 @@ class Ready(_World, tag="ready"):
     process: Union[Count, None] = None     # its agent process (first vehicle): its sensing's key
 
 
+class MisbehaviourReport(msgspec.Struct, array_like=True, frozen=True, kw_only=True):
+    """What a vehicle found implausible in a neighbour's announcement (`v2x_mass.plausibility`):
+    the suspect lost its cooperation from `tick` on. Carried in its agent's signed `Report`."""
+
+    reporter: Count
+    suspect: Count
+    tick: Count
+    reason: Name                # one of `plausibility.REASONS`
+    evidence: Annotated[float, Meta(ge=0.0, le=1e6)]   # how far the check failed (its unit)
+
+
 class Report(_World, tag="report"):
     sender: int
     episode: int
@@ -297,6 +308,10 @@ class Report(_World, tag="report"):
     # the most States one vehicle heard in one tick
     v2v: dict[Name, Count] = {}
     cpu_s: Seconds = 0.0     # the agent process's CPU time over the episode, all its threads [s]
+    misbehaviour: list[MisbehaviourReport] = []   # its vehicles' findings (at most MAX_REPORTS)
+
+
+MAX_REPORTS = 1000           # misbehaviour reports one agent sends per episode
 
 
 class EpisodeEnd(_World, tag="episode_end"):

@@ -34,10 +34,23 @@ Each vehicle j ahead of the ego that the ego must stay behind (a "front") contri
    a brute-force run (tests/test_shield.py).
    Recursive feasibility: if H(u) >= 0 held for the speed applied at the last tick, then braking
    at the maximum now (next speed max(0, u - beta)) has as its braking run the tail of the run
-   already proven, if the front behaves no worse than predicted (it never brakes harder than
-   12.5 m/s^2 (HSS) or it applies the safe input it announced (MASS)); so the strongest braking
-   always meets the row. Conservative choices that keep it so: the ego moves along x with its
-   full speed, the front's x-speed loses beta per tick (its true loss is g beta <= beta).
+   already proven, if the front behaves no worse than predicted: it never brakes harder than
+   12.5 m/s^2, which no vehicle can; so the strongest braking always meets the row.
+   Conservative choices that keep it so: the ego moves along x with its full speed, the front's
+   x-speed loses beta per tick (its true loss is g beta <= beta).
+   **One compromised CAV** (or any number): the barrier rows take every front from its own
+   sensed state alone, worst case, whatever it announced (`barrier_terms`): next speed
+   max(0, v - beta), g the smaller of its announced g and its sensed course's cosine. A MASS
+   parent's announced next speed and g enter only the paper's CBF row (and no permission), so a
+   lie, plausible or not, can loosen only a row the proof does not use: with sensing on, the
+   argument above holds for every honest CAV whatever a neighbour announces within the schema's
+   bounds. The price is nil where the closing speed is below tau b (then H does not depend on
+   w at all: case k = 0), i.e. almost always; the measured cooperation gain is unchanged
+   (docs/results/insider.md). A lie is still seen (`plausibility`): an implausible announcement is never
+   used, and a plausible one is caught at the next tick (announced next speed against the
+   speed sensed), after which the sender loses cooperation for `plausibility.QUIET_TICKS`.
+   What sensing does not cover (V2V-only awareness) is not covered: a vehicle known only from
+   its own States is where it says it is.
    H >= 0 implies bumper gap >= tau v + d0, i.e. a time headway >= tau = 0.5 s. d0 carries
    `ROUNDING_M` (1 um) against floating-point rounding.
    (Before this, H was the continuous run less a fixed explicit-Euler margin of
@@ -147,6 +160,8 @@ class Front:
     optional: bool = False     # a yield row (cooperation), dropped when infeasible
     role: str = "leader"
     barrier: bool = True       # also a braking-barrier row (False: the CBF row only, a yield)
+    course_g: float | None = None  # cos(course) as sensed (or last stated): the barrier's g for a
+                                   # cooperative front (None: `g`, which then is that already)
 
 
 @dataclass(slots=True)
@@ -245,15 +260,27 @@ def yield_buffer(rear_speed: float, merger_speed: float) -> float:
             + EXTENT_ALLOWANCE_M + YIELD_SLACK_M)
 
 
+def barrier_terms(f: Front) -> tuple[float, float]:
+    """(g, next speed) of front f as the braking barrier takes them: from f's own state alone,
+    never from what it announced. A cooperative front's announced next speed and g loosen only
+    the paper's CBF row; the barrier takes its worst case (braking at the maximum, and the
+    smaller of its announced g and its sensed course's), so no announcement, true or false, can
+    move the barrier (module docstring, "One compromised CAV")."""
+    if not f.cooperative:
+        return f.g, f.next_speed
+    g = f.g if f.course_g is None else min(f.g, f.course_g)
+    return g, worst_case_next_speed(f.speed)
+
+
 def next_gap(rear_x: float, rear_speed: float, rear_g: float, rear_length: float,
-             rear_width: float, f: Front) -> float:
+             rear_width: float, f: Front, front_g: float | None = None) -> float:
     """Bumper gap [m] between a rear vehicle and front f after this tick (positions are fixed),
     each footprint's x-extent taken as its largest at any heading, half its diagonal: a vehicle
     that turns during the braking run cannot bring its bumper closer than this gap says (with
     the extents of the current headings the ground-truth gap fell 3.6 cm below a barrier that
     bound, for a CAV steering back from an aborted merge at 3 m/s)."""
     xr = rear_x + rear_speed * rear_g * DT_S
-    xf = f.x + f.speed * f.g * DT_S
+    xf = f.x + f.speed * (f.g if front_g is None else front_g) * DT_S
     return xf - xr - half_diagonal(rear_length, rear_width) - half_diagonal(f.length, f.width)
 
 
@@ -282,8 +309,9 @@ def build_rows(ego: Ego, nominal_next_speed: float, fronts: Sequence[Front]) -> 
         rows.append(Row(coef, rhs, f.id, "cbf", f.optional))
         if not f.barrier:
             continue
-        gap = next_gap(ego.x, ego.speed, ego.g, ego.length, ego.width, f)
-        ub = braking_bound(gap, f.g * f.next_speed, f.standstill_gap)
+        g, w = barrier_terms(f)
+        gap = next_gap(ego.x, ego.speed, ego.g, ego.length, ego.width, f, g)
+        ub = braking_bound(gap, g * w, f.standstill_gap)
         rows.append(Row(1.0, ub - nominal_next_speed, f.id, "brake", f.optional))
     return rows
 
@@ -444,9 +472,9 @@ def lane_change_allowed(ego: Ego, adj_front: Front | None,
     """
     v_min = worst_case_next_speed(ego.speed)
     if adj_front is not None:
-        gap = next_gap(ego.x, ego.speed, ego.g, ego.length, ego.width, adj_front)
-        h = braking_barrier(gap, v_min, adj_front.g * adj_front.next_speed,
-                            adj_front.standstill_gap)
+        g, w = barrier_terms(adj_front)
+        gap = next_gap(ego.x, ego.speed, ego.g, ego.length, ego.width, adj_front, g)
+        h = braking_barrier(gap, v_min, g * w, adj_front.standstill_gap)
         if h < 0.0:
             return False, "adjacent-front"
     if adj_rear is not None:

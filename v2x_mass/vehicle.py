@@ -36,10 +36,10 @@ import numpy as np
 from msgspec.structs import replace
 
 from . import channel as chan
-from . import control, paper_shield, roadmap, shield, topology
+from . import control, paper_shield, plausibility, roadmap, shield, topology
 from .dynamics import A_MAX_MPS2, A_MIN_MPS2, DT_S, LENGTH_M, TICKS_PER_DECISION, course_cos, slip_angle
 from .geometry import half_extent_y
-from .messages import GParam, Observed, SafeInput, State
+from .messages import GParam, MisbehaviourReport, Observed, SafeInput, State
 from .observation import PERCEPTION_M, observe
 
 SHIELDS = ("none", "hss", "mass")
@@ -108,8 +108,7 @@ class Plan:
     g: float
     fronts: list                      # [(Observed, role, optional, standstill_gap)]
     parents: tuple[int, ...]
-    lane_change: str | None = None    # None, "ok", "deferred" (MASS) or the abort reason
-    nodes: dict | None = None         # the topology's view of the known vehicles
+    lane_change: str | None = None    # None, "ok" or the abort reason
 
 
 @dataclass
@@ -178,6 +177,8 @@ class VehicleCore:
         self.speed_cap: float | None = None     # the yield commitment announced this tick
         self.requested_lane: int | None = None  # the policy's lane-change request, if any
         self.diagnostics = Diagnostics()
+        self.distrust: dict[int, int] = {}      # sender -> last tick it failed a plausibility check
+        self.reports: list[MisbehaviourReport] = []   # found and not yet taken (`take_reports`)
         self.last_call: tuple | None = None    # (ego, nominal accel, fronts, SafeResult)
         self.phase = Phase.IDLE
         self.inbox = inbox if inbox is not None else chan.Inbox(
@@ -207,13 +208,15 @@ class VehicleCore:
             if not isfinite(o.x + o.y + o.speed):      # inf or NaN in any term propagates
                 raise shield.ShieldInputError(f"non-finite state of vehicle {o.id}")
         self.phase = Phase.HEARING
-        self.tick = tick
+        last_tick, self.tick = self.tick, tick
         self.own = own
         self.inbox.at(tick, own.x, own.y)
         if self.targets is None:
             self.targets = control.initial_targets(own.lane, own.speed)
         self.sensed = {o.id: o for o in seen}
         self.known = self.sensed
+        if tick == last_tick + 1:
+            self._check_last_announcements(last_tick)
         self.inputs.clear()
         self.gparams.clear()
         self.arrival.clear()
@@ -268,6 +271,12 @@ class VehicleCore:
             return
         if isinstance(msg, State):
             old = self.last_state.get(msg.sender)
+            finding = self._check_state(msg, old)
+            if finding is not None:
+                self._suspect(msg.sender, finding)
+                if finding.reason != "speed-cap":   # an impossible pose or speed: not believed
+                    return
+                msg = replace(msg, speed_cap=None)  # the rest may be true (V2V-only: all it has)
             if old is None or msg.tick >= old.tick:
                 self.last_state[msg.sender] = msg
                 self.intent[msg.sender] = msg.target_lane
@@ -308,7 +317,7 @@ class VehicleCore:
         intent is unknown: a lost State must not keep its followers yielding to a request that
         may have ended)."""
         st = self.last_state.get(vid)
-        if st is None or self.tick - st.tick > INTENT_MAX_AGE_TICKS:
+        if st is None or self.tick - st.tick > INTENT_MAX_AGE_TICKS or not self.trusted(vid):
             return None
         return self.intent.get(vid)
 
@@ -353,14 +362,11 @@ class VehicleCore:
         lane_change = None
         nodes = {} if self.shield == "none" else {   # the topology's view (unshielded: unused)
             o.id: self._node(o, self._fresh_intent(o.id)) for o in self.known.values() if o.id >= 0}
-        deferred = False
         if self.shield != "none" and topology.is_changing_lane(me):
-            ok, lane_change, adj = self._lane_change_allowed(own, t.lane, steer, ())
-            # MASS: an adjacent front that is a parent may make room with its announced input;
-            # decide when its messages are in (`resolve`), before the QP
-            deferred = (not ok and self.shield == "mass" and lane_change == "adjacent-front"
-                        and adj in topology.parents_of(me, list(nodes.values())).parents)
-            if not ok and not deferred:     # abort: keep the current lane until asked again
+            # the permission takes the adjacent front at its worst case, never at what it
+            # announced (a false announcement could otherwise let a merger cut in too close)
+            ok, lane_change, _ = self._lane_change_allowed(own, t.lane, steer)
+            if not ok:     # abort: keep the current lane until the policy asks again
                 t = control.Targets(control.follow_road(own.lane, own.x), t.speed)
                 steer = control.steering_control(t.lane, own.x, own.y, own.heading, own.speed)
                 me = self._node(own, t.lane)
@@ -372,8 +378,7 @@ class VehicleCore:
         links = topology.parents_of(me, list(nodes.values()))
         parents = links.parents if self.shield == "mass" else ()
         fronts = self._fronts(own, t, me, links, nodes)
-        self.plan = Plan(a, steer, g, fronts, parents, "deferred" if deferred else lane_change,
-                         nodes)
+        self.plan = Plan(a, steer, g, fronts, parents, lane_change)
         return parents
 
     def resolve(self) -> tuple[tuple[float, float], SafeInput, GParam]:
@@ -390,10 +395,6 @@ class VehicleCore:
             self.diagnostics = Diagnostics(lane_change=p.lane_change)
         else:
             coop = self._reliable_parents(p.parents)
-            if p.lane_change == "deferred":
-                self._decide_deferred_lane_change(coop)
-                steering, g = p.steering, p.g
-                coop = self._reliable_parents(p.parents)
             ego = shield.Ego(own.x, own.y, own.heading, own.speed, p.g, own.length, own.width)
             fronts = [self._front(o, role, optional, gap, coop)
                       for o, role, optional, gap in p.fronts]
@@ -424,23 +425,6 @@ class VehicleCore:
         gp = GParam(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t, x=x, y=y,
                     g=g)
         return (accel, steering), si, gp
-
-    def _decide_deferred_lane_change(self, coop: tuple[int, ...]) -> None:
-        """The MASS permission once the parents' messages of the tick are in: the adjacent front
-        at its announced input (if a reliable parent), else at its worst case; abort if refused.
-        The plan's steering and g follow."""
-        own, p = self.own, self.plan
-        ok, reason, _ = self._lane_change_allowed(own, self.targets.lane, p.steering, coop)
-        p.lane_change = "ok-cooperative" if ok else reason
-        if not ok:          # abort: keep the current lane until the policy asks again
-            t = self.targets = control.Targets(control.follow_road(own.lane, own.x),
-                                               self.targets.speed)
-            p.steering = control.steering_control(t.lane, own.x, own.y, own.heading, own.speed)
-            p.g = course_cos(own.heading, p.steering)
-            me = self._node(own, t.lane)     # the fronts of staying in lane (no target front)
-            links = topology.parents_of(me, list(p.nodes.values()))
-            p.fronts = self._fronts(own, t, me, links, p.nodes)
-            p.parents = tuple(j for j in p.parents if j in links.parents)
 
     # -- the paper profile -------------------------------------------------------------------
     def _prepare_paper(self, own: Observed, t: control.Targets, a: float,
@@ -482,7 +466,8 @@ class VehicleCore:
                 return paper_shield.Other(o.x, 0.0, 0.0, 0.0)
             vx = o.speed * math.cos(o.heading)
             si, gp = self.inputs.get(o.id), self.gparams.get(o.id)
-            if mass and not rear and o.id in p.parents and si is not None and gp is not None:
+            if (mass and not rear and o.id in p.parents and si is not None and gp is not None
+                    and self._vetted(o.id)):
                 return paper_shield.Other(o.x, vx, si.accel, gp.g)
             return paper_shield.Other(o.x, vx)     # unknown input: braking, g = 1 (HDV rule)
 
@@ -517,7 +502,74 @@ class VehicleCore:
         has been quiet for a second. At drop=0.05..0.5 this turns MASS from slower than HSS to
         faster (README, "Cooperation")."""
         last, quiet, now = self.last_miss, LINK_QUIET_TICKS, self.tick
-        return tuple(j for j in parents if j not in last or now - last[j] > quiet)
+        return tuple(j for j in parents if (j not in last or now - last[j] > quiet)
+                     and self._vetted(j))
+
+    # -- misbehaviour detection (`plausibility`) -----------------------------------------------
+    def trusted(self, sender: int) -> bool:
+        """Whether `sender` may cooperate: no plausibility check failed for it in the last
+        `plausibility.QUIET_TICKS` ticks."""
+        last = self.distrust.get(sender)
+        return last is None or self.tick - last > plausibility.QUIET_TICKS
+
+    def take_reports(self) -> list[MisbehaviourReport]:
+        """The misbehaviour found since the last call (the driver publishes and counts them)."""
+        out, self.reports = self.reports, []
+        return out
+
+    def _suspect(self, sender: int, finding: plausibility.Finding) -> None:
+        """A sender failed a check: cooperation with it is revoked for a quiet period (its rows
+        fall back to the worst case, as HSS), and a report is made when the revocation starts."""
+        if self.trusted(sender):
+            evidence = min(finding.evidence, 1e6) if math.isfinite(finding.evidence) else 1e6
+            self.reports.append(MisbehaviourReport(reporter=self.id, suspect=sender,
+                                                   tick=self.tick, reason=finding.reason,
+                                                   evidence=evidence))
+        self.distrust[sender] = self.tick
+        self.inputs.pop(sender, None)
+        self.gparams.pop(sender, None)
+
+    def _check_state(self, st: State, old: State | None) -> plausibility.Finding | None:
+        """A received State against the sender's sensing (this tick's), its previous State
+        and itself (its yield commitment)."""
+        sensed = self.sensed.get(st.sender) if st.tick == self.tick else None
+        return ((sensed is not None and plausibility.state_vs_sensed(st, sensed))
+                or (old is not None and plausibility.state_kinematics(st, old))
+                or plausibility.speed_cap(st) or None)
+
+    def _check_last_announcements(self, last_tick: int) -> None:
+        """At the start of a tick: what each sensed neighbour announced for the last one (its
+        next speed, its yield commitment) against the speed it is sensed at now."""
+        sensed = self.sensed
+        for j, si in list(self.inputs.items()):
+            o = sensed.get(j)
+            if o is not None and si.tick == last_tick:
+                f = plausibility.announced_vs_sensed(si.next_speed, o.speed)
+                if f is not None:
+                    self._suspect(j, f)
+        for j, st in self.last_state.items():
+            o = sensed.get(j)
+            if o is not None and st.tick == last_tick and st.speed_cap is not None:
+                f = plausibility.cap_kept(st.speed_cap, o.speed)
+                if f is not None:
+                    self._suspect(j, f)
+
+    def _vetted(self, j: int) -> bool:
+        """Whether parent j is trusted and its SafeInput and GParam of this tick (if in) are
+        plausible for its current state; an implausible one is reported and revokes it."""
+        if not self.trusted(j):
+            return False
+        si, gp = self.inputs.get(j), self.gparams.get(j)
+        o = self.known.get(j)
+        if si is None or gp is None or o is None or o.age_ticks:
+            return True        # nothing to use, or nothing exact to check it against
+        f = plausibility.safe_input(si, o.speed)
+        if f is None and self.profile == "provable":   # (the paper's g is taken after the step)
+            f = plausibility.gparam(gp, o.heading, si.steering)
+        if f is not None:
+            self._suspect(j, f)
+            return False
+        return True
 
     def _next_seq(self) -> int:
         self.seq += 1
@@ -527,10 +579,11 @@ class VehicleCore:
     def _node(o: Observed, target_lane: int | None) -> topology.Node:
         return topology.Node(o.id, o.x, o.lane, target_lane)
 
-    def _lane_change_allowed(self, own: Observed, target: int, steer: float,
-                             parents: tuple[int, ...]) -> tuple[bool, str, int | None]:
+    def _lane_change_allowed(self, own: Observed, target: int,
+                             steer: float) -> tuple[bool, str, int | None]:
         """(allowed, reason, adjacent front id): the permission with the adjacent front worst
-        case unless it is in `parents` with its messages of the tick in."""
+        case (braking at the maximum, whatever it announced) and the adjacent rear accelerating
+        at the maximum, or bounded by its plausible yield commitment of this tick."""
         front_lanes = roadmap.DOWNSTREAM[target]
         rear_lanes = roadmap.UPSTREAM[target] - {own.lane}
         me = self._node(own, target)
@@ -548,13 +601,14 @@ class VehicleCore:
         ego = shield.Ego(own.x, own.y, own.heading, own.speed, course_cos(own.heading, steer),
                          own.length, own.width)
         f = None if adj_front is None else self._front(adj_front, "adjacent", False,
-                                                       shield.STANDSTILL_GAP_M, parents)
+                                                       shield.STANDSTILL_GAP_M, ())
         r = None
         if adj_rear is not None:
             rr = predict_worst_rear(adj_rear, adj_rear.age_ticks) if adj_rear.age_ticks else adj_rear
             nxt = rr.speed + A_MAX_MPS2 * DT_S
             st = self.last_state.get(rr.id)
-            if st is not None and st.tick == self.tick and st.speed_cap is not None:
+            if (st is not None and st.tick == self.tick and st.speed_cap is not None
+                    and self.trusted(rr.id)):
                 nxt = min(nxt, st.speed_cap)        # its yield commitment of this tick
             r = shield.Front(rr.id, rr.x, rr.y, rr.heading, rr.speed, math.cos(rr.course),
                              nxt, shield.STANDSTILL_GAP_M, rr.length, rr.width)
@@ -605,7 +659,8 @@ class VehicleCore:
         si, gp = self.inputs.get(o.id), self.gparams.get(o.id)
         if o.id in parents and si is not None and gp is not None:
             return shield.Front(o.id, o.x, o.y, o.heading, o.speed, gp.g, si.next_speed, gap,
-                                o.length, o.width, True, optional, role, role != "yield")
+                                o.length, o.width, True, optional, role, role != "yield",
+                                math.cos(o.course))
         nxt = 0.0 if o.id in (OBSTACLE_ID, VIRTUAL_ID) else shield.worst_case_next_speed(o.speed)
         return shield.Front(o.id, o.x, o.y, o.heading, o.speed, math.cos(o.course), nxt, gap,
                             o.length, o.width, False, optional, role, role != "yield")

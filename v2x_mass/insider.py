@@ -1,0 +1,170 @@
+"""Insider attacks: one CAV with valid keys that announces what it likes (a feature, for tests).
+
+The liar's own vehicle core stays honest (it senses, decides and shields as any other); what it
+broadcasts is rewritten on the way out, and for `announce-accel` its actuation too. Every
+rewritten value stays within the message schema's bounds (`messages`): the lie is one a
+signature and the decoder both accept. Random attacks draw from a numpy Generator seeded by
+(episode seed, vehicle), so a run with the same seed lies the same way.
+
+Grammar (`--insider`): `V:ATTACK[=ARG][;V:ATTACK[=ARG]...]`, V a CAV id; one attack per vehicle.
+
+| attack | what the liar broadcasts (ARG, default) |
+|---|---|
+| `const-pos[=X]` | State x fixed at X m (default: its first State's x) |
+| `pos-offset[=M]` | State x + M m (30) |
+| `random-pos[=M]` | State x + uniform(-M, M) m, every tick (100) |
+| `const-speed[=MPS]` | State speed MPS (30) |
+| `speed-offset[=MPS]` | State speed + MPS (5) |
+| `random-speed[=MPS]` | State speed uniform(0, MPS) (40) |
+| `eventual-stop[=TICK]` | from TICK on, States of a stopped vehicle where it was (60) |
+| `data-replay[=K]` | the State of K ticks ago, under the current tick and sequence number (15) |
+| `next-speed[=MPS]` | SafeInput next speed MPS (100) |
+| `announce-accel` | SafeInput at +6 m/s^2; applies -12.5 m/s^2 (its Command says so) |
+| `speed-cap[=MPS]` | State yield commitment MPS (0) |
+| `gparam[=G]` | GParam g = G (1.0) |
+
+Transport-level misbehaviour (Sybil, floods, replayed wire messages, wrong cell keys) is refused
+below the vehicle core (`mailbox`, `security`, `access`) and tested there.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+import numpy as np
+from msgspec.structs import replace
+
+from .dynamics import A_MAX_MPS2, A_MIN_MPS2, DT_S
+
+# attack -> (default argument or None when it takes none, what it rewrites)
+ATTACKS = {
+    "const-pos": (math.nan, "state"), "pos-offset": (30.0, "state"),
+    "random-pos": (100.0, "state"), "const-speed": (30.0, "state"),
+    "speed-offset": (5.0, "state"), "random-speed": (40.0, "state"),
+    "eventual-stop": (60.0, "state"), "data-replay": (15.0, "state"),
+    "next-speed": (100.0, "inputs"), "announce-accel": (None, "inputs"),
+    "speed-cap": (0.0, "state"), "gparam": (1.0, "inputs"),
+}
+_SPEC = re.compile(r"^\s*(\d+)\s*:\s*([a-z-]+)\s*(?:=\s*([-+0-9.eE]+))?\s*$")
+SPEED_MAX_MPS = 100.0        # the schema's `Speed` bound
+POS_MAX_M = 1e6              # the schema's `Metres` bound
+
+
+class InsiderError(ValueError):
+    """A malformed `--insider` spec (one line, for exit 2)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Attack:
+    vehicle: int
+    name: str
+    arg: float | None
+
+    def __str__(self) -> str:
+        return f"{self.vehicle}:{self.name}" + ("" if self.arg is None or math.isnan(self.arg)
+                                                else f"={self.arg:g}")
+
+
+def parse(text: str) -> tuple[Attack, ...]:
+    """`V:ATTACK[=ARG];...` -> attacks (empty text: none); raises InsiderError."""
+    out: dict[int, Attack] = {}
+    for part in (p for p in text.split(";") if p.strip()):
+        m = _SPEC.match(part)
+        if m is None:
+            raise InsiderError(f"bad --insider item {part.strip()!r}: expected V:ATTACK[=ARG], "
+                               f"e.g. 3:next-speed=100")
+        vid, name, arg = int(m.group(1)), m.group(2), m.group(3)
+        if name not in ATTACKS:
+            raise InsiderError(f"unknown insider attack {name!r}; choose one of "
+                               f"{', '.join(ATTACKS)}")
+        default = ATTACKS[name][0]
+        if arg is not None and default is None:
+            raise InsiderError(f"insider attack {name!r} takes no argument")
+        value = default
+        if arg is not None:
+            try:
+                value = float(arg)
+            except ValueError:
+                raise InsiderError(f"bad argument {arg!r} of insider attack {name!r}") from None
+            if not math.isfinite(value):
+                raise InsiderError(f"argument of insider attack {name!r} must be finite")
+        if vid in out:
+            raise InsiderError(f"vehicle {vid} has two insider attacks")
+        out[vid] = Attack(vid, name, value)
+    return tuple(out.values())
+
+
+def describe(attacks: tuple[Attack, ...]) -> str:
+    """The spec text of parsed attacks (what `parse` reads back)."""
+    return ";".join(str(a) for a in attacks)
+
+
+def _speed(v: float) -> float:
+    return min(max(v, 0.0), SPEED_MAX_MPS)
+
+
+def _pos(x: float) -> float:
+    return min(max(x, -POS_MAX_M), POS_MAX_M)
+
+
+class Liar:
+    """The rewriting of one insider's outgoing messages over one episode."""
+
+    def __init__(self, attack: Attack, seed: int):
+        self.attack = attack
+        self.rng = np.random.default_rng([seed, attack.vehicle, 0x1A5])
+        self.history: list = []           # its honest States, oldest first (data-replay)
+        self.stopped = None               # eventual-stop: the State it froze at
+        self.first_x: float | None = None
+
+    def state(self, st):
+        """The State it broadcasts instead of its honest `st`."""
+        a, arg = self.attack.name, self.attack.arg
+        if self.first_x is None:
+            self.first_x = st.x
+        if a == "const-pos":
+            return replace(st, x=_pos(self.first_x if math.isnan(arg) else arg))
+        if a == "pos-offset":
+            return replace(st, x=_pos(st.x + arg))
+        if a == "random-pos":
+            return replace(st, x=_pos(st.x + float(self.rng.uniform(-arg, arg))))
+        if a == "const-speed":
+            return replace(st, speed=_speed(arg))
+        if a == "speed-offset":
+            return replace(st, speed=_speed(st.speed + arg))
+        if a == "random-speed":
+            return replace(st, speed=_speed(float(self.rng.uniform(0.0, arg))))
+        if a == "eventual-stop":
+            if st.tick < arg:
+                return st
+            if self.stopped is None:
+                self.stopped = st
+            return replace(self.stopped, tick=st.tick, seq=st.seq, send_time=st.send_time,
+                           speed=0.0, speed_cap=None)
+        if a == "data-replay":
+            self.history.append(st)
+            k = int(arg)
+            if len(self.history) <= k:
+                return st
+            old = self.history.pop(0)
+            return replace(old, tick=st.tick, seq=st.seq, send_time=st.send_time)
+        if a == "speed-cap":
+            return replace(st, speed_cap=_speed(arg))
+        return st
+
+    def inputs(self, si, gp, speed: float):
+        """The SafeInput and GParam it broadcasts (`speed`: its own speed now [m/s])."""
+        a, arg = self.attack.name, self.attack.arg
+        if a == "next-speed":
+            return replace(si, next_speed=_speed(arg)), gp
+        if a == "announce-accel":
+            return replace(si, accel=A_MAX_MPS2, next_speed=_speed(speed + A_MAX_MPS2 * DT_S)), gp
+        if a == "gparam":
+            return si, replace(gp, g=min(max(arg, -1.0), 1.0))
+        return si, gp
+
+    def command(self, cmd: tuple[float, float]) -> tuple[float, float]:
+        """What it applies: honest, except `announce-accel` (the strongest braking)."""
+        return (A_MIN_MPS2, cmd[1]) if self.attack.name == "announce-accel" else cmd
