@@ -8,11 +8,17 @@ The search space is adversarial behaviour *within the assumptions the promise ma
 * lane-change requests: a chosen CAV asks LANE_LEFT at a chosen decision (cut-ins; the shield's
   permission aborts them when unsafe);
 * the V2V channel, within the fault grammar: Bernoulli loss, constant latency, Gilbert-Elliott
-  bursts.
+  bursts; each is 0 on half of its axis, so that a third of the candidates have a perfect
+  channel (where MASS cooperates: the link rule turns cooperation off from moderate loss on);
+* awareness: sensing on (180 m) or V2V-only; V2V-only candidates get a perfect channel and no
+  insider (its documented limits: under loss, or with a CAV lying about where it is, it cannot
+  keep the promise, README);
+* one insider (`v2x_mass.insider`) on half of the sensing candidates: an attack and a CAV by
+  rank; its own barrier and its announcements are outside the promise, the honest CAVs' are in.
 A candidate is a point of [0, 1]^D (`decode`). Its robustness is the smallest of the invariant
-margins the observer measures on ground truth (`simulator.invariants`): the braking barrier [m],
-and minus the largest gap between a CAV's announced and applied next speed [m/s] (MASS's
-premise); a robustness < 0 is a counterexample.
+margins the observer measures on ground truth (`simulator.invariants`) for the honest CAVs: the
+braking barrier [m], and minus the largest gap between an honest CAV's announced and applied
+next speed [m/s]; a robustness < 0 is a counterexample.
 
 The optimiser is scipy's differential evolution: derivative-free and global (the objective is
 piecewise and discontinuous in the event times), seeded (same seed, same search), with a map
@@ -31,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from v2x_mass import channel, control, keyspace, topology
+from v2x_mass import channel, control, insider, keyspace, topology
 from v2x_mass.dynamics import TICKS_PER_DECISION, TICKS_PER_EPISODE
 from v2x_mass.observation import PERCEPTION_M
 from v2x_mass.policy import RandomPolicy
@@ -43,7 +49,8 @@ N_LANE_REQUESTS = 3
 MAX_CAVS = 11
 MAX_BRAKE_TICKS = 45                 # 3 s
 MAX_LATENCY_S = 0.1
-DIMENSIONS = 2 + 3 * N_BRAKES + 2 * N_LANE_REQUESTS + 4
+DIMENSIONS = 2 + 3 * N_BRAKES + 2 * N_LANE_REQUESTS + 4 + 1 + 2
+MIN_BUDGET = 2 * 2 * DIMENSIONS      # two generations at the default population (2 per dimension)
 SEED_SPACE = 1_000_000
 ANNOUNCE_TOL_MPS = 1e-9              # announced vs applied next speed: float rounding only
 
@@ -64,6 +71,8 @@ class Scenario:
     faults: str = ""
     brakes: list = field(default_factory=list)         # [[cav rank, start tick, ticks]]
     lane_requests: list = field(default_factory=list)  # [[cav rank, decision]]
+    sensing_range: float = PERCEPTION_M                # [m]; 0: V2V-only
+    insider: list = field(default_factory=list)        # [cav rank, attack name] or []
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -76,6 +85,8 @@ class Scenario:
         except (ValueError, TypeError) as e:
             raise FalsifyError(f"not a scenario: {e}") from None
         channel.parse(sc.faults)
+        if sc.insider and (len(sc.insider) != 2 or sc.insider[1] not in insider.ATTACKS):
+            raise FalsifyError(f"not a scenario: insider {sc.insider!r} is not [rank, attack]")
         return sc
 
 
@@ -90,16 +101,33 @@ def decode(x, shield: str, traffic: str = "dense", ticks: int = TICKS_PER_EPISOD
     brakes = [[pick(MAX_CAVS), pick(ticks), 1 + pick(MAX_BRAKE_TICKS)] for _ in range(N_BRAKES)]
     decisions = max(1, ticks // TICKS_PER_DECISION)
     lanes = [[pick(MAX_CAVS), pick(decisions)] for _ in range(N_LANE_REQUESTS)]
-    drop, lat = next(it), next(it) * MAX_LATENCY_S
-    ge_p, ge_r = 0.2 * next(it), 0.05 + 0.95 * next(it)
-    faults = f"drop={drop:.3f},latency={lat * 1000:.1f}ms,ge={ge_p:.4f}:{ge_r:.4f}"
-    return Scenario(shield, traffic, seed, pseed, ticks, faults, brakes, lanes)
+    def half(v):                 # 0 on [0, 0.5], then linear to 1
+        return max(0.0, 2.0 * v - 1.0)
+    drop, lat = half(next(it)), half(next(it)) * MAX_LATENCY_S
+    ge_p, ge_r = 0.2 * half(next(it)), 0.05 + 0.95 * next(it)
+    faults = ",".join(f for f in (f"drop={drop:.3f}" if drop else "",
+                                  f"latency={lat * 1000:.1f}ms" if lat else "",
+                                  f"ge={ge_p:.4f}:{ge_r:.4f}" if ge_p else "") if f)
+    sensing = 0.0 if next(it) < 0.25 else PERCEPTION_M
+    if sensing == 0.0:
+        faults = ""
+    attacks = list(insider.ATTACKS)
+    a, rank = pick(2 * len(attacks)), pick(MAX_CAVS)
+    liar = [rank, attacks[a]] if a < len(attacks) and sensing > 0.0 else []
+    return Scenario(shield, traffic, seed, pseed, ticks, faults, brakes, lanes, sensing, liar)
 
 
 def run_scenario(sc: Scenario, tap=None) -> dict:
     """Simulate one scenario in-process; its metrics and robustness (`tap` as Episode.tap)."""
+    w = Episode(sc.seed, EpisodeConfig(traffic=sc.traffic, shield="none")).world
+    # ranks count from the front at the start (rank r mod the number of CAVs)
+    by_rank = topology.topological_order((i, w.x[i]) for i in w.cav_ids)
+    attacks = ()
+    if sc.insider:
+        attacks = insider.parse(f"{by_rank[sc.insider[0] % len(by_rank)]}:{sc.insider[1]}")
     config = EpisodeConfig(traffic=sc.traffic, shield=sc.shield,
-                           faults=channel.parse(sc.faults))
+                           faults=channel.parse(sc.faults), sensing_range=sc.sensing_range,
+                           insider=attacks)
     ep = Episode(sc.seed, config)
     ep.tap = tap
     w = ep.world
@@ -108,8 +136,6 @@ def run_scenario(sc: Scenario, tap=None) -> dict:
         p = RandomPolicy()
         p.reset(sc.policy_seed, i)
         pols[i] = p
-    # ranks count from the front at the start (rank r mod the number of CAVs)
-    by_rank = topology.topological_order((i, w.x[i]) for i in w.cav_ids)
     brakes = [(by_rank[r % len(by_rank)], t0, t0 + n) for r, t0, n in sc.brakes]
     requests = {}
     for r, d in sc.lane_requests:
@@ -132,7 +158,7 @@ def run_scenario(sc: Scenario, tap=None) -> dict:
         decision += 1
     m = ep.finish()
     barrier = m.min_barrier_m if m.min_barrier_m is not None else math.inf
-    err = mon.max_announce_error_mps
+    err = mon.max_honest_announce_error_mps
     robustness = barrier if err <= ANNOUNCE_TOL_MPS else min(barrier, -err)
     return {"robustness": robustness, "min_barrier_m": m.min_barrier_m,
             "max_announce_error_mps": mon.max_announce_error_mps, "collisions": m.collisions,
@@ -155,6 +181,7 @@ class Search:
         if budget < DIMENSIONS * popsize * 2:
             raise FalsifyError(f"--budget must be >= {DIMENSIONS * popsize * 2} scenarios "
                                f"(two generations of {DIMENSIONS * popsize}), got {budget}")
+        # (the default popsize gives MIN_BUDGET, which `falsify --help` quotes)
         self.shield, self.budget, self.seed, self.workers = shield, budget, seed, workers
         self.traffic, self.ticks, self.popsize, self.on_batch = traffic, ticks, popsize, on_batch
         self.out = Path(out)
@@ -220,7 +247,7 @@ def record_scenario(sc: Scenario, path: str | Path) -> dict:
     try:
         rec.on_sample(keyspace.control("falsify"), m.encode(m.EpisodeStart(
             run="falsify", episode=0, seed=sc.seed, cavs=[], shield=sc.shield, faults=sc.faults,
-            sensing_range=PERCEPTION_M, policy="random")))
+            sensing_range=sc.sensing_range, policy="random")))
         return run_scenario(sc, lambda key, data: rec.on_sample(keyspace.key("falsify", key), data))
     finally:
         rec.close()

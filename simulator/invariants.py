@@ -131,6 +131,7 @@ class InvariantMonitor:
         self.unexplained_violations: int | None = None   # None: shield reports not seen
         self.announce_mismatches: int | None = None      # None: announcements not seen
         self.max_announce_error_mps = 0.0
+        self.max_honest_announce_error_mps = 0.0     # the same, insiders left out
         self.first_violation: dict | None = None
 
     def after_tick(self, explained: set[int] | None = None,
@@ -161,11 +162,16 @@ class InvariantMonitor:
             self.unexplained_violations = 0
         if announced is not None:
             err = [abs(float(w.speed[i]) - u) for i, u in announced.items() if not w.crashed[i]]
-            err += [max(0.0, float(w.speed[i]) - c) for i, c in (caps or {}).items()
-                    if not w.crashed[i]]
+            ids = [i for i in announced if not w.crashed[i]]
+            caps = {i: c for i, c in (caps or {}).items() if not w.crashed[i]}
+            ids += list(caps)
+            err += [max(0.0, float(w.speed[i]) - c) for i, c in caps.items()]
             self.announce_mismatches = (self.announce_mismatches or 0) + sum(
                 1 for e in err if e > 1e-9)
             self.max_announce_error_mps = max([self.max_announce_error_mps, *err])
+            self.max_honest_announce_error_mps = max(
+                [self.max_honest_announce_error_mps,
+                 *(e for i, e in zip(ids, err) if i not in self.exclude)])
 
     SUMMARY_KEYS = ("min_barrier_m", "min_gap_margin_m", "barrier_violations", "gap_violations",
                     "unexplained_violations", "announce_mismatches")

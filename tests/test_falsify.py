@@ -7,10 +7,11 @@ import sys
 
 import pytest
 
+from simulator.falsify import MIN_BUDGET
 from tools import mutants
 
 CLI = [sys.executable, "-m", "tools.cli"]
-BUDGET = ["--budget", "92", "--ticks", "60"]
+BUDGET = ["--budget", str(MIN_BUDGET), "--ticks", "60"]
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +29,7 @@ def test_no_counterexample_for_either_shield(searched):
     assert doc["counterexample"] is False
     for sh in ("hss", "mass"):
         r = doc["shields"][sh]
-        assert r["scenarios"] >= 92 and r["worst_robustness"] >= 0.0
+        assert r["scenarios"] >= MIN_BUDGET and r["worst_robustness"] >= 0.0
         assert r["worst_min_barrier_m"] == pytest.approx(r["worst_robustness"])
 
 
@@ -60,6 +61,30 @@ def test_the_falsifier_finds_a_planted_bug(tmp_path):
                              str(tmp_path), "--json"])
     assert p.returncode == 3, p.stderr
     assert json.loads(p.stdout)["shields"]["mass"]["worst_robustness"] < 0
+
+
+def test_budget_in_help_and_code_agree():
+    """`--help` quotes the smallest budget the search takes; one less is refused, that one is
+    taken."""
+    h = subprocess.run([*CLI, "falsify", "--help"], capture_output=True, text=True)
+    assert f"at least {MIN_BUDGET}" in " ".join(h.stdout.split())
+    p = subprocess.run([*CLI, "falsify", "--budget", str(MIN_BUDGET - 1)], capture_output=True,
+                       text=True)
+    assert p.returncode == 2 and f">= {MIN_BUDGET}" in p.stderr
+
+
+def test_the_search_space_has_cooperation_v2v_only_and_insiders():
+    """A third of the candidates on a perfect channel (where MASS cooperates), V2V-only ones,
+    and insiders: the falsifier searches where the cooperative path is used."""
+    import numpy as np
+
+    from simulator.falsify import DIMENSIONS, decode
+    xs = np.random.default_rng(0).random((400, DIMENSIONS))
+    scs = [decode(x, "mass") for x in xs]
+    perfect = sum(1 for s in scs if s.faults == "") / len(scs)
+    assert 0.2 < perfect < 0.5
+    assert any(s.sensing_range == 0.0 for s in scs) and any(s.insider for s in scs)
+    assert all(s.faults == "" and not s.insider for s in scs if s.sensing_range == 0.0)
 
 
 def test_bad_scenario_file_is_one_line_and_exit_2(tmp_path):

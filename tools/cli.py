@@ -413,7 +413,9 @@ def build_parser() -> argparse.ArgumentParser:
     fz = sub.add_parser("falsify", help="search for counterexamples to the promise (exit 3: found)",
                         description="Differential evolution over adversarial scenarios within the "
                         "promise's assumptions (hard-braking fronts, cut-ins, random lane-change "
-                        "policies, V2V loss/latency/bursts) minimising the robustness: the "
+                        "policies, V2V loss/latency/bursts (each 0 on half its axis), sensing on or "
+                        "V2V-only (then on a perfect channel), one insider attack on half the "
+                        "candidates) minimising the robustness over the honest CAVs: the "
                         "smallest braking-barrier margin on ground truth [m], or minus the largest "
                         "announced-vs-applied speed gap [m/s]. Writes OUT/worst-SHIELD.json (the "
                         "scenario), OUT/worst-SHIELD.mcap (replay --verify), evaluations-SHIELD.jsonl "
@@ -421,10 +423,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "found (robustness < 0); 2: bad input.")
     fz.add_argument("--shield", nargs="+", default=["hss", "mass"],
                     help="shields to falsify (default: hss mass)")
+    from simulator.falsify import DIMENSIONS, MIN_BUDGET
     fz.add_argument("--budget", type=_positive, default=1000,
-                    help="scenarios per shield (default 1000; at least 92, two generations): "
-                         "the search runs whole generations, so it evaluates a few more "
-                         "(1000 gives 1,050)")
+                    help=f"scenarios per shield (default 1000; at least {MIN_BUDGET}, two "
+                         f"generations of {2 * DIMENSIONS}): the search runs whole generations, "
+                         "so it evaluates up to a generation more")
     fz.add_argument("--seed", type=int, default=0, help="seed of the search (default 0)")
     fz.add_argument("--ticks", type=_positive, default=300,
                     help="ticks per scenario (default 300, a whole episode; 15 ticks = 1 s)")
@@ -493,6 +496,19 @@ def build_parser() -> argparse.ArgumentParser:
     bc.add_argument("--processes", type=_positive, default=10,
                     help="agent processes of the distributed episode (default 10)")
     bc.add_argument("--json", action="store_true")
+    bm = bsub.add_parser("misbehaviour", help="every insider attack: detection and the promise",
+                         description="In-process MASS episodes (random policy, perfect channel) "
+                         "for every insider attack x --seeds x 3 liar positions, with sensing on "
+                         "and V2V-only: detection rate, first report tick, collisions, the "
+                         "honest CAVs' min headway per tick and min barrier, observer "
+                         "mismatches; then --honest honest episodes on drop=0.3,latency=40ms "
+                         "counting false positives. ~1 s per episode per worker.")
+    bm.add_argument("--seeds", default="0-9", metavar="LIST",
+                    help="episode seeds, e.g. 0-9 or 0,5 (default 0-9)")
+    bm.add_argument("--honest", type=_positive, default=200,
+                    help="honest episodes for the false positives (default 200)")
+    bm.add_argument("--workers", type=_positive, default=2)
+    bm.add_argument("--json", action="store_true")
     bk = bsub.add_parser("seek", help="seek latency in a long MCAP recording")
     bk.add_argument("--hours", type=float, default=1.0)
     bk.add_argument("--json", action="store_true")
@@ -770,6 +786,13 @@ def cmd_bench(args) -> int:
                                    args.episodes_target, args.workers)
     elif args.bench == "seek":
         result = bench.bench_seek(args.hours)
+    elif args.bench == "misbehaviour":
+        from tools.misbehaviour import bench_misbehaviour
+        result = bench_misbehaviour(
+            _seed_list(args.seeds), args.honest, args.workers,
+            progress=lambda done, total: print(f"misbehaviour episodes: {done}/{total}",
+                                               file=sys.stderr, flush=True)
+            if done % 20 == 0 or done == total else None)
     elif args.bench == "scale":
         from v2x_mass import channel
         from simulator.scenario import ScenarioError, corridor_cavs

@@ -19,7 +19,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 FAST_TESTS = ("tests/test_shield.py", "tests/test_invariants.py", "tests/test_vehicle.py",
-              "tests/test_topology.py", "tests/test_channel.py", "tests/test_scenarios.py")
+              "tests/test_topology.py", "tests/test_channel.py", "tests/test_scenarios.py",
+              "tests/test_v2v_only.py", "tests/test_insider.py")
 
 
 @dataclass(frozen=True)
@@ -85,6 +86,15 @@ MUTANTS = (
            "+ LATERAL_MARGIN_M + reach", "- LATERAL_MARGIN_M + reach"),
     Mutant("yield-commitment-broken", "v2x_mass/shield.py",
            "        v_max = max(min(v_max, speed_cap), v_min)", "        pass"),
+    Mutant("current-states-ignored", "v2x_mass/vehicle.py",
+           "if vid not in known and st.tick <= self.tick:",
+           "if vid not in known and st.tick < self.tick:"),
+    Mutant("barrier-trusts-announcements", "v2x_mass/shield.py",
+           "    if not f.cooperative:\n        return f.g, f.next_speed",
+           "    if True:\n        return f.g, f.next_speed"),
+    Mutant("implausible-inputs-used", "v2x_mass/vehicle.py",
+           "        if f is not None:\n            self._suspect(j, f)\n            return False",
+           "        if False:\n            return False"),
     Mutant("flaky-parents-trusted", "v2x_mass/vehicle.py",
            "if j not in last or now - last[j] > quiet", "if True", safety=False),
     # topology.py
