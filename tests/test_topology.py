@@ -1,6 +1,6 @@
 """Algorithm 1: parents, the cut-in rule, lane changers, and acyclicity for any input."""
 
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 from v2x_mass import topology
 from v2x_mass.topology import Node
@@ -47,6 +47,9 @@ nodes_st = st.lists(st.tuples(st.floats(0, 500), st.sampled_from([0, 1, 2, 3, 4,
 
 @settings(max_examples=400, deadline=None)
 @given(raw=nodes_st, ties=st.booleans())
+# ties as explicit examples, found every run (issue #31: found only sometimes by the search)
+@example(raw=[(100.0, 1, None), (100.0, 1, None), (100.0, 1, None)], ties=True)
+@example(raw=[(100.0, 1, 5), (100.0, 5, 1), (90.0, 1, None), (90.0, 5, None)], ties=True)
 def test_no_input_makes_a_cycle(raw, ties):
     """In the resolution order every parent comes before its child (so one front-to-rear pass
     resolves every CAV), and parent chains are at most as long as the fleet."""

@@ -261,3 +261,109 @@ def test_a_yielding_rear_commits_not_to_accelerate_and_the_merger_takes_it_at_it
         core.resolve()
         assert core.diagnostics.lane_change == reason, cap
         assert core.sense(1, merger, [back]).speed_cap is None    # it never yielded
+
+
+# -- lane-change permission edge cases (issue #31) --------------------------------------------
+
+def _rear_state(tick, x, cap):
+    return State(sender=3, tick=tick, seq=tick + 1, send_time=0.0, x=x, y=0.0, heading=0.0,
+                 speed=20.0, course=0.0, lane=1, hl_action=3, target_lane=1, speed_cap=cap)
+
+
+def _merge_with_rear(tick, back_x, states):
+    """A merger at 360 m on the ramp asking LANE_LEFT, with a rear in the target lane."""
+    from v2x_mass import control
+    core = VehicleCore(1, "mass")
+    for st in states[:-1]:         # earlier ticks' States, heard on their own ticks
+        core.sense(st.tick, _obs(1, 360.0, lane=5, y=4.0), [_obs(3, back_x, lane=1)])
+        core.hear(st)
+        core.states_in()
+        core.prepare()
+        core.resolve()
+    core.sense(tick, _obs(1, 360.0, lane=5, y=4.0), [_obs(3, back_x, lane=1)])
+    core.hear(states[-1])
+    core.states_in()
+    if core.decision_due:
+        core.decide(control.LANE_LEFT)
+    core.prepare()
+    core.resolve()
+    return core
+
+
+def test_a_stale_yield_commitment_is_not_trusted():
+    """A rear's commitment is for the tick it was stated in: at the next tick, with no new
+    State, the merger takes the rear at +6 m/s^2 again and is refused."""
+    dx = 15.3 + math.hypot(5.0, 2.0)
+    fresh = _merge_with_rear(0, 360.0 - dx, [_rear_state(0, 360.0 - dx, 20.0)])
+    assert fresh.diagnostics.lane_change == "ok"
+    # the commitment came one tick before; this tick's State (none arrives) is missing
+    stale = _merge_with_rear(3, 360.0 - dx, [_rear_state(2, 360.0 - dx, 20.0),
+                                              _rear_state(2, 360.0 - dx, 20.0)])
+    assert stale.diagnostics.lane_change == "adjacent-rear"
+
+
+def test_the_permission_holds_exactly_at_its_threshold():
+    """The core's permission flips where the shield's exact barrier does, for the merger's own
+    g (its steering into the target lane) and the front's worst case: 1 um beyond the threshold
+    it goes, 1 mm short it is refused (no tolerance beyond the barrier's rounding allowance)."""
+    from v2x_mass import control
+    from v2x_mass.dynamics import DT_S, course_cos
+    worst = shield.worst_case_next_speed(20.0)
+    g = course_cos(0.0, control.steering_control(1, 360.0, 4.0, 0.0, 30.0))
+    lo, hi = 5.0, 200.0
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        f = shield.Front(2, 360.0 + mid, 0.0, 0.0, 20.0, 1.0, worst)
+        gap = shield.next_gap(360.0, 30.0, g, 5.0, 2.0, f)
+        ok = shield.braking_barrier(gap, max(0.0, 30.0 - 12.5 * DT_S), worst,
+                                    shield.STANDSTILL_GAP_M) >= 0
+        lo, hi = (lo, mid) if ok else (mid, hi)
+    merger = _obs(1, 360.0, lane=5, speed=30.0, y=4.0)
+    at = VehicleCore(1, "mass")
+    _merger_tick(at, 0, merger, [_obs(2, 360.0 + hi + 1e-6, lane=1, speed=20.0)])
+    assert at.diagnostics.lane_change == "ok"
+    short = VehicleCore(1, "mass")
+    _merger_tick(short, 0, merger, [_obs(2, 360.0 + hi - 1e-3, lane=1, speed=20.0)])
+    assert short.diagnostics.lane_change == "adjacent-front"
+
+
+def test_the_permission_assumes_the_merger_brakes_at_the_maximum_for_its_rear():
+    """The rear's check puts the merger at its strongest braking (the worst case for the rear):
+    a rear closing at 10 m/s that would be safe behind a merger keeping its speed, but not
+    behind one braking, refuses the merge."""
+    from v2x_mass import control
+    from v2x_mass.dynamics import A_MAX_MPS2, DT_S
+    from v2x_mass.dynamics import course_cos
+    rear_next = 30.0 + A_MAX_MPS2 * DT_S
+    d0 = shield.STANDSTILL_GAP_M
+    g = course_cos(0.0, control.steering_control(1, 360.0, 4.0, 0.0, 20.0))  # the merger's
+
+    def ok_at(dx, merger_next):
+        me = shield.Front(1, 360.0, 4.0, 0.0, 20.0, g, merger_next)
+        gap = shield.next_gap(360.0 - dx, 30.0, 1.0, 5.0, 2.0, me)
+        return shield.braking_barrier(gap, rear_next, g * merger_next, d0) >= 0.0
+    dx = next(x / 100 for x in range(1000, 8000) if ok_at(x / 100, 20.0))
+    assert not ok_at(dx, shield.worst_case_next_speed(20.0))
+    core = VehicleCore(1, "mass")
+    back = Observed(3, 360.0 - dx, 0.0, 0.0, 30.0, 0.0, 1)
+    core.sense(0, _obs(1, 360.0, lane=5, speed=20.0, y=4.0), [back])
+    core.states_in()
+    core.decide(control.LANE_LEFT)
+    core.prepare()
+    core.resolve()
+    assert core.diagnostics.lane_change == "adjacent-rear"
+
+
+def test_a_permitted_lane_change_keeps_the_target_lanes_front_as_a_row():
+    """While a permitted lane change is under way the adjacent leader in the target lane is a
+    front of the shield (role target-front, a braking-barrier row)."""
+    worst = shield.worst_case_next_speed(20.0)
+    d = _gap_for(20.0, 20.0, worst) + 3.0
+    core = VehicleCore(1, "mass")
+    _merger_tick(core, 0, _obs(1, 360.0, lane=5, speed=20.0, y=4.0),
+                 [_obs(2, 360.0 + d, lane=1, speed=20.0)])
+    assert core.diagnostics.lane_change == "ok" and core.targets.lane == 1
+    fronts = {f.id: f for f in core.last_call[2]}
+    assert fronts[2].role == "target-front" and fronts[2].barrier
+    rows = shield.build_rows(core.last_call[0], core.last_call[0].speed, [fronts[2]])
+    assert any(r.kind == "brake" for r in rows)

@@ -20,7 +20,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 FAST_TESTS = ("tests/test_shield.py", "tests/test_invariants.py", "tests/test_vehicle.py",
               "tests/test_topology.py", "tests/test_channel.py", "tests/test_scenarios.py",
-              "tests/test_v2v_only.py", "tests/test_insider.py")
+              "tests/test_v2v_only.py", "tests/test_insider.py", "tests/test_barrier_oracle.py",
+              "tests/test_cooperation.py")
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,25 @@ MUTANTS = (
     Mutant("implausible-inputs-used", "v2x_mass/vehicle.py",
            "        if f is not None:\n            self._suspect(j, f)\n            return False",
            "        if False:\n            return False"),
+    Mutant("stale-yield-cap-trusted", "v2x_mass/vehicle.py",
+           "if (st is not None and st.tick == self.tick and st.speed_cap is not None",
+           "if (st is not None and st.speed_cap is not None"),
+    Mutant("permission-tolerance", "v2x_mass/shield.py",
+           '        if h < 0.0:\n            return False, "adjacent-front"',
+           '        if h < -0.01:\n            return False, "adjacent-front"'),
+    Mutant("merger-assumed-to-keep-speed", "v2x_mass/shield.py",
+           "ego.g * v_min, adj_rear.standstill_gap", "ego.g * ego.speed, adj_rear.standstill_gap"),
+    Mutant("no-target-front-row", "v2x_mass/vehicle.py",
+           "elif changing and o.id == links.adjacent_leader:",
+           "elif False and o.id == links.adjacent_leader:"),
+    Mutant("front-stopping-distance-doubled", "v2x_mass/shield.py",
+           "    r = gap_next + run_distance(w, p) - d0", "    r = gap_next + 2 * run_distance(w, p) - d0"),
+    Mutant("braking-run-distance-sign", "v2x_mass/shield.py",
+           "    return DT_S * (ticks * speed - BETA_MPS", "    return DT_S * (ticks * speed + BETA_MPS"),
+    Mutant("cooperative-g-ignored", "v2x_mass/vehicle.py",
+           "o.speed, gp.g, si.next_speed, gap,", "o.speed, 1.0, si.next_speed, gap,"),
+    Mutant("cooperative-next-speed-is-current", "v2x_mass/vehicle.py",
+           "o.speed, gp.g, si.next_speed, gap,", "o.speed, gp.g, o.speed, gap,"),
     Mutant("flaky-parents-trusted", "v2x_mass/vehicle.py",
            "if j not in last or now - last[j] > quiet", "if True", safety=False),
     # topology.py
