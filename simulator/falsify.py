@@ -37,12 +37,13 @@ from pathlib import Path
 
 import numpy as np
 
-from v2x_mass import channel, control, insider, keyspace, topology
+from v2x_mass import channel, control, insider, topology
 from v2x_mass.dynamics import TICKS_PER_DECISION, TICKS_PER_EPISODE
 from v2x_mass.observation import PERCEPTION_M
 from v2x_mass.policy import RandomPolicy
 
 from .runner import Episode, EpisodeConfig
+from v2x_mass.errors import UserError
 
 N_BRAKES = 3
 N_LANE_REQUESTS = 3
@@ -55,7 +56,7 @@ SEED_SPACE = 1_000_000
 ANNOUNCE_TOL_MPS = 1e-9              # announced vs applied next speed: float rounding only
 
 
-class FalsifyError(ValueError):
+class FalsifyError(UserError, ValueError):
     """A bad scenario file or falsification setting."""
 
 
@@ -234,20 +235,3 @@ class Search:
         worst = decode(self.best[1], self.shield, self.traffic, self.ticks)
         return {"shield": self.shield, "scenarios": self.evaluated, "resumed": self.resumed,
                 "worst_robustness": self.best[0], "worst": asdict(worst)}
-
-
-def record_scenario(sc: Scenario, path: str | Path) -> dict:
-    """Run a scenario once more, recording every V2V message to MCAP (`replay --verify` re-runs
-    it from the recording's metadata)."""
-    from tools.record import Recorder
-    from v2x_mass import messages as m
-
-    rec = Recorder(path, {"run": "falsify", "seeds": json.dumps([sc.seed]), "shield": sc.shield,
-                          "policy": "random", "faults": sc.faults, "scenario": sc.to_json()})
-    try:
-        rec.on_sample(keyspace.control("falsify"), m.encode(m.EpisodeStart(
-            run="falsify", episode=0, seed=sc.seed, cavs=[], shield=sc.shield, faults=sc.faults,
-            sensing_range=sc.sensing_range, policy="random")))
-        return run_scenario(sc, lambda key, data: rec.on_sample(keyspace.key("falsify", key), data))
-    finally:
-        rec.close()

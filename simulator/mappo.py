@@ -28,6 +28,7 @@ from v2x_mass.observation import PERCEPTION_M
 
 from . import controllers
 from .rewards import REWARDS
+from v2x_mass.errors import UserError
 
 OBS = 30
 N_ACTIONS = 5
@@ -66,7 +67,7 @@ class TrainConfig:
         return controllers.get(self.controller).reward
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """A checkpoint that cannot be loaded: missing, corrupt, truncated or incompatible."""
 
 

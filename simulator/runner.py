@@ -30,11 +30,12 @@ from .invariants import reported_exception
 from .metrics import EpisodeMetrics, MetricsRecorder
 from .scenario import radio_range_m
 from .world import World
+from v2x_mass.errors import UserError
 
 SHIELDS = ("none", "hss", "mass", "cs")
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError, ValueError):
     """A bad run configuration (unknown shield, traffic, ...)."""
 
 

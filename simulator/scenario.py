@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from v2x_mass import roadmap
+from v2x_mass.errors import UserError
 
 TRAFFIC = {"light": ((1, 3), (1, 3)), "moderate": ((2, 4), (2, 4)), "dense": ((4, 6), (3, 5))}
 MAIN_POINTS_M = (10.0, 60.0, 110.0, 160.0, 210.0, 260.0)   # on lane 0 (a-b-0)
@@ -42,7 +43,7 @@ def radio_range_m(traffic: str, spec_range_m: float | None) -> float | None:
     return CORRIDOR_RADIO_RANGE_M if corridor_cavs(traffic) is not None else None
 
 
-class ScenarioError(ValueError):
+class ScenarioError(UserError, ValueError):
     """An unknown traffic density or impossible scenario request."""
 
 

@@ -8,10 +8,7 @@ import os
 import sys
 import time
 
-
-
-class CliError(Exception):
-    """A user-facing error: printed as one line, exit code 2."""
+from tools.exits import EXIT_DEGRADED, EXIT_LOST, EXIT_PROMISE_BROKEN, CliError, guarded
 
 
 class _Parser(argparse.ArgumentParser):
@@ -671,10 +668,6 @@ def _check_insiders(config, seed: int, episodes: int) -> None:
                                f"seed {s}")
 
 
-EXIT_PROMISE_BROKEN = 5   # the promise was offered and broken (a collision, a headway < 0.5 s
-                          # or a barrier violation no shield reported)
-
-
 def promise_offered(config) -> bool:
     """The promise holds for the provable profile's shields with sensing on."""
     return (config.shield in ("hss", "mass") and config.profile == "provable"
@@ -863,6 +856,7 @@ def cmd_falsify(args) -> int:
     from pathlib import Path
 
     from simulator import falsify
+    from tools.record import record_scenario
 
     if args.scenario:
         try:
@@ -892,7 +886,7 @@ def cmd_falsify(args) -> int:
         r["scenarios_per_s"] = round((r["scenarios"] - r["resumed"]) / max(r["seconds"], 1e-9), 2)
         sc = falsify.Scenario(**r["worst"])
         (out / f"worst-{sh}.json").write_text(sc.to_json() + "\n")
-        rec = falsify.record_scenario(sc, out / f"worst-{sh}.mcap")
+        rec = record_scenario(sc, out / f"worst-{sh}.mcap")
         r["worst_min_barrier_m"] = rec["min_barrier_m"]
         r["files"] = [str(out / f"worst-{sh}.json"), str(out / f"worst-{sh}.mcap"),
                       str(search.log)]
@@ -1040,11 +1034,9 @@ def degradations(rt: dict) -> list[str]:
     return out
 
 
-EXIT_DEGRADED = 3       # the run finished, but degraded (see `degradations`)
 # rejections of messages that are merely old (a replay, or an authentic one that came late):
 # counted, dropped, harmless, and no degradation by themselves
 STALE_REASONS = frozenset({"replay", "stale-seq"})
-EXIT_LOST = 4           # an agent lost its run: the world or the router went away
 
 
 def _exit_code(rt: dict, args) -> int:
@@ -1097,22 +1089,10 @@ def _emit(doc: dict, args, title: str) -> None:
 
 
 def cmd_spawn(args) -> int:
-    import asyncio
-
     from tools import run as rt
 
-    vehicles = _vehicles(args.vehicles)
-    if args.keys:             # fail here, in one line, before any session opens
-        from pathlib import Path
-
-        from v2x_mass import access, security
-        security.load_authority_public(Path(args.keys) / "authority.pub")
-        for v in vehicles:
-            security.load_signer(Path(args.keys), args.run, v)
-        if (Path(args.keys) / access.ACCESS_FILE).is_file():   # else: signing keys only
-            access.load_identity(Path(args.keys), access.agent_name(vehicles))
-    asyncio.run(rt.agents_main(args.run, vehicles, [], args.connect, args.timeout, args.keys))
-    return 0
+    return rt.agent_process(args.run, _vehicles(args.vehicles), args.connect, args.timeout,
+                            args.keys)
 
 
 def cmd_keys(args) -> int:
@@ -1538,66 +1518,15 @@ COMMANDS = {
 }
 
 
-def user_errors() -> tuple[type[BaseException], ...]:
-    """The errors that bad input (arguments, files, checkpoints, keys) raises: each becomes one
-    line and exit code 2. Anything else is a bug and keeps its traceback."""
-    from simulator.falsify import FalsifyError
-    from simulator.mappo import CheckpointError
-    from simulator.runner import ConfigError
-    from simulator.scenario import ScenarioError
-    from tools.faults import GridError
-    from tools.record import RecordingError
-    from tools.run import StartError
-    from v2x_mass.channel import FaultSpecError
-    from v2x_mass.policy import PolicyError
-    from v2x_mass.access import AccessError
-    from v2x_mass.security import SecurityError
-    from v2x_mass.tls import TlsError
-    return (CliError, ConfigError, ScenarioError, FaultSpecError, PolicyError, CheckpointError,
-            FalsifyError, GridError, RecordingError, SecurityError, AccessError, TlsError,
-            StartError,
-            FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError,
-            NotADirectoryError, ConnectionError)
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, handled as Ctrl-C is: children reaped, temporary keys removed."""
-
-
-def _on_sigterm(signum, frame):
-    raise Terminated()
-
-
 def main(argv=None) -> int:
-    import signal
-    if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
-        signal.signal(signal.SIGTERM, _on_sigterm)
-    try:
+    def dispatch() -> int:
         ap = build_parser()           # inside: a Ctrl-C while it imports is an interruption
         args = ap.parse_args(argv)
         if args.command is None:
             ap.print_help()
             return 2
         return COMMANDS[args.command](args)
-    except CliError as e:
-        print(f"v2x-mass: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt as e:
-        term = isinstance(e, Terminated)
-        print(f"v2x-mass: {'terminated' if term else 'interrupted'}", file=sys.stderr)
-        return 143 if term else 130
-    except ConnectionError as e:
-        from v2x_mass.agent import WorldLost
-        if not isinstance(e, WorldLost):
-            print(f"v2x-mass: error: {e}", file=sys.stderr)
-            return 2
-        print(f"v2x-mass: {e}", file=sys.stderr)
-        return EXIT_LOST
-    except Exception as e:          # noqa: BLE001 - sorted below: user errors vs bugs
-        if not isinstance(e, user_errors()):
-            raise
-        print(f"v2x-mass: error: {e}", file=sys.stderr)
-        return 2
+    return guarded(dispatch)
 
 
 if __name__ == "__main__":

@@ -23,11 +23,12 @@ import numpy as np
 
 from simulator.metrics import standard_error
 from v2x_mass.observation import PERCEPTION_M
+from v2x_mass.errors import UserError
 
 SPECIAL = ("sensing", "traffic", "profile")
 
 
-class GridError(ValueError):
+class GridError(UserError, ValueError):
     """A grid that does not parse."""
 
 

@@ -23,6 +23,7 @@ from v2x_mass.dynamics import DT_S
 from v2x_mass.observation import PERCEPTION_M
 from v2x_mass.security import inner_payload
 from v2x_mass.shield import TAU_S
+from v2x_mass.errors import UserError
 
 CHUNK_BYTES = 256 * 1024
 KINDS = {"state": m.State, "safe_input": m.SafeInput, "gparam": m.GParam,
@@ -32,7 +33,7 @@ KINDS = {"state": m.State, "safe_input": m.SafeInput, "gparam": m.GParam,
          "shutdown": m.Shutdown}
 
 
-class RecordingError(ValueError):
+class RecordingError(UserError, ValueError):
     """A recording that cannot be read or verified."""
 
 
@@ -372,3 +373,19 @@ def inspect(path: str | Path) -> dict:
                        "slack_active": events["slack"][:50], "slack_count": len(events["slack"]),
                        "undecodable_messages": events["raw"],
                        "headway_below_tau": low[:50], "headway_below_tau_count": len(low)}}
+
+
+def record_scenario(sc, path: str | Path) -> dict:
+    """Run a scenario once more, recording every V2V message to MCAP (`replay --verify` re-runs
+    it from the recording's metadata)."""
+    from simulator.falsify import run_scenario
+
+    rec = Recorder(path, {"run": "falsify", "seeds": json.dumps([sc.seed]), "shield": sc.shield,
+                          "policy": "random", "faults": sc.faults, "scenario": sc.to_json()})
+    try:
+        rec.on_sample(keyspace.control("falsify"), m.encode(m.EpisodeStart(
+            run="falsify", episode=0, seed=sc.seed, cavs=[], shield=sc.shield, faults=sc.faults,
+            sensing_range=sc.sensing_range, policy="random")))
+        return run_scenario(sc, lambda key, data: rec.on_sample(keyspace.key("falsify", key), data))
+    finally:
+        rec.close()

@@ -16,15 +16,17 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 from simulator.metrics import summarise
 from v2x_mass import keyspace
+from v2x_mass.errors import UserError
 
 
 PROFILE_ENV = "V2X_MASS_PROFILE"   # a folder: each agent process writes agent-<first>.prof there
 
 
-class StartError(RuntimeError):
+class StartError(UserError, RuntimeError):
     """The agents of a run did not come up."""
 
 
@@ -160,7 +162,6 @@ def local_run(config, policy: str, seeds: list[int], processes: int | None = Non
     the run document (`runtime.processes`, `runtime.routers` included)."""
     import shutil
     import tempfile
-    from pathlib import Path
 
     from v2x_mass import access as acc
 
@@ -287,26 +288,42 @@ def _launcher():
     return ctx
 
 
-def _forked_agent(argv: list[str], env: dict, cwd: str) -> None:
-    """In the forked agent process: `v2x-mass spawn ARGV` as its own process would run it, in
+def agent_process(run_id: str, vehicles: list[int], connect: list[str], timeout_s: float,
+                  keys: str | None = None) -> int:
+    """One agent process's work (`v2x-mass spawn`): its keys checked in one line before any
+    session opens, then its vehicles driven until the world shuts down; 0."""
+    if keys:
+        from v2x_mass import access, security
+        security.load_authority_public(Path(keys) / "authority.pub")
+        for v in vehicles:
+            security.load_signer(Path(keys), run_id, v)
+        if (Path(keys) / access.ACCESS_FILE).is_file():   # else: signing keys only
+            access.load_identity(Path(keys), access.agent_name(vehicles))
+    asyncio.run(agents_main(run_id, vehicles, [], connect, timeout_s, keys))
+    return 0
+
+
+def _forked_agent(job: tuple, env: dict, cwd: str) -> None:
+    """In the forked agent process: `agent_process(*job)` as `v2x-mass spawn` would run it, in
     a session of its own (a terminal's Ctrl-C reaches the world only), with the parent's
     environment and folder of the moment it was started; its exit code is spawn's."""
+    from tools.exits import guarded
     os.setsid()
     os.chdir(cwd)
     os.environ.clear()
     os.environ.update(env)
-    from tools.cli import main
-    sys.exit(main(argv))
+    sys.exit(guarded(lambda: agent_process(*job)))
 
 
 class AgentProc:
     """An agent process forked from the launcher, with the part of `subprocess.Popen` that
     the run uses (poll, wait, terminate, kill, returncode: negative for a signal)."""
 
-    def __init__(self, argv: list[str], vehicles: list[int]):
+    def __init__(self, job: tuple, vehicles: list[int]):
+        """`job`: `agent_process`'s arguments."""
         self.vehicles = list(vehicles)        # for the run's report of agents that died
         self._p = _launcher().Process(target=_forked_agent,
-                                      args=(argv, dict(os.environ), os.getcwd()))
+                                      args=(job, dict(os.environ), os.getcwd()))
         self._p.start()
         self.pid = self._p.pid
 
@@ -334,10 +351,8 @@ def spawn_agents(run_id: str, connect, groups: list[list[int]], timeout_s: float
                  keys: str | None = None) -> list:
     """One agent process per group (forked from the launcher), connected to `connect` (an
     endpoint, or one per group)."""
-    extra = ["--keys", keys] if keys else ["--insecure"]
     ends = [connect] * len(groups) if isinstance(connect, str) else list(connect)
-    return [AgentProc(["spawn", "--run", run_id, "--connect", end, "--vehicles",
-                       ",".join(map(str, g)), "--timeout", str(timeout_s)] + extra, g)
+    return [AgentProc((run_id, list(g), [end], timeout_s, keys), g)
             for g, end in zip(groups, ends)]
 
 

@@ -41,6 +41,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from . import keyspace, tls
+from .errors import UserError
 
 ACCESS_FILE = "access.json"
 # what one key may carry into a router per session: a V2V key has one message per tick, a
@@ -54,7 +55,7 @@ RECORDER = "recorder"
 ROUTER = "router"
 
 
-class AccessError(ValueError):
+class AccessError(UserError, ValueError):
     """Missing or corrupt identity files (one clear line for the user)."""
 
 

@@ -46,13 +46,14 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 from .messages import V2V_KINDS
+from .errors import UserError
 
 KINDS = tuple(V2V_KINDS)          # the per-kind scopes: the messages' struct tags
 _KIND_CODE = {k: i + 1 for i, k in enumerate(KINDS)}   # in the hash: never renumber
 _MASK = (1 << 64) - 1
 
 
-class FaultSpecError(ValueError):
+class FaultSpecError(UserError, ValueError):
     """A fault spec that does not parse."""
 
 

@@ -37,6 +37,7 @@ import numpy as np
 from msgspec.structs import replace
 
 from .dynamics import A_MAX_MPS2, A_MIN_MPS2, DT_S
+from .errors import UserError
 
 # attack -> (default argument or None when it takes none, what it rewrites)
 ATTACKS = {
@@ -52,7 +53,7 @@ SPEED_MAX_MPS = 100.0        # the schema's `Speed` bound
 POS_MAX_M = 1e6              # the schema's `Metres` bound
 
 
-class InsiderError(ValueError):
+class InsiderError(UserError, ValueError):
     """A malformed `--insider` spec (one line, for exit 2)."""
 
 

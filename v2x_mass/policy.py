@@ -16,11 +16,12 @@ import numpy as np
 from .control import FASTER, IDLE, LANE_LEFT, N_ACTIONS
 from .observation import OBS_SIZE, ego_position_m
 from .roadmap import LANE_WIDTH_M, MERGE_END_M, MERGE_START_M
+from .errors import UserError
 
 FORMAT = "v2x-mass-actor-1"
 
 
-class PolicyError(ValueError):
+class PolicyError(UserError, ValueError):
     """A policy that cannot be loaded: unknown name, missing, corrupt or incompatible file."""
 
 

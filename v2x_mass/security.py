@@ -25,13 +25,14 @@ import msgspec
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
+from .errors import UserError
 
 _ECDSA = ec.ECDSA(hashes.SHA256())
 TICK_WINDOW = 3            # a message older than this many ticks is a replay
 WORLD = -1                 # the certificate holder id of the world (world.key, world.cert)
 
 
-class SecurityError(ValueError):
+class SecurityError(UserError, ValueError):
     """Missing, corrupt or expired key material (a clear line for the user)."""
 
 

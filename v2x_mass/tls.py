@@ -27,13 +27,14 @@ import datetime
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from .errors import UserError
 
 CA_CERT = "tls-ca.pem"
 CA_KEY = "tls-ca.key"
 WORLD = "world"          # the common name of the world's router
 
 
-class TlsError(ValueError):
+class TlsError(UserError, ValueError):
     """Missing TLS material for a tls/ endpoint (one clear line for the user)."""
 
 
