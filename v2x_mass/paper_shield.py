@@ -54,6 +54,7 @@ from . import roadmap
 from .dynamics import A_MAX_MPS2, A_MIN_MPS2, DT_S, LENGTH_M
 from .messages import Observed
 from .shield import Row, solve_closed_form
+from .errors import UserError
 
 PROFILES = ("provable", "paper")
 TAU_S = 0.5
@@ -86,7 +87,7 @@ class Switches:
     unshielded_ticks: int = UNSHIELDED_TICKS
 
 
-class ProfileError(ValueError):
+class ProfileError(UserError, ValueError):
     """A profile string that does not parse."""
 
 

@@ -20,10 +20,10 @@ the maximum from its last known state): MASS degrades to HSS for that constraint
 for that parent until its messages have come for a second (`LINK_QUIET_TICKS`). A neighbour
 known only from an old message is predicted worst case over the message's age.
 
-`profile="paper"` swaps the shield for the paper-time HSS/MASS (`paper_shield`; no promise): its
-parents are the leader and the adjacent leader of the paper's slots, its permission is checked
-at the safe input in `resolve` (abort at any time), and its g-parameter is the paper's g(x_o)
-after the step. The protocol and the phases are the same.
+The shield's formulation is a strategy (`formulation`: `Provable`, ours with the promise, or
+`Paper`, the paper-time HSS/MASS without one), chosen by `profile`; the protocol and the phases
+are the same for both, and the core has no profile switch. Every transition of the phases is in
+one table (`TRANSITIONS`) and goes through `_enter`.
 """
 
 from __future__ import annotations
@@ -36,17 +36,16 @@ import numpy as np
 from msgspec.structs import replace
 
 from . import channel as chan
-from . import control, paper_shield, plausibility, roadmap, shield, topology
-from .dynamics import A_MAX_MPS2, A_MIN_MPS2, DT_S, LENGTH_M, TICKS_PER_DECISION, course_cos, slip_angle
+from . import control, formulation, plausibility, roadmap, shield, topology
+from .dynamics import A_MAX_MPS2, A_MIN_MPS2, DT_S, TICKS_PER_DECISION, course_cos
 from .geometry import half_extent_y
 from .messages import GParam, MisbehaviourReport, Observed, SafeInput, State
 from .observation import PERCEPTION_M, observe
+from .plan import OBSTACLE_ID, VIRTUAL_ID, Diagnostics, Plan
 
 SHIELDS = ("none", "hss", "mass")
 LATERAL_MARGIN_M = 0.5        # a vehicle this close laterally (beyond footprints) is a front
 AGED_LATERAL_SHARE = math.sin(math.pi / 4)   # the lane controller's heading-command limit
-OBSTACLE_ID = -1
-VIRTUAL_ID = -3
 INTENT_MAX_AGE_TICKS = 3             # one decision: a request is renewed at every decision
 LINK_QUIET_TICKS = 15                # cooperate with a parent 1 s after its last missing message
 OBSTACLE_STOP_KEY = "obstacle-stop"   # the obstacle's second (optional) row in a front list
@@ -62,13 +61,21 @@ class Phase(enum.Enum):
     RESOLVED = "resolved"    # safe input sent: sense (the next tick)
 
 
-# the first of observation / decide / prepare ends the hearing of States (`states_in`)
-_ALLOWED = {"sense": (Phase.IDLE, Phase.RESOLVED), "hear State": (Phase.HEARING,),
-            "states_in": (Phase.HEARING,),
-            "observation": (Phase.HEARING, Phase.DECIDING),
-            "decide": (Phase.HEARING, Phase.DECIDING), "prepare": (Phase.HEARING, Phase.DECIDING),
-            "hear SafeInput": (Phase.PARENTS,), "hear GParam": (Phase.PARENTS,),
-            "resolve": (Phase.PARENTS,)}
+# every transition: event -> (the phases that take it, the phase it leads to; None: stays).
+# The first of states_in / observation / decide / prepare ends the hearing of States.
+_ANY = tuple(Phase)
+TRANSITIONS = {
+    "sense": ((Phase.IDLE, Phase.RESOLVED), Phase.HEARING),
+    "hear State": ((Phase.HEARING,), None),
+    "states_in": ((Phase.HEARING,), Phase.DECIDING),
+    "observation": ((Phase.HEARING, Phase.DECIDING), Phase.DECIDING),
+    "decide": ((Phase.HEARING, Phase.DECIDING), Phase.DECIDING),
+    "prepare": ((Phase.HEARING, Phase.DECIDING), Phase.PARENTS),
+    "hear SafeInput": ((Phase.PARENTS,), None),
+    "hear GParam": ((Phase.PARENTS,), None),
+    "resolve": ((Phase.PARENTS,), Phase.RESOLVED),
+    "fail_safe": (_ANY, Phase.RESOLVED),       # a tick that could not be shielded ends here
+}
 
 
 class ProtocolError(RuntimeError):
@@ -76,7 +83,7 @@ class ProtocolError(RuntimeError):
 
     def __init__(self, vid: int, event: str, phase: Phase):
         super().__init__(f"vehicle {vid}: can't handle event {event!r} in phase {phase.value!r}; "
-                         f"it takes it in {' or '.join(p.value for p in _ALLOWED[event])}")
+                         f"it takes it in {' or '.join(p.value for p in TRANSITIONS[event][0])}")
         self.event, self.phase = event, phase
 
 
@@ -99,48 +106,6 @@ def predict_worst_rear(o: Observed, ticks: int) -> Observed:
     return replace(o, x=x, speed=v, age_ticks=0)
 
 
-@dataclass(slots=True)
-class Plan:
-    """The outcome of `prepare`, consumed by `resolve`."""
-
-    accel: float
-    steering: float
-    g: float
-    fronts: list                      # [(Observed, role, optional, standstill_gap)]
-    parents: tuple[int, ...]
-    lane_change: str | None = None    # None, "ok" or the abort reason
-
-
-@dataclass
-class Diagnostics:
-    """Per-tick shield diagnostics of one CAV."""
-
-    slack: float = 0.0
-    feasible: bool = True
-    active: list = field(default_factory=list)
-    cooperative: dict = field(default_factory=dict)
-    fallback: str | None = None
-    lane_change: str | None = None
-    yields: tuple = ()                  # ids of the fronts yielded to (MASS, optional rows)
-
-    def counts(self) -> dict[str, int]:
-        """This tick's shield counters: yield rows present and binding, cooperative and
-        worst-case fronts, lane-change permissions by outcome, fallbacks by reason."""
-        out = {}
-        if self.yields:
-            out["yield_rows"] = len(self.yields)
-            out["yield_binding"] = len({i for i, _ in self.active if i in self.yields})
-        coop = sum(1 for v in self.cooperative.values() if v)
-        if self.cooperative:
-            out["cooperative_fronts"] = coop
-            out["worst_case_fronts"] = len(self.cooperative) - coop
-        if self.lane_change is not None:
-            out[f"lane_change:{self.lane_change}"] = 1
-        if self.fallback is not None:
-            out[f"fallback:{self.fallback}"] = 1
-        return out
-
-
 class VehicleCore:
     """One CAV. `shield` is "none", "hss" or "mass"; `profile` "provable" or "paper"."""
 
@@ -150,12 +115,9 @@ class VehicleCore:
         """`inbox`: this vehicle's receiver side of the channel (default: a perfect channel)."""
         if shield_mode not in SHIELDS:
             raise ValueError(f"unknown shield {shield_mode!r}; choose one of {', '.join(SHIELDS)}")
-        self.profile, self.switches = paper_shield.parse_profile(profile)
+        self.formulation = formulation.make(profile)
         self.id = vid
         self.shield = shield_mode
-        self.collaborate_adj = False     # paper MASS: h_lona invariant at the last tick
-        self.g_last = 1.0                # paper: own g(x) after the last tick
-        self.paper_plan: tuple | None = None   # paper: (Slots, constrain_adj) of this tick
         self.qp = qp
         self.compute_s = compute_s      # modelled solve time before SafeInput is sent [s]
         self.tick = 0
@@ -184,12 +146,22 @@ class VehicleCore:
         self.inbox = inbox if inbox is not None else chan.Inbox(
             chan.Channel(chan.FaultSpec(), 0), vid, DT_S)
 
-    def _enter(self, event: str, phase: Phase) -> None:
-        if self.phase not in _ALLOWED[event]:
+    def _check(self, event: str) -> Phase | None:
+        """The phase `event` leads to (None: the phase stays); ProtocolError if not taken now."""
+        allowed, nxt = TRANSITIONS[event]
+        if self.phase not in allowed:
             raise ProtocolError(self.id, event, self.phase)
-        if self.phase is Phase.HEARING and phase is not Phase.HEARING:
+        return nxt
+
+    def _enter(self, event: str) -> None:
+        """The one place that moves the phase (`TRANSITIONS`); leaving the hearing of States
+        for the tick's decision takes the States due (`_take_due_states`)."""
+        nxt = self._check(event)
+        if nxt is None:
+            return
+        if self.phase is Phase.HEARING and nxt in (Phase.DECIDING, Phase.PARENTS):
             self._take_due_states()
-        self.phase = phase
+        self.phase = nxt
 
     @property
     def decision_due(self) -> bool:
@@ -199,15 +171,14 @@ class VehicleCore:
     # -- events ------------------------------------------------------------------------------
     def sense(self, tick: int, own: Observed, seen: list[Observed]) -> State:
         """Start of a tick: own exact state and the sensed neighbours. Returns own State."""
-        if self.phase not in _ALLOWED["sense"]:
-            raise ProtocolError(self.id, "sense", self.phase)
+        self._check("sense")           # (the phase moves once the sensing is valid)
         n_lanes, isfinite = roadmap.N_LANES, math.isfinite
         for o in (own, *seen):
             if not 0 <= o.lane < n_lanes and o.id != OBSTACLE_ID:
                 raise shield.ShieldInputError(f"vehicle {o.id} on unknown lane {o.lane}")
             if not isfinite(o.x + o.y + o.speed):      # inf or NaN in any term propagates
                 raise shield.ShieldInputError(f"non-finite state of vehicle {o.id}")
-        self.phase = Phase.HEARING
+        self._enter("sense")
         last_tick, self.tick = self.tick, tick
         self.own = own
         self.inbox.at(tick, own.x, own.y)
@@ -224,7 +195,7 @@ class VehicleCore:
         # a CAV whose yield row bound at the last tick commits not to accelerate in this one (its
         # next speed <= its speed now: always feasible), so a merger's permission may take it
         # at its word instead of at +6 m/s^2 (`_lane_change_allowed`)
-        self.speed_cap = own.speed if self.yielding and self.profile == "provable" else None
+        self.speed_cap = own.speed if self.yielding and self.formulation.commits_yield else None
         return State(sender=self.id, tick=tick, seq=self._next_seq(), send_time=tick * DT_S,
                      x=own.x, y=own.y, heading=own.heading, speed=own.speed, course=own.course,
                      lane=own.lane, hl_action=self.hl_action, target_lane=self._announced_lane(),
@@ -238,8 +209,8 @@ class VehicleCore:
         steer = 0.0
         if own is not None and 0 <= own.lane < roadmap.N_LANES:
             steer = control.steering_control(own.lane, own.x, own.y, own.heading, own.speed)
-        self.phase = Phase.RESOLVED
-        self.plan = self.paper_plan = None
+        self._enter("fail_safe")
+        self.plan = None
         self.diagnostics = Diagnostics(fallback=reason)
         return A_MIN_MPS2, steer
 
@@ -247,7 +218,7 @@ class VehicleCore:
         """A validated V2V message of this tick physically received (lockstep and in-process:
         the channel decides in virtual time whether and when it is usable). States are heard
         before the tick's decision, parents' SafeInput/GParam after `prepare`."""
-        self._enter(f"hear {type(msg).__name__}", self.phase)
+        self._enter(f"hear {type(msg).__name__}")
         if isinstance(msg, State):
             self.inbox.receive_state(msg)
         else:
@@ -258,7 +229,7 @@ class VehicleCore:
     def states_in(self) -> None:
         """Every State of this tick that will physically come is heard: the ones the channel
         lets through by the tick's deadline are used (a late one at a later tick, aged)."""
-        self._enter("states_in", Phase.DECIDING)
+        self._enter("states_in")
 
     def _take_due_states(self) -> None:
         for arrival, st in self.inbox.states_due(self.tick):
@@ -291,7 +262,7 @@ class VehicleCore:
     def observation(self) -> np.ndarray:
         """The policy's (30,) input from this core's knowledge (sensed this tick, plus heard by
         V2V and aged worst case): call after this tick's States are in, before `decide`."""
-        self._enter("observation", Phase.DECIDING)
+        self._enter("observation")
         return observe(self.own, self._aged(self._knowledge().values()))
 
     def _aged(self, known) -> list[Observed]:
@@ -323,7 +294,7 @@ class VehicleCore:
 
     def decide(self, action: int) -> None:
         """A meta-action from the policy (decision ticks only)."""
-        self._enter("decide", Phase.DECIDING)
+        self._enter("decide")
         own = self.own
         self.hl_action = int(action)
         self.targets = control.apply_meta_action(self.targets, int(action), own.x, own.y,
@@ -348,69 +319,20 @@ class VehicleCore:
     # -- computation -------------------------------------------------------------------------
     def prepare(self) -> tuple[int, ...]:
         """Nominal command, lane-change permission, fronts and parents. Returns the parents."""
-        self._enter("prepare", Phase.PARENTS)
+        self._enter("prepare")
         own, t = self.own, self.targets
         if self.held_speed is not None:
             t = control.Targets(t.lane, self.held_speed)
         self.known = self._knowledge()
         t = control.Targets(control.follow_road(t.lane, own.x), t.speed)
         a, steer = control.nominal_command(t, own.x, own.y, own.heading, own.speed)
-        self.paper_plan = None
-        if self.profile == "paper" and self.shield != "none":
-            return self._prepare_paper(own, t, a, steer)
-        me = self._node(own, t.lane)
-        lane_change = None
-        nodes = {} if self.shield == "none" else {   # the topology's view (unshielded: unused)
-            o.id: self._node(o, self._fresh_intent(o.id)) for o in self.known.values() if o.id >= 0}
-        if self.shield != "none" and topology.is_changing_lane(me):
-            # the permission takes the adjacent front at its worst case, never at what it
-            # announced (a false announcement could otherwise let a merger cut in too close)
-            ok, lane_change, _ = self._lane_change_allowed(own, t.lane, steer)
-            if not ok:     # abort: keep the current lane until the policy asks again
-                t = control.Targets(control.follow_road(own.lane, own.x), t.speed)
-                steer = control.steering_control(t.lane, own.x, own.y, own.heading, own.speed)
-                me = self._node(own, t.lane)
-        self.targets = t
-        g = course_cos(own.heading, steer)
-        if self.shield == "none":
-            self.plan = Plan(a, steer, g, [], (), lane_change)
-            return ()
-        links = topology.parents_of(me, list(nodes.values()))
-        parents = links.parents if self.shield == "mass" else ()
-        fronts = self._fronts(own, t, me, links, nodes)
-        self.plan = Plan(a, steer, g, fronts, parents, lane_change)
-        return parents
+        return self.formulation.prepare(self, own, t, a, steer)
 
     def resolve(self) -> tuple[tuple[float, float], SafeInput, GParam]:
         """Safe command for the world, plus own SafeInput and GParam of this tick."""
-        self._enter("resolve", Phase.RESOLVED)
-        own, p = self.own, self.plan
-        steering, g, coop = p.steering, p.g, p.parents
-        if self.paper_plan is not None:
-            accel, steering = self._resolve_paper()
-            next_speed = max(0.0, own.speed + accel * DT_S)
-        elif self.shield == "none" or self.profile == "paper":   # (paper: unshielded first ticks)
-            accel = p.accel
-            next_speed = max(0.0, own.speed + accel * DT_S)
-            self.diagnostics = Diagnostics(lane_change=p.lane_change)
-        else:
-            coop = self._reliable_parents(p.parents)
-            ego = shield.Ego(own.x, own.y, own.heading, own.speed, p.g, own.length, own.width)
-            fronts = [self._front(o, role, optional, gap, coop)
-                      for o, role, optional, gap in p.fronts]
-            r = shield.safe_input(ego, p.accel, fronts, self.qp, self.speed_cap)
-            self.last_call = (ego, p.accel, fronts, r)
-            yield_ids = {f.id for f in fronts if f.role == "yield"}
-            self.yielding = any(i in yield_ids for i, _ in r.active)    # a binding yield row
-            accel, next_speed = r.accel, r.next_speed
-            self.diagnostics = Diagnostics(r.slack, r.feasible, r.active, r.cooperative,
-                                           r.fallback, p.lane_change,
-                                           tuple(f.id for f in fronts if f.role == "yield"))
-        if self.profile == "paper":
-            # the paper's g(x_o): cos(psi + beta) after this tick's step (heading advanced)
-            beta = slip_angle(steering)
-            heading = own.heading + own.speed * math.sin(beta) / (LENGTH_M / 2.0) * DT_S
-            g = self.g_last = math.cos(heading + beta)
+        self._enter("resolve")
+        p = self.plan
+        accel, steering, next_speed, g, coop = self.formulation.resolve(self)
         t = self.tick * DT_S
         if self.shield != "none":
             used = [self.arrival[j] for j in coop
@@ -425,73 +347,6 @@ class VehicleCore:
         gp = GParam(sender=self.id, tick=self.tick, seq=self._next_seq(), send_time=t, x=x, y=y,
                     g=g)
         return (accel, steering), si, gp
-
-    # -- the paper profile -------------------------------------------------------------------
-    def _prepare_paper(self, own: Observed, t: control.Targets, a: float,
-                       steer: float) -> tuple[int, ...]:
-        """The paper-time slots, `constrain_adj` and parents (leader and adjacent leader, when
-        ahead in the topological order: MASS reads their applied safe inputs)."""
-        self.targets = t
-        g = course_cos(own.heading, steer)
-        if self.tick < self.switches.unshielded_ticks:
-            self.plan = Plan(a, steer, g, [], (), None)
-            return ()
-        slots = paper_shield.select(own, self._aged(self.known.values()))
-        mass = self.shield == "mass"
-        oa = slots.adjacent
-        oa_hl = None
-        if oa is not None and oa.id >= 0 and self._fresh_intent(oa.id) is not None:
-            oa_hl = self.last_state[oa.id].hl_action
-        constrain = mass and paper_shield.constrain_adjacent(self.collaborate_adj, own,
-                                                             self.hl_action, oa, oa_hl)
-        me = self._node(own, None)
-        parents = tuple(o.id for o in (slots.leader, oa) if mass and o is not None and o.id >= 0
-                        and topology.ahead(self._node(o, None), me))
-        self.plan = Plan(a, steer, g, [], parents, None)
-        self.paper_plan = (slots, constrain)
-        return parents
-
-    def _resolve_paper(self) -> tuple[float, float]:
-        """The paper-time QP and permission: (acceleration, steering); may abort the lane
-        change (target back to the current lane)."""
-        own, p = self.own, self.plan
-        slots, constrain = self.paper_plan
-        mass = self.shield == "mass"
-
-        def other(o: Observed | None, rear: bool) -> paper_shield.Other:
-            if o is None:
-                off = paper_shield.VIRTUAL_OFFSET_M
-                return paper_shield.virtual(own.x - off if rear else own.x + off)
-            if o.id == OBSTACLE_ID:
-                return paper_shield.Other(o.x, 0.0, 0.0, 0.0)
-            vx = o.speed * math.cos(o.heading)
-            si, gp = self.inputs.get(o.id), self.gparams.get(o.id)
-            if (mass and not rear and o.id in p.parents and si is not None and gp is not None
-                    and self._vetted(o.id)):
-                return paper_shield.Other(o.x, vx, si.accel, gp.g)
-            return paper_shield.Other(o.x, vx)     # unknown input: braking, g = 1 (HDV rule)
-
-        scene = paper_shield.Scene(self.shield, own.x, own.speed, own.speed * math.cos(own.heading),
-                                   self.g_last, p.accel, other(slots.leader, False),
-                                   other(slots.adjacent, False), other(slots.adjacent_rear, True),
-                                   constrain, self.switches.standstill_trap)
-        r = paper_shield.solve(scene)
-        steer, t = p.steering, self.targets
-        changing = topology.is_changing_lane(self._node(own, t.lane))
-        if not r.lane_change_ok and changing:     # abort (the reference resets any target)
-            t = self.targets = control.Targets(control.follow_road(own.lane, own.x), t.speed)
-            steer = control.steering_control(t.lane, own.x, own.y, own.heading, own.speed)
-        self.collaborate_adj = r.collaborate_adj
-        ids = {"lon": slots.leader, "lona": slots.adjacent}
-        active = [(VIRTUAL_ID if ids.get(k) is None else ids[k].id, k) for k in r.active
-                  if k != "bound"]
-        coop = {o.id: o.id in p.parents and o.id in self.inputs and o.id in self.gparams
-                for o in (slots.leader, slots.adjacent) if o is not None and o.id >= 0}
-        self.diagnostics = Diagnostics(r.slack, r.slack <= 1e-9, active, coop,
-                                       "infeasible:cbf" if r.slack > 1e-9 else None,
-                                       r.reason if changing else None,
-                                       (slots.adjacent.id,) if constrain else ())
-        return r.accel, steer
 
     # -- helpers -----------------------------------------------------------------------------
     def _reliable_parents(self, parents: tuple[int, ...]) -> tuple[int, ...]:
@@ -564,7 +419,7 @@ class VehicleCore:
         if si is None or gp is None or o is None or o.age_ticks:
             return True        # nothing to use, or nothing exact to check it against
         f = plausibility.safe_input(si, o.speed)
-        if f is None and self.profile == "provable":   # (the paper's g is taken after the step)
+        if f is None and self.formulation.exact_g:   # (the paper's g is taken after the step)
             f = plausibility.gparam(gp, o.heading, si.steering)
         if f is not None:
             self._suspect(j, f)
