@@ -52,6 +52,10 @@ def braking_run_margin(gap_m, ego_speed, front_speed, front_share, d0_m) -> np.n
     ve = np.array(ego_speed, dtype=float)
     vf = np.array(front_speed, dtype=float)
     share = np.array(front_share, dtype=float)
+    if gap.ndim == 1 and len(gap) <= _SCALAR_PAIRS:      # the same sums, in Python floats
+        d0 = np.broadcast_to(np.asarray(d0_m, dtype=float), gap.shape)
+        return np.array([_run_margin(*a) for a in zip(gap.tolist(), ve.tolist(), vf.tolist(),
+                                                       share.tolist(), d0.tolist())])
     worst = gap - TAU_S * ve - d0_m
     top = float(np.max(np.maximum(ve, vf), initial=0.0))
     for _ in range(min(RUN_TICKS, int(math.ceil(top / BRAKE_STEP_MPS)) + 1)):
@@ -59,6 +63,21 @@ def braking_run_margin(gap_m, ego_speed, front_speed, front_share, d0_m) -> np.n
         ve = np.maximum(ve - BRAKE_STEP_MPS, 0.0)
         vf = np.maximum(vf - BRAKE_STEP_MPS, 0.0)
         worst = np.minimum(worst, gap - TAU_S * ve - d0_m)
+    return worst
+
+
+_SCALAR_PAIRS = 8       # up to this many pairs a Python loop is cheaper than numpy's
+
+
+def _run_margin(gap: float, ve: float, vf: float, share: float, d0: float) -> float:
+    """`braking_run_margin` of one pair, operation for operation (so bit for bit) the same."""
+    worst = gap - TAU_S * ve - d0
+    top = max(ve, vf, 0.0)
+    for _ in range(min(RUN_TICKS, int(math.ceil(top / BRAKE_STEP_MPS)) + 1)):
+        gap = gap + (vf * share - ve) * DT_S
+        ve = max(ve - BRAKE_STEP_MPS, 0.0)
+        vf = max(vf - BRAKE_STEP_MPS, 0.0)
+        worst = min(worst, gap - TAU_S * ve - d0)
     return worst
 
 

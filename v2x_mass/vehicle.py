@@ -78,6 +78,9 @@ TRANSITIONS = {
 }
 
 
+_HEAR = {State: "hear State", SafeInput: "hear SafeInput", GParam: "hear GParam"}
+
+
 class ProtocolError(RuntimeError):
     """An event the core cannot take in its current phase (a driver bug)."""
 
@@ -218,7 +221,7 @@ class VehicleCore:
         """A validated V2V message of this tick physically received (lockstep and in-process:
         the channel decides in virtual time whether and when it is usable). States are heard
         before the tick's decision, parents' SafeInput/GParam after `prepare`."""
-        self._enter(f"hear {type(msg).__name__}")
+        self._enter(_HEAR[type(msg)])
         if isinstance(msg, State):
             self.inbox.receive_state(msg)
         else:
@@ -385,12 +388,17 @@ class VehicleCore:
         self.gparams.pop(sender, None)
 
     def _check_state(self, st: State, old: State | None) -> plausibility.Finding | None:
-        """A received State against the sender's sensing (this tick's), its previous State
-        and itself (its yield commitment)."""
+        """A received State against the sender's sensing (this tick's) or, unsensed, against
+        its previous State; and its yield commitment. (A State equal to the sensing is the
+        world's own: its kinematics need no check.)"""
         sensed = self.sensed.get(st.sender) if st.tick == self.tick else None
-        return ((sensed is not None and plausibility.state_vs_sensed(st, sensed))
-                or (old is not None and plausibility.state_kinematics(st, old))
-                or plausibility.speed_cap(st) or None)
+        if sensed is not None:
+            f = plausibility.state_vs_sensed(st, sensed)
+        else:
+            f = None if old is None else plausibility.state_kinematics(st, old)
+        if f is None and st.speed_cap is not None:
+            f = plausibility.speed_cap(st)
+        return f
 
     def _check_last_announcements(self, last_tick: int) -> None:
         """At the start of a tick: what each sensed neighbour announced for the last one (its

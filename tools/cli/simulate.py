@@ -1,0 +1,94 @@
+"""`v2x-mass simulate`: episodes in one process, their metrics."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from tools.cli.common import _add_world_args, _positive
+from tools.cli.options import _config, _what
+from tools.cli.report import _print_table, _progress
+from tools.exits import EXIT_DEGRADED, EXIT_PROMISE_BROKEN, CliError
+
+
+def add_parser(sub, name: str) -> None:
+    sim = sub.add_parser(name, help="run episodes in one process and print their metrics",
+                         description="Run episodes in-process; episode i uses seed S+i.")
+    _add_world_args(sim, policy="best")
+    sim.add_argument("--episodes", type=_positive, default=1, help="number of episodes (default 1)")
+    sim.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
+    sim.add_argument("--json", action="store_true", help="one JSON document on stdout")
+    sim.add_argument("--video", metavar="FILE", help="render the first episode to FILE.mp4|.gif")
+
+
+def main(args) -> int:
+    from simulator.render import Renderer, write_video
+    from v2x_mass.dynamics import TICKS_PER_EPISODE
+    from simulator.runner import run_episode
+    from simulator.metrics import summarise
+    from v2x_mass.policy import make_policy
+
+    config = _config(args)
+    _check_insiders(config, args.seed, args.episodes)
+    policy = make_policy(args.policy)
+    episodes = []
+    frames: list = []
+    renderer = Renderer() if args.video else None
+    total = args.episodes * TICKS_PER_EPISODE
+    with _progress(total, "simulate", True, "ticks") as prog:
+        task = prog.add_task("simulate", total=total)
+        for k in range(args.episodes):
+            record = renderer is not None and k == 0
+
+            def hook(ep):
+                prog.advance(task)
+                if record:
+                    frames.append(renderer.frame(ep.world, ep.cores))
+            episodes.append(run_episode(args.seed + k, config, policy, hook))
+            prog.update(task, completed=(k + 1) * TICKS_PER_EPISODE)   # an episode ended early
+    if renderer is not None:
+        write_video(args.video, frames)
+        renderer.close()
+    doc = {"episodes": [e.to_dict() for e in episodes], "summary": summarise(episodes),
+           "profile": config.profile, "files": [args.video] if args.video else []}
+    if args.json:
+        print(json.dumps(doc))
+    else:
+        _print_table(doc, f"simulate {_what(args)}")
+        if args.video:
+            print(f"wrote {args.video} ({len(frames)} frames, the first episode)")
+    return _simulate_exit(doc["summary"], config)
+
+
+def _check_insiders(config, seed: int, episodes: int) -> None:
+    """Every --insider vehicle is a CAV of every episode to run (one line, exit 2, else)."""
+    from simulator.scenario import generate
+    for a in config.insider:
+        for s in range(seed, seed + episodes):
+            if not any(sp.is_cav and sp.id == a.vehicle
+                       for sp in generate(config.traffic, s, config.mixed)):
+                raise CliError(f"--insider: vehicle {a.vehicle} is no CAV of the episode with "
+                               f"seed {s}")
+
+
+def promise_offered(config) -> bool:
+    """The promise holds for the provable profile's shields with sensing on."""
+    return (config.shield in ("hss", "mass") and config.profile == "provable"
+            and config.sensing_range > 0)
+
+
+def _simulate_exit(s: dict, config) -> int:
+    """0; EXIT_PROMISE_BROKEN when an offered promise broke; EXIT_DEGRADED when a CAV found
+    misbehaviour (an insider's lie): each said on stderr."""
+    if promise_offered(config) and s.get("episodes") and (
+            s["collisions"] or s["min_headway_tick_s"] < 0.5 or s["unexplained_violations"]):
+        print(f"v2x-mass: promise broken: {s['collisions']} collisions, min headway/tick "
+              f"{s['min_headway_tick_s']:.3f} s, {s['unexplained_violations']} unexplained "
+              f"barrier violations (exit {EXIT_PROMISE_BROKEN})", file=sys.stderr)
+        return EXIT_PROMISE_BROKEN
+    if s.get("misbehaviour_reports"):
+        reasons = ", ".join(f"{k} {n}" for k, n in s["misbehaviour_by_reason"].items())
+        print(f"v2x-mass: degraded run: {s['misbehaviour_reports']} misbehaviour reports "
+              f"({reasons}) (exit {EXIT_DEGRADED})", file=sys.stderr)
+        return EXIT_DEGRADED
+    return 0

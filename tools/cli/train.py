@@ -1,0 +1,158 @@
+"""`v2x-mass train`: MAPPO lane-change policies, trained (resumable; one run or several, here
+or on a Ray cluster)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+from tools.cli.common import _add_awareness_args, _add_cluster_arg, _positive, _seed_list
+from tools.cli.options import _awareness, _profile
+from tools.cli.report import _progress
+from tools.exits import CliError
+
+
+def add_parser(sub, name: str) -> None:
+    tr = sub.add_parser(name, help="train a MAPPO lane-change policy (resumable)",
+                        description="Train one controller's MAPPO policy; kill it and start it "
+                                    "again with the same arguments and it continues.")
+    tr.add_argument("--controller", required=True,
+                    help="marl-mass | marl-mass-wdr | marl-hss-wcr | marl-hss | marl-cs | unsafe")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--seeds", default=None, metavar="LIST",
+                    help="several runs, one per seed (e.g. 0,2000,2024 or 0-4); with several "
+                         "controllers (comma-separated) or seeds --out is their parent folder")
+    tr.add_argument("--episodes", type=_positive, default=1200)
+    tr.add_argument("--out", default=None, help="run folder (default runs/<controller>-s<seed>)")
+    _add_cluster_arg(tr, "several runs: one Ray task per run; one run: its rollouts and "
+                         "evaluations as Ray tasks")
+    _add_awareness_args(tr)
+    tr.add_argument("--workers", type=_positive, default=2,
+                    help="processes collecting each update's episodes and the evaluations "
+                         "(the trained weights do not depend on it)")
+    tr.add_argument("--json", action="store_true")
+
+
+_RUN_FILES = ("checkpoint.pt", "actor-best.npz", "actor-best-reward.npz", "actor-last.npz",
+              "metrics.csv", "eval.csv", "learning.png", "headway.png")
+
+
+def main(args) -> int:
+    from pathlib import Path
+
+    from simulator import controllers
+    from simulator.mappo import TrainConfig
+
+    names = [n for n in args.controller.split(",") if n]
+    for n in names:
+        try:
+            controllers.get(n)
+        except ValueError as e:
+            raise CliError(str(e)) from None
+    seeds = _seed_list(args.seeds) if args.seeds else [args.seed]
+    faults, rng = _awareness(args)
+    profile = _profile(args)
+    runs = [(TrainConfig(controller=n, seed=s, episodes=args.episodes, faults=faults.text,
+                         sensing_range=rng, profile=profile),
+             Path(args.out) / f"{n}-s{s}" if len(names) * len(seeds) > 1 and args.out
+             else Path(args.out or f"runs/{n}-s{s}"))
+            for n in names for s in seeds]
+    t0 = time.perf_counter()
+    if len(runs) > 1 and args.cluster:
+        results = _train_on_cluster(runs, args)
+    else:
+        results = [_train_one(config, out, args) for config, out in runs]
+    for r in results:
+        r["wall_s"] = time.perf_counter() - t0 if len(results) > 1 else r["wall_s"]
+    if args.json:
+        print(json.dumps(results[0] if len(results) == 1 else {"runs": results}))
+    else:
+        for r in results:
+            print(f"trained {r['controller']} seed {r['seed']} -> {r['best_actor']}\n"
+                  f"wrote {', '.join(r['files'])}")
+    return 0
+
+
+def _run_result(config, out, best, wall_s, resumed_at) -> dict:
+    files = [str(out / f) for f in _RUN_FILES if (out / f).exists()]
+    return {"controller": config.controller, "seed": config.seed, "out": str(out),
+            "best_actor": str(best), "wall_s": wall_s, "resumed_at_episode": resumed_at,
+            "files": files}
+
+
+def _train_one(config, out, args) -> dict:
+    """One run here: its rollouts on --workers local processes, or on the cluster."""
+    from simulator.mappo import train
+    from tools import cluster
+
+    pool = None
+    if args.cluster:
+        try:
+            pool = cluster.RayExecutor(args.cluster)
+        except cluster.ClusterError as e:
+            raise CliError(str(e)) from None
+    with _progress(config.episodes, f"train {config.controller}", True, "episodes") as prog:
+        task = prog.add_task("train", total=config.episodes)
+
+        def hook(done, row):
+            prog.update(task, completed=done, description=(
+                f"r {row['reward']:.1f} v {row['speed']:.1f} m/s merge {row['merge']:.0f}% "
+                f"coll {row['collisions']}"))
+        t0 = time.perf_counter()
+        started = {}
+
+        def on_start(tr):
+            started["from"] = tr.state.episodes
+            if tr.state.episodes and not args.json:
+                how = (f", extending it from {tr.extended_from} to {config.episodes} episodes"
+                       if tr.extended_from is not None else "")
+                print(f"resuming {out} at episode {tr.state.episodes}{how}", file=sys.stderr)
+        try:
+            best = train(config, out, hook, on_start, workers=args.workers, pool=pool)
+        finally:
+            if pool is not None:
+                pool.shutdown()
+    return _run_result(config, out, best, time.perf_counter() - t0, started.get("from", 0))
+
+
+def _train_on_cluster(runs, args) -> list[dict]:
+    """One Ray task per run (`tools.cluster.train_remote`); each run's folder travels to the
+    task and back, so it lands here and a partial run resumes."""
+    from concurrent.futures import as_completed
+
+    from simulator.mappo import CheckpointError, load_checkpoint
+    from tools import cluster
+
+    resumed = {}
+    for config, out in runs:
+        ck = out / "checkpoint.pt"
+        try:
+            resumed[out] = load_checkpoint(ck)["state"]["episodes"] if ck.exists() else 0
+        except CheckpointError as e:
+            raise CliError(str(e)) from None
+    try:
+        pool = cluster.RayExecutor(args.cluster)
+    except cluster.ClusterError as e:
+        raise CliError(str(e)) from None
+    results = {}
+    t0 = time.perf_counter()
+    with pool, _progress(len(runs), "train (cluster)", True, "runs") as prog:
+        task = prog.add_task("train", total=len(runs))
+        futs = {pool.submit(cluster.train_remote, (config, cluster.folder_files(out))): (config, out)
+                for config, out in runs}
+        for fut in as_completed(futs):
+            config, out = futs[fut]
+            try:
+                files = fut.result()
+            except CheckpointError as e:
+                raise CliError(str(e)) from None
+            out.mkdir(parents=True, exist_ok=True)
+            for name, data in files.items():
+                tmp = out / (name + ".tmp")
+                tmp.write_bytes(data)
+                tmp.replace(out / name)
+            results[out] = _run_result(config, out, out / "actor-best.npz",
+                                       time.perf_counter() - t0, resumed[out])
+            prog.advance(task)
+    return [results[out] for _, out in runs]
