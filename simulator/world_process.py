@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from v2x_mass import control
+from v2x_mass import control, insider
 from v2x_mass import keyspace
 from v2x_mass import messages as m
 from v2x_mass.dynamics import A_MIN_MPS2, DT_S
@@ -120,6 +120,12 @@ class WorldServer:
         bus.subscribe(keyspace.world(run, "command", keyspace.ANY), self._on_world)
         bus.subscribe(keyspace.world(run, "ready", keyspace.ANY), self._on_world)
         bus.subscribe(keyspace.world(run, "report", keyspace.ANY), self._on_world)
+        # the observer checks what each CAV broadcast (its SafeInput as its children got it,
+        # its State's yield commitment), not only its Command
+        self.broadcast: dict[tuple[int, int], float] = {}    # (tick, vehicle) -> next speed
+        self.caps: dict[tuple[int, int], float] = {}         # (tick, vehicle) -> speed cap
+        for kind in ("state", m.BUNDLE):
+            bus.subscribe(keyspace.v2v(run, keyspace.ANY, kind), self._on_broadcast)
         bus.watch_liveliness(keyspace.alive(run, keyspace.ANY), self._on_alive)
         bus.liveliness(keyspace.alive(run, keyspace.WORLD))    # its loss ends the agents
         self.process_of: dict[int, int] = {}       # vehicle -> its agent process (first vehicle)
@@ -185,6 +191,28 @@ class WorldServer:
             self.reports.setdefault(msg.episode, []).append(msg)
         self.mail.notify()
 
+    def _on_broadcast(self, key: str, payload: bytes) -> None:
+        """A CAV's State or bundle as its neighbours receive it: kept for the observer (the
+        envelope is opened, not verified: the router's access rules let only the vehicle's own
+        agent publish on its keys; content the receivers reject is still what was broadcast)."""
+        if self.verifier is not None:
+            from v2x_mass.security import RejectedMessage
+            try:
+                payload = self.verifier.envelope(payload).payload
+            except RejectedMessage:
+                return
+        try:
+            msg = m.decode(payload)
+        except m.MessageError:
+            return
+        now = self.current.world.tick if self.current is not None else 0
+        if not now <= msg.tick <= now + 1:     # only the ticks being integrated (bounded)
+            return
+        if isinstance(msg, m.ParentInputs):
+            self.broadcast[(msg.tick, msg.sender)] = msg.safe_input.next_speed
+        elif isinstance(msg, m.State) and msg.speed_cap is not None:
+            self.caps[(msg.tick, msg.sender)] = msg.speed_cap
+
     async def wait_for_agents(self, vehicles: list[int], timeout: float) -> bool:
         return await self.mail.wait(lambda: all(v in self.alive for v in vehicles), timeout)
 
@@ -202,12 +230,15 @@ class WorldServer:
         spec = self.config.faults
         self.commands.clear()         # late ones of the last episode
         self.published.clear()
+        self.broadcast.clear()
+        self.caps.clear()
         self._control(m.EpisodeStart(run=self.run, episode=index, seed=seed, cavs=list(w.cav_ids),
                                      shield=self.config.shield, faults=spec.text,
                                      sensing_range=self.config.sensing_range, policy=self.policy,
                                      profile=self.config.profile,
                                      radio_range=ep.channel.spec.range_m,
-                                     start_x=[float(w.x[i]) for i in w.cav_ids]))
+                                     start_x=[float(w.x[i]) for i in w.cav_ids],
+                                     insider=insider.describe(self.config.insider)))
         await self.mail.wait(lambda: all((index, i) in self.ready or i in self.gone
                                          for i in w.cav_ids), self.timeout_s)
         # an agent that did not say ready (still busy with an episode it fell behind in) sits
@@ -227,7 +258,11 @@ class WorldServer:
             done = {v for r in self.reports.get(index, []) for v in r.vehicles}
             return all(i in done or i in self.gone for i in w.cav_ids)
         await self.mail.wait(reported, self.timeout_s)
-        return ep.finish()
+        metrics = ep.finish()
+        found = Counter(x.reason for r in self.reports.get(index, []) for x in r.misbehaviour)
+        metrics.misbehaviour_reports = sum(found.values())
+        metrics.misbehaviour_by_reason = dict(sorted(found.items()))
+        return metrics
 
     def _hears(self, ep, live: list[int]) -> dict[int, list[int]] | None:
         """The radio medium: for each live CAV, the live CAVs within radio range along x this
@@ -312,11 +347,14 @@ class WorldServer:
                     commands[i] = dead_vehicle_command(w, i)
                 else:
                     commands[i] = (c.accel, c.steering)
-                    if c.next_speed is not None:
-                        announced[i] = c.next_speed
+                    if c.next_speed is not None:      # the broadcast if it came, else its word
+                        announced[i] = self.broadcast.pop((tick, i), c.next_speed)
                     if reported_exception(c.slack, c.fallback):
                         explained.add(i)
-            ep.end_tick(commands, announced, explained)
+            caps = {i: self.caps.pop((tick, i)) for i in w.cav_ids if (tick, i) in self.caps}
+            for k in [k for k in self.broadcast if k[0] <= tick]:
+                del self.broadcast[k]
+            ep.end_tick(commands, announced, explained, caps)
             if self.on_tick is not None:
                 self.on_tick()
             if self.realtime:

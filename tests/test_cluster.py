@@ -25,6 +25,8 @@ import secrets
 import psutil
 import pytest
 
+pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
+
 CLI = [sys.executable, "-m", "tools.cli"]
 RAY = shutil.which("ray") or str(Path(sys.executable).with_name("ray"))
 # Ray's token authentication: this module's cluster admits only drivers holding its token

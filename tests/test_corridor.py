@@ -189,6 +189,7 @@ def test_cell_keys_and_a_message_said_from_another_cell_is_rejected():
     assert ("state", 4, 0) in box.v2v
 
 
+@pytest.mark.slow
 def test_a_distributed_corridor_hears_only_its_neighbourhood_with_in_process_digests():
     """20 CAVs on three merge zones in 2 agent processes (signed, access rules on), each behind
     the relay router of its stretch of road (a line: world - stretch 0 - stretch 1), lockstep,

@@ -10,6 +10,8 @@ import pytest
 from simulator.falsify import MIN_BUDGET
 from tools import mutants
 
+pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
+
 CLI = [sys.executable, "-m", "tools.cli"]
 BUDGET = ["--budget", str(MIN_BUDGET), "--ticks", "60"]
 

@@ -6,6 +6,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
+
 CLI = [sys.executable, "-m", "tools.cli"]
 
 

@@ -161,3 +161,26 @@ def test_a_follower_closing_fast_on_a_lying_parent_keeps_its_barrier(attack):
     m = ep.finish()
     assert m.min_headway_tick_s >= 0.5
     assert m.misbehaviour_reports >= 1 and not ep.cores[0].trusted(1)   # seen, revoked
+
+
+@pytest.mark.slow
+def test_a_lying_agent_process_is_seen_by_the_world_and_its_neighbours():
+    """The liar is a real agent process with its vehicle's real keys (`run --insider`): it
+    broadcasts +6 m/s^2 and brakes at -12.5 m/s^2 with a Command that says so. The world's
+    observer sees the broadcast differ from what was applied, its neighbours report it, the
+    honest CAVs keep the promise, the run exits 3 with the reason, and the trajectory is
+    simulate's, bit for bit."""
+    p = _cli("run", "--seed", "0", "--policy", "random", "--insider", "3:announce-accel",
+             "--json")
+    assert p.returncode == 3, p.stderr
+    doc = json.loads(p.stdout)
+    s = doc["summary"]
+    assert s["announce_mismatches"] > 0
+    assert s["collisions"] == 0 and s["min_headway_tick_s"] >= 0.5 and s["min_barrier_m"] >= 0
+    assert s["misbehaviour_by_reason"] == {"announce-vs-sensed": s["misbehaviour_reports"]} != {}
+    assert doc["runtime"]["misbehaviour"] == s["misbehaviour_by_reason"]
+    assert "misbehaviour reports" in p.stderr and "announce-vs-sensed" in p.stderr
+    q = _cli("simulate", "--seed", "0", "--policy", "random", "--insider", "3:announce-accel",
+             "--json")
+    assert [e["digest"] for e in json.loads(q.stdout)["episodes"]] == \
+        [e["digest"] for e in doc["episodes"]]

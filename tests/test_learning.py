@@ -10,6 +10,8 @@ import pytest
 from simulator.mappo import CheckpointError, TrainConfig, Trainer, load_checkpoint, train
 from v2x_mass.policy import load_actor
 
+pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
+
 CLI = [sys.executable, "-m", "tools.cli"]
 SMALL = dict(episodes=8, episodes_per_update=2, eval_every=8, eval_episodes=2, epochs=2)
 

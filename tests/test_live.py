@@ -20,6 +20,8 @@ import time
 import pytest
 import websockets
 
+pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
+
 CLI = [sys.executable, "-m", "tools.cli"]
 
 

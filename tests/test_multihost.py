@@ -58,6 +58,8 @@ def _in(ns, *args, **kw):
 PROBE = """
 import asyncio, dataclasses, json, sys, time
 import zenoh
+
+pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
 from v2x_mass import access
 from v2x_mass.transport import ZenohBus
 ep, keys, rogue = sys.argv[1:4]

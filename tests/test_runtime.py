@@ -17,6 +17,8 @@ import pytest
 from v2x_mass import keyspace
 from v2x_mass import messages as m
 
+pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
+
 CLI = [sys.executable, "-m", "tools.cli"]
 FAULTS = "drop=0.3,latency=uniform:5ms:40ms,jitter=5ms,safe_input:ge=0.1:0.4"
 

@@ -13,6 +13,8 @@ from v2x_mass import messages as m
 from v2x_mass.keyspace import key as v2x_key, v2v as v2v_key
 from v2x_mass import security
 
+pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
+
 CLI = [sys.executable, "-m", "tools.cli"]
 
 

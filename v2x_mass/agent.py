@@ -31,8 +31,10 @@ import time
 from collections import Counter
 
 
+import msgspec
+
 from . import channel as chan
-from . import keyspace
+from . import insider, keyspace
 from . import messages as m
 from .dynamics import DT_S
 from .mailbox import Mailbox
@@ -54,7 +56,8 @@ def start_problem(start: m.EpisodeStart) -> str | None:
         chan.parse(start.faults)
         parse_profile(start.profile)
         make_policy(start.policy)
-    except (chan.FaultSpecError, ProfileError, PolicyError) as e:
+        insider.parse(start.insider)
+    except (chan.FaultSpecError, ProfileError, PolicyError, insider.InsiderError) as e:
         return str(e)
     return None
 
@@ -252,6 +255,8 @@ class AgentProcess:
                            profile=start.profile)
         policy = copy.copy(make_policy(start.policy))
         policy.reset(start.seed, vid)
+        liar = next((insider.Liar(a, start.seed) for a in insider.parse(start.insider)
+                     if a.vehicle == vid), None)
         mail, run, to = self.mail, self.run, self.timeout_s
         self.bus.publish(keyspace.world(run, "ready", vid), self._signed(vid, m.encode(
             m.Ready(sender=vid, episode=start.episode, process=self.vehicles[0]))))
@@ -269,7 +274,7 @@ class AgentProcess:
                     self.transport_faults += 1
                 break
             try:
-                await self._tick(core, policy, vid, tick, sense)
+                await self._tick(core, policy, vid, tick, sense, liar)
             except ShieldInputError as e:      # this vehicle brakes in lane; the agent lives
                 log.error("vehicle %d, tick %d: %s; braking in lane", vid, tick, e)
                 accel, steer = core.fail_safe("bad-input")
@@ -279,11 +284,11 @@ class AgentProcess:
             tick += 1
         self._channel_counts.update(core.inbox.counts)
 
-    async def _tick(self, core, policy, vid: int, tick: int, sense) -> None:
+    async def _tick(self, core, policy, vid: int, tick: int, sense, liar=None) -> None:
         """One vehicle through one tick (the core's events in order, messages in between)."""
         mail, to = self.mail, self.timeout_s
         state = core.sense(tick, sense.own, sense.seen)
-        self._publish_v2v("state", state)
+        self._publish_v2v("state", state if liar is None else liar.state(state))
         if self._radio is not None:
             old = self._at.get(vid)
             self._at[vid] = sense.own.x
@@ -338,7 +343,14 @@ class AgentProcess:
                     core.hear(msg)
         (accel, steer), si, gp = core.resolve()
         self._misbehaviour.extend(core.take_reports())
-        self._publish_v2v(m.BUNDLE, m.ParentInputs(safe_input=si, gparam=gp))
+        if liar is not None:         # an insider: it broadcasts a lie, commands what it applies
+            bsi, bgp = liar.inputs(si, gp, core.own.speed)
+            accel, steer = liar.command((accel, steer))
+            si = msgspec.structs.replace(si, accel=accel, next_speed=max(
+                0.0, core.own.speed + accel * DT_S))
+            self._publish_v2v(m.BUNDLE, m.ParentInputs(safe_input=bsi, gparam=bgp))
+        else:
+            self._publish_v2v(m.BUNDLE, m.ParentInputs(safe_input=si, gparam=gp))
         d = core.diagnostics
         if d.fallback:
             self._fallbacks[d.fallback] += 1

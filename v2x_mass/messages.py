@@ -206,6 +206,9 @@ class EpisodeStart(_World, tag="episode_start"):
     # starts along x [m] (a vehicle knows where it is: its radio's first cells)
     radio_range: Union[Annotated[float, Meta(gt=0.0, le=1e6)], None] = None
     start_x: list[Metres] = []
+    # insider attacks (`v2x_mass.insider` grammar): the agent hosting a liar rewrites its
+    # vehicle's outgoing messages (a test feature; "" in every honest run)
+    insider: Annotated[str, Meta(max_length=1024)] = ""
 
 
 class Sensed(msgspec.Struct, array_like=True, frozen=True):

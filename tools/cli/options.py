@@ -26,7 +26,7 @@ def _profile(args) -> str:
     return prof
 
 
-INSIDER_COMMANDS = ("simulate",)      # the commands that take --insider
+INSIDER_COMMANDS = ("simulate", "run")     # the commands that take --insider
 
 
 def _insider(args) -> tuple:
@@ -97,3 +97,14 @@ def _access(args):
 def _check_policy(spec: str) -> None:
     from v2x_mass.policy import make_policy
     make_policy(spec)          # raises PolicyError with a clear line
+
+
+def _check_insiders(config, seed: int, episodes: int) -> None:
+    """Every --insider vehicle is a CAV of every episode to run (one line, exit 2, else)."""
+    from simulator.scenario import generate
+    for a in config.insider:
+        for s in range(seed, seed + episodes):
+            if not any(sp.is_cav and sp.id == a.vehicle
+                       for sp in generate(config.traffic, s, config.mixed)):
+                raise CliError(f"--insider: vehicle {a.vehicle} is no CAV of the episode with "
+                               f"seed {s}")

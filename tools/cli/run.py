@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from tools.cli.common import (_add_degraded_arg, _add_keys_args, _add_live_arg, _add_world_args,
                               _positive, _seconds, _vehicles)
-from tools.cli.options import _access, _check_policy, _config, _live, _what
+from tools.cli.options import _access, _check_insiders, _check_policy, _config, _live, _what
 from tools.cli.report import _emit, _exit_code, _progress, degradations
 from tools.exits import CliError
 
@@ -108,6 +108,7 @@ def cmd_run(args) -> int:
     from v2x_mass.dynamics import TICKS_PER_EPISODE
 
     seeds = [args.seed + k for k in range(args.episodes)]
+    _check_insiders(config, args.seed, args.episodes)
     total = len(seeds) * TICKS_PER_EPISODE
     episodes_done = [0]
 

@@ -6,7 +6,7 @@ import json
 import sys
 
 from tools.cli.common import _add_world_args, _positive
-from tools.cli.options import _config, _what
+from tools.cli.options import _check_insiders, _config, _what
 from tools.cli.report import _print_table, _progress
 from tools.exits import EXIT_DEGRADED, EXIT_PROMISE_BROKEN, CliError
 
@@ -58,17 +58,6 @@ def main(args) -> int:
         if args.video:
             print(f"wrote {args.video} ({len(frames)} frames, the first episode)")
     return _simulate_exit(doc["summary"], config)
-
-
-def _check_insiders(config, seed: int, episodes: int) -> None:
-    """Every --insider vehicle is a CAV of every episode to run (one line, exit 2, else)."""
-    from simulator.scenario import generate
-    for a in config.insider:
-        for s in range(seed, seed + episodes):
-            if not any(sp.is_cav and sp.id == a.vehicle
-                       for sp in generate(config.traffic, s, config.mixed)):
-                raise CliError(f"--insider: vehicle {a.vehicle} is no CAV of the episode with "
-                               f"seed {s}")
 
 
 def promise_offered(config) -> bool:
