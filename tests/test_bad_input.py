@@ -134,3 +134,40 @@ def test_tls_endpoints_without_the_runs_certificates_are_one_line(tmp_path):
     (keys / "tls-world.pem").unlink()
     _one_line_exit_2(_run("world", "--run", "r", "--listen", "tls/127.0.0.1:9", "--vehicles", "0-3",
                           "--keys", str(keys)), "TLS certificates for the world's router")
+
+
+# -- what a newcomer hit (issue #28) ----------------------------------------------------------
+
+@pytest.mark.parametrize("args, needle", [
+    (["simulate", "--video", "x.txt"], "must end in .mp4 or .gif"),
+    (["simulate", "--video", "/nonexistent/dir/x.mp4"], "no folder /nonexistent/dir"),
+    (["simulate", "--episodes", "100000000000000000000"], "at most 10,000,000"),
+])
+def test_a_bad_simulate_is_refused_before_it_runs(args, needle):
+    t0 = time.monotonic()
+    _one_line_exit_2(_run(*args), needle)
+    assert time.monotonic() - t0 < 10          # before any episode (one takes ~1-2 s)
+
+
+def test_live_on_a_busy_port_is_one_line():
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        _one_line_exit_2(_run("run", "--live", f"127.0.0.1:{port}"), "cannot serve there")
+
+
+def test_the_table_over_one_seed_says_it_has_no_standard_error():
+    """One training seed: no SE to print (not '(0.00)'), and the paired table says why it is
+    empty."""
+    from tools import table
+    row = {"controller": "marl-mass", "paper_row": "MARL-MASS", "seeds": [0],
+           "min_headway_s": 1.0, "min_headway_s_se": 0.0, "mean_speed_mps": 25.0,
+           "mean_speed_mps_se": 0.0, "merge_percent": 99.0, "merge_percent_se": 0.0,
+           "collisions": 0, "per_seed": {0: {"mean_speed_mps": 25.0, "merge_percent": 99.0}},
+           "paper": {"min_headway_s": 1.0, "mean_speed_mps": 25.0, "merge_percent": 99.0}}
+    doc = {"rows": [row]}
+    text = table.markdown(doc)
+    assert "(n/a)" in text and "(0.00)" not in text
+    assert table.markdown_pairs(doc).startswith("(none:")

@@ -9,6 +9,8 @@ import time
 
 import pytest
 
+pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
+
 CLI = [sys.executable, "-m", "tools.cli"]
 NS = ("v2xmassA", "v2xmassB")
 ADDR = ("10.231.77.1", "10.231.77.2")     # the test's own hosts, inside its own namespaces
@@ -58,8 +60,6 @@ def _in(ns, *args, **kw):
 PROBE = """
 import asyncio, dataclasses, json, sys, time
 import zenoh
-
-pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
 from v2x_mass import access
 from v2x_mass.transport import ZenohBus
 ep, keys, rogue = sys.argv[1:4]

@@ -61,6 +61,15 @@ def test_truncated_recording_is_read_up_to_its_last_chunk(recordings, tmp_path):
     doc = json.loads(_run(["inspect", str(cut), "--json"]).stdout)
     full = json.loads(_run(["inspect", str(recordings["clean"]), "--json"]).stdout)
     assert not doc["complete"] and 0 < doc["messages"] < full["messages"]
+    # what needs the whole recording says so in one line and exits 2 (it reported a
+    # difference, or exported part of it silently)
+    for args in (["replay", "--verify", str(cut)], ["diff", str(cut), str(recordings["clean"])],
+                 ["export", str(cut), str(tmp_path / "out.mcap")],
+                 ["replay", str(cut), "--connect", "tcp/127.0.0.1:9"]):
+        p = _run(args)
+        assert p.returncode == 2 and "truncated or corrupt" in p.stderr, (args, p.stderr)
+        assert len(p.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "out.mcap").exists()
 
 
 def test_foreign_and_other_schema_files_fail_clearly(tmp_path, recordings):

@@ -284,6 +284,65 @@ def _spawned(parent: subprocess.Popen) -> list:
             if c.ppid() != parent.pid]
 
 
+def test_idle_connections_do_not_keep_the_agents_out():
+    """An outsider holds 1,000 idle TCP connections open on the world's router port (no
+    handshake, ever): a session of the run still opens at once (with Zenoh's defaults, 100
+    links in handshake at most and 10 s before an idle one is dropped, it waited 10 s, and a
+    steady flood kept the agents out; `transport.zenoh_config`), and the agents join and run
+    the episode to its end."""
+    from v2x_mass.transport import ZenohBus
+    port = _free_port()
+    world = subprocess.Popen(CLI + ["world", "--run", "dos", "--listen", f"tcp/127.0.0.1:{port}",
+                                    "--vehicles", "0-8", "--seed", "3", "--json", "--timeout",
+                                    "3", "--insecure"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    idle = []
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                time.sleep(0.2)
+        for _ in range(1000):
+            idle.append(socket.create_connection(("127.0.0.1", port), timeout=5))
+        time.sleep(0.5)                                 # they are all pending at the router
+
+        async def session_s() -> float:
+            t0 = time.monotonic()
+            bus = await ZenohBus.open(connect=[f"tcp/127.0.0.1:{port}"], mode="client")
+            bus.close()
+            return time.monotonic() - t0
+        opened_s = asyncio.run(session_s())
+        assert opened_s < 3.0, f"a session took {opened_s:.1f} s to open"
+        agents = [subprocess.Popen(CLI + ["spawn", "--run", "dos", "--connect",
+                                          f"tcp/127.0.0.1:{port}", "--vehicles", "0-8",
+                                          "--timeout", "3", "--insecure"],
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)]
+        doc = _finish(world, agents)
+        assert doc["summary"]["episodes"] == 1
+    finally:
+        for c in idle:
+            c.close()
+        if world.poll() is None:
+            world.kill()
+
+
+def test_ctrl_c_of_a_run_says_so_once():
+    """SIGINT (a terminal's Ctrl-C) at start-up and mid-run: exit 130 and one line, whatever
+    the agent processes it stops (each said 'terminated'; 1 in 7 an asyncio traceback)."""
+    for delay in (1.0, 4.0, 6.0):
+        p = subprocess.Popen(CLI + ["run", "--episodes", "2"], stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True,
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        time.sleep(delay)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+        said = [ln for ln in err.splitlines() if "run ticks" not in ln]
+        assert p.returncode == 130 and said == ["v2x-mass: interrupted"], (delay, said)
+
+
 def test_failures_are_reported_as_failures():
     """A SIGKILLed agent of `run` makes a degraded run (exit 3, the agent named); SIGTERM of
     `run` is handled like Ctrl-C (exit 143, children reaped, temporary keys removed); the loss of
@@ -315,6 +374,8 @@ def test_failures_are_reported_as_failures():
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=30)
     assert p.returncode == 143 and err.strip().splitlines()[-1] == "v2x-mass: terminated"
+    said = [ln for ln in err.splitlines() if "run ticks" not in ln]
+    assert said == ["v2x-mass: terminated"], said      # once: not once per agent process
     assert len(agents) >= 9 and not [a for a in agents if a.is_running()]
     assert _children_gone(before)
     assert set(glob.glob(f"{tempfile.gettempdir()}/v2x-mass-keys-*")) == keys_before

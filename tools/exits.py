@@ -39,16 +39,19 @@ def _on_sigterm(signum, frame):
     raise Terminated()
 
 
-def guarded(main) -> int:
+def guarded(main, announce_signals: bool = True) -> int:
     """Run `main()` (returning an exit code) with SIGTERM turned into `Terminated`, and every
-    project error turned into its one line and exit code."""
+    project error turned into its one line and exit code. `announce_signals=False`: an
+    interruption exits with its code silently (a run's own agent processes: the run that
+    stopped them says it, once)."""
     if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
         signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return main()
     except KeyboardInterrupt as e:
         term = isinstance(e, Terminated)
-        print(f"v2x-mass: {'terminated' if term else 'interrupted'}", file=sys.stderr)
+        if announce_signals:
+            print(f"v2x-mass: {'terminated' if term else 'interrupted'}", file=sys.stderr)
         return EXIT_TERMINATED if term else EXIT_INTERRUPTED
     except ConnectionError as e:
         from v2x_mass.agent import WorldLost

@@ -28,12 +28,17 @@ from typing import Union
 
 from v2x_mass import keyspace, messages as m, roadmap, topology
 from v2x_mass.dynamics import DT_S
+from v2x_mass.errors import UserError
 
 DEFAULT_PORT = 8765
 CONTROL = Union[m.EpisodeStart, m.EpisodeEnd, m.Shutdown]    # what world/control carries
 COLOURS = {"main": (0.16, 0.47, 0.85), "ramp": (0.95, 0.55, 0.1), "hdv": (0.6, 0.6, 0.6),
            "obstacle": (0.1, 0.1, 0.1), "crashed": (0.85, 0.1, 0.1),
            "arrow": (0.1, 0.7, 0.3)}
+
+
+class LiveError(UserError, RuntimeError):
+    """The live view could not be served (a busy port, a bad host)."""
 
 
 class LiveView:
@@ -44,7 +49,10 @@ class LiveView:
         from foxglove.channels import SceneUpdateChannel
 
         self._fg = foxglove
-        self.server = foxglove.start_server(name="v2x-mass", host=host, port=port)
+        try:
+            self.server = foxglove.start_server(name="v2x-mass", host=host, port=port)
+        except Exception as e:      # noqa: BLE001 - the SDK's FoxgloveError: say it in a line
+            raise LiveError(f"live view on {host}:{port}: {e}") from None
         self.port = self.server.port
         self.scene = SceneUpdateChannel("/scene")
         self._lock = threading.Lock()

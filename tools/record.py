@@ -172,6 +172,18 @@ def read(path: str | Path):
     return meta, out, complete, problem
 
 
+def read_whole(path: str | Path, use: str):
+    """`read`, for a use whose result would be wrong on part of a recording (`use`: what it was
+    for): a truncated or corrupt file raises RecordingError (one line, exit 2) naming the
+    problem and how much is readable (`inspect` reads and reports that part)."""
+    meta, records, complete, problem = read(path)
+    if not complete:
+        raise RecordingError(f"{path} is truncated or corrupt ({problem}); {len(records)} "
+                             f"messages before it are readable (v2x-mass inspect), but not "
+                             f"enough to {use}")
+    return meta, records
+
+
 def v2v_messages(records) -> dict[tuple[int, str, int, int], bytes]:
     """{(episode, key tail, tick, seq): bytes} of the V2V messages of a recording."""
     out = {}
@@ -260,7 +272,8 @@ def first_divergence(a: dict, b: dict, name_a: str, name_b: str) -> dict | None:
 
 def diff(path_a: str | Path, path_b: str | Path) -> dict:
     """First divergent V2V message of two recordings, and the mean State speed delta."""
-    a, b = v2v_messages(read(path_a)[1]), v2v_messages(read(path_b)[1])
+    a = v2v_messages(read_whole(path_a, "diff it")[1])
+    b = v2v_messages(read_whole(path_b, "diff it")[1])
 
     def speed(msgs):
         v = [m.decode(d).speed for k, d in msgs.items() if k[1].endswith("state")]
@@ -272,7 +285,8 @@ def diff(path_a: str | Path, path_b: str | Path) -> dict:
 
 def verify(path: str | Path) -> dict:
     """Re-simulate from the recorded settings; compare every V2V message bit for bit."""
-    meta, records, complete, _ = read(path)
+    meta, records = read_whole(path, "verify it")
+    complete = True
     if "run" not in meta:
         raise RecordingError(f"{path}: no run metadata to re-simulate from")
     rec = v2v_messages(records)
@@ -314,7 +328,7 @@ def export_json(src: str | Path, dst: str | Path) -> int:
     `jsonschema`; it does not decode msgpack). Undecodable samples are left out."""
     from mcap.writer import CompressionType, Writer
 
-    meta, records, _, _ = read(src)
+    meta, records = read_whole(src, "export it whole")
     n = 0
     with Path(dst).open("wb") as fh:
         w = Writer(fh, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)

@@ -312,7 +312,7 @@ def _forked_agent(job: tuple, env: dict, cwd: str) -> None:
     os.chdir(cwd)
     os.environ.clear()
     os.environ.update(env)
-    sys.exit(guarded(lambda: agent_process(*job)))
+    sys.exit(guarded(lambda: agent_process(*job), announce_signals=False))
 
 
 class AgentProc:

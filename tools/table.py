@@ -118,17 +118,27 @@ def paired(doc: dict) -> list[dict]:
     return out
 
 
+def _se(v: float, n: int) -> str:
+    """A standard error as the tables print it: 'n/a' over one seed (there is none)."""
+    return f"{v:.2f}" if n > 1 else "n/a"
+
+
 def markdown_pairs(doc: dict) -> str:
+    pairs = paired(doc)
+    if not pairs:
+        return ("(none: the paired differences need two controllers of the paper's claims "
+                "trained on the same seeds)")
     lines = ["| claim | seeds | speed difference m/s | merging difference % | holds |",
              "|---|---|---|---|---|"]
     names = {n: controllers.get(n).paper_row for n in controllers.CONTROLLERS}
-    for d in paired(doc):
+    for d in pairs:
         holds = ("both" if d["mean_speed_mps_holds"] and d["merge_percent_holds"] else
                  "speed" if d["mean_speed_mps_holds"] else
                  "merging" if d["merge_percent_holds"] else "no")
-        lines.append(f"| {names[d['better']]} > {names[d['worse']]} | {len(d['seeds'])} | "
-                     f"{d['mean_speed_mps']:+.2f} ({d['mean_speed_mps_se']:.2f}) | "
-                     f"{d['merge_percent']:+.2f} ({d['merge_percent_se']:.2f}) | {holds} |")
+        n = len(d["seeds"])
+        lines.append(f"| {names[d['better']]} > {names[d['worse']]} | {n} | "
+                     f"{d['mean_speed_mps']:+.2f} ({_se(d['mean_speed_mps_se'], n)}) | "
+                     f"{d['merge_percent']:+.2f} ({_se(d['merge_percent_se'], n)}) | {holds} |")
     return "\n".join(lines)
 
 
@@ -136,11 +146,12 @@ def markdown(doc: dict) -> str:
     lines = ["| controller | seeds | min headway s | speed m/s | merging % | collisions | "
              "paper: headway / speed / merging |", "|---|---|---|---|---|---|---|"]
     for r in doc["rows"]:
-        p = r["paper"]
+        p, n = r["paper"], len(r["seeds"])
         lines.append(
-            f"| {r['paper_row']} | {len(r['seeds'])} | {r['min_headway_s']:.2f} "
-            f"({r['min_headway_s_se']:.2f}) | {r['mean_speed_mps']:.2f} ({r['mean_speed_mps_se']:.2f})"
-            f" | {r['merge_percent']:.2f} ({r['merge_percent_se']:.2f}) | {r['collisions']} | "
+            f"| {r['paper_row']} | {n} | {r['min_headway_s']:.2f} "
+            f"({_se(r['min_headway_s_se'], n)}) | {r['mean_speed_mps']:.2f} "
+            f"({_se(r['mean_speed_mps_se'], n)}) | {r['merge_percent']:.2f} "
+            f"({_se(r['merge_percent_se'], n)}) | {r['collisions']} | "
             f"{p['min_headway_s']:.2f} / {p['mean_speed_mps']:.2f} / {p['merge_percent']:.2f} |")
     return "\n".join(lines)
 

@@ -70,6 +70,10 @@ def _session_error(mode: str, listen, connect, error, waited_s: float,
     return f"cannot open a Zenoh {mode} session on {', '.join(listen) or '(no endpoint)'}: {why}"
 
 
+ACCEPT_PENDING = 4096         # links a listening session keeps in handshake at once
+ACCEPT_TIMEOUT_MS = 2000      # [ms] a link that has not finished its handshake by then is dropped
+
+
 def zenoh_config(listen=(), connect=(), mode: str = "peer", identity=None, access=None):
     """A session's configuration; `identity` (`access.Identity`): the credentials it presents;
     `access` (`access.Access`): a router's dictionary and the run's access rules."""
@@ -90,6 +94,14 @@ def zenoh_config(listen=(), connect=(), mode: str = "peer", identity=None, acces
     c.insert_json5("scouting/gossip/enabled", "true")
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        # idle TCP connections must not starve the handshakes of the run's own identities:
+        # Zenoh keeps at most `accept_pending` links in handshake (default 100), each until it
+        # completes or `accept_timeout` ends it (default 10 s), so 400 idle connections held
+        # open kept every agent out (issue #27). Room for 4,096 pending links, and 2 s to
+        # finish a handshake (a loopback one takes ~3 ms; across hosts, a few round trips)
+        c.insert_json5("transport/unicast/accept_pending", str(ACCEPT_PENDING))
+        c.insert_json5("transport/unicast/accept_timeout", str(ACCEPT_TIMEOUT_MS))
     zenoh_auth(c, identity, access, listen, connect)
     return c
 

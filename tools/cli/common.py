@@ -14,6 +14,9 @@ class _Parser(argparse.ArgumentParser):
         raise CliError(f"{command}: {message}" if command else message)
 
 
+MAX_COUNT = 10_000_000       # episodes, workers, calls...: more is a typo, not a run
+
+
 def _positive(text: str) -> int:
     try:
         v = int(text)
@@ -21,6 +24,8 @@ def _positive(text: str) -> int:
         raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
     if v <= 0:
         raise argparse.ArgumentTypeError(f"must be positive, got {v}")
+    if v > MAX_COUNT:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_COUNT:,}, got {v:,}")
     return v
 
 

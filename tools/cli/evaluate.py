@@ -105,10 +105,11 @@ def cmd_table(args) -> int:
     from tools import table
     from v2x_mass.policy import BUNDLED_DIR
 
+    plots = []
     if args.runs:
         actors = table.find_actors(Path(args.runs), args.checkpoint)
         if actors:
-            table.plot_over_seeds(Path(args.runs))
+            plots = table.plot_over_seeds(Path(args.runs))
     else:
         actors = []
         for p in sorted(BUNDLED_DIR.glob("*.npz")):
@@ -124,9 +125,11 @@ def cmd_table(args) -> int:
                                 _profile(args), args.cluster, greedy=not args.sample)
     except cluster.ClusterError as e:
         raise CliError(str(e)) from None
+    doc["files"] = [str(p) for p in plots]
     print(json.dumps(doc) if args.json else
           table.markdown(doc) + "\n\npaired by training seed (better - worse, SE):\n"
-          + table.markdown_pairs(doc))
+          + table.markdown_pairs(doc)
+          + "".join(f"\nwrote {p}" for p in plots))
     return 0
 
 

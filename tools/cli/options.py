@@ -9,11 +9,21 @@ from tools.exits import CliError
 def _live(args) -> tuple[str, int] | None:
     if getattr(args, "live", None) is None:
         return None
+    import socket
+
     from tools.live import parse_live
     try:
-        return parse_live(args.live)
+        host, port = parse_live(args.live)
     except ValueError as e:
         raise CliError(str(e)) from None
+    with socket.socket() as s:       # a busy port is one line now, not a traceback mid-run
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)    # as a server binds
+        try:
+            s.bind((host, port))
+        except OSError as e:
+            raise CliError(f"--live {host}:{port}: cannot serve there ({e.strerror or e})") \
+                from None
+    return host, port
 
 
 def _profile(args) -> str:

@@ -97,10 +97,10 @@ def cmd_replay(args) -> int:
         return 0 if result["identical"] else 1
     if not args.listen and not args.connect:
         raise CliError("replay needs --listen ENDPOINT or --connect ENDPOINT (or --verify)")
-    _, records, complete, _ = record.read(args.file)
+    _, records = record.read_whole(args.file, "replay it")
     n = asyncio.run(rt.replay_main(records, args.listen, args.connect, args.rate, args.t_from,
                                    args.t_to, args.only))
-    print(json.dumps({"published": n, "complete": complete}) if args.json else f"published {n} messages")
+    print(json.dumps({"published": n, "complete": True}) if args.json else f"published {n} messages")
     return 0
 
 

@@ -30,6 +30,7 @@ def main(args) -> int:
 
     config = _config(args)
     _check_insiders(config, args.seed, args.episodes)
+    _check_video(args.video)
     policy = make_policy(args.policy)
     episodes = []
     frames: list = []
@@ -58,6 +59,22 @@ def main(args) -> int:
         if args.video:
             print(f"wrote {args.video} ({len(frames)} frames, the first episode)")
     return _simulate_exit(doc["summary"], config)
+
+
+VIDEO_SUFFIXES = (".mp4", ".gif")      # what `simulator.render.write_video` writes
+
+
+def _check_video(path: str | None) -> None:
+    """--video FILE: a format we write, in a folder that exists (one line, exit 2, before the
+    episodes run)."""
+    if path is None:
+        return
+    from pathlib import Path
+    p = Path(path)
+    if p.suffix.lower() not in VIDEO_SUFFIXES:
+        raise CliError(f"--video {path}: the file must end in {' or '.join(VIDEO_SUFFIXES)}")
+    if not p.parent.is_dir():
+        raise CliError(f"--video {path}: no folder {p.parent}")
 
 
 def promise_offered(config) -> bool:
