@@ -170,6 +170,8 @@ class WorldServer:
         elif isinstance(msg, m.Report):
             if hosted is not None and not set(msg.vehicles) <= set(hosted):
                 return self.mail.reject("not-hosted", key)
+            if not self.index - 1 <= msg.episode <= self.index:    # bounded: this run's last two
+                return self.mail.reject("report-episode", key)
             if any(r.sender == msg.sender for r in self.reports.get(msg.episode, [])):
                 return self.mail.reject("duplicate-report", key)
         if env is not None:

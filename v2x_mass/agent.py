@@ -93,6 +93,7 @@ class AgentProcess:
         self._channel_counts: Counter = Counter()
         self._fallbacks: Counter = Counter()
         self._misbehaviour: list = []     # this episode's MisbehaviourReports (its vehicles')
+        self._silent: set[int] = set()    # senders whose messages timed out this episode
         self._outbox: dict[int, list[m.Command]] = {}     # tick -> resolved commands
         self._cells: dict[object, list] = {}      # road cell ("*": all) -> its subscribers
         self._radio: float | None = None          # this episode's radio range [m]
@@ -126,6 +127,7 @@ class AgentProcess:
                 return
             if isinstance(msg, m.EpisodeStart):
                 self._channel_counts, self._fallbacks, self._load = Counter(), Counter(), Counter()
+                self._silent = set()
                 self._outbox.clear()
                 ours = [v for v in self.vehicles if v in msg.cavs]
                 self._radio = msg.radio_range
@@ -297,7 +299,8 @@ class AgentProcess:
         live = set(sense.live)          # a CAV without a live agent sends nothing
         if sense.hears is not None:     # the radio's reach: only these States will come
             live &= set(sense.hears) | {vid}
-        others = [j for j in sense.live if j != vid and j in live]
+        silent = self._silent            # timed out once this episode: treated as dead
+        others = [j for j in sense.live if j != vid and j in live and j not in silent]
         load = self._load
         load["vehicle_ticks"] += 1
         realtime = sense.deadline_unix > 0.0
@@ -307,7 +310,9 @@ class AgentProcess:
             self.transport_faults += 1
             missing = [j for j in others if ("state", j, tick) not in mail.v2v
                        and j not in mail.dead]
-            log.error("vehicle %d: State of tick %d missing from %s", vid, tick, missing)
+            silent.update(missing)       # (the design's rule: a sender that timed out is dead)
+            log.error("vehicle %d: State of tick %d missing from %s; not waited for again "
+                      "this episode", vid, tick, missing)
         if realtime:
             for st, arrival in await self._realtime_usable(core.inbox, "state", others, tick,
                                                            sense):
@@ -327,10 +332,14 @@ class AgentProcess:
         parents = core.prepare()
         wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
         if parents and not await mail.wait_messages(
-                [(kind, p, tick) for p in parents if p in live for kind in m.PARENT_KINDS],
-                wait_s) and not realtime:
+                [(kind, p, tick) for p in parents if p in live and p not in silent
+                 for kind in m.PARENT_KINDS], wait_s) and not realtime:
             self.transport_faults += 1
-            log.error("vehicle %d: parent inputs of tick %d missing", vid, tick)
+            missing = [p for p in parents if p in live and any(
+                (kind, p, tick) not in mail.v2v for kind in m.PARENT_KINDS)]
+            silent.update(missing)
+            log.error("vehicle %d: parent inputs of tick %d missing from %s; not waited for "
+                      "again this episode", vid, tick, missing)
         for kind in m.PARENT_KINDS:
             if realtime:
                 for msg, arrival in await self._realtime_usable(core.inbox, kind, parents,

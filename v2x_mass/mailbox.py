@@ -16,7 +16,7 @@ from collections import Counter
 from . import keyspace
 from . import messages as m
 from .dynamics import TICKS_PER_EPISODE
-from .security import TICK_WINDOW
+from .security import TICK_WINDOW, WORLD, RejectedMessage
 
 log = logging.getLogger("v2x_mass.mailbox")
 
@@ -81,7 +81,6 @@ class Mailbox:
             return
         if self.verifier is None:
             return self.on_v2v(key, payload)
-        from .security import RejectedMessage
         try:
             env = self.verifier.envelope(payload)
         except RejectedMessage as e:
@@ -104,7 +103,6 @@ class Mailbox:
     def _verify(self, k: tuple, msg, env, received: float) -> bool:
         """Check a held or arriving message's certificate and signature: accepted into `v2v`
         (True) or rejected and counted (False)."""
-        from .security import RejectedMessage
         try:
             certified = self.verifier.check(env)
         except RejectedMessage as e:
@@ -185,7 +183,6 @@ class Mailbox:
         signed, checked after the cheap checks on the content (`_stale_world`)."""
         env = None
         if self.verifier is not None:
-            from .security import RejectedMessage
             try:
                 env = self.verifier.envelope(payload)
             except RejectedMessage as e:
@@ -199,7 +196,6 @@ class Mailbox:
         if reason is not None:
             return self.reject(reason, key)
         if env is not None:
-            from .security import WORLD, RejectedMessage
             try:
                 holder = self.verifier.check(env)
             except RejectedMessage as e:

@@ -204,3 +204,14 @@ def _document(parser: argparse.ArgumentParser) -> None:
             action.help += " (default: empty)" if d == "" else f" (default {d})"
         elif action.required and "required" not in action.help:
             action.help += " (required)"
+
+
+def command_group(commands: dict):
+    """(add_parser, main) of a module that hosts several commands, from {name: (the function
+    that adds its parser to `sub`, its main)}: the registry (`tools.cli.COMMANDS`) calls them."""
+    def add_parser(sub, name: str) -> None:
+        commands[name][0](sub)
+
+    def main(args) -> int:
+        return commands[args.command][1](args)
+    return add_parser, main

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from tools.cli.common import _add_awareness_args, _add_cluster_arg, _positive
+from tools.cli.common import _add_awareness_args, _add_cluster_arg, _positive, command_group
 from tools.cli.options import _awareness, _profile
 from tools.cli.report import _print_table
 from tools.exits import CliError
@@ -134,16 +134,7 @@ def cmd_table(args) -> int:
 
 
 # command -> (its parser, its main)
-_COMMANDS = {
+add_parser, main = command_group({
     "evaluate": (_add_evaluate, cmd_evaluate),
     "table": (_add_table, cmd_table),
-}
-
-
-def add_parser(sub, name: str) -> None:
-    """Add command `name`'s parser to `sub`."""
-    _COMMANDS[name][0](sub)
-
-
-def main(args) -> int:
-    return _COMMANDS[args.command][1](args)
+})

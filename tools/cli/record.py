@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from tools.cli.common import _add_keys_args
+from tools.cli.common import _add_keys_args, command_group
 from tools.exits import CliError
 
 
@@ -143,19 +143,10 @@ def cmd_export(args) -> int:
 
 
 # command -> (its parser, its main)
-_COMMANDS = {
+add_parser, main = command_group({
     "record": (_add_record, cmd_record),
     "replay": (_add_replay, cmd_replay),
     "inspect": (_add_inspect, cmd_inspect),
     "export": (_add_export, cmd_export),
     "diff": (_add_diff, cmd_diff),
-}
-
-
-def add_parser(sub, name: str) -> None:
-    """Add command `name`'s parser to `sub`."""
-    _COMMANDS[name][0](sub)
-
-
-def main(args) -> int:
-    return _COMMANDS[args.command][1](args)
+})

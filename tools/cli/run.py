@@ -3,7 +3,7 @@ several."""
 
 from __future__ import annotations
 
-from tools.cli.common import (_add_degraded_arg, _add_keys_args, _add_live_arg, _add_world_args,
+from tools.cli.common import (command_group, _add_degraded_arg, _add_keys_args, _add_live_arg, _add_world_args,
                               _positive, _seconds, _vehicles)
 from tools.cli.options import _access, _check_insiders, _check_policy, _config, _live, _what
 from tools.cli.report import _emit, _exit_code, _progress, degradations
@@ -172,18 +172,9 @@ def cmd_router(args) -> int:
 
 
 # command -> (its parser, its main)
-_COMMANDS = {
+add_parser, main = command_group({
     "run": (_add_run, cmd_run),
     "spawn": (_add_spawn, cmd_spawn),
     "world": (_add_world, cmd_world),
     "router": (_add_router, cmd_router),
-}
-
-
-def add_parser(sub, name: str) -> None:
-    """Add command `name`'s parser to `sub`."""
-    _COMMANDS[name][0](sub)
-
-
-def main(args) -> int:
-    return _COMMANDS[args.command][1](args)
+})
