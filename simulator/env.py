@@ -19,6 +19,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from v2x_mass.config import parse_faults
 from v2x_mass import channel as chan
 from v2x_mass.control import N_ACTIONS
 from v2x_mass.observation import OBS_SIZE, PERCEPTION_M
@@ -45,7 +46,7 @@ class MergeParallelEnv(ParallelEnv):
             raise ConfigError(f"sensing_range must be >= 0 m, got {sensing_range}")
         if isinstance(faults, str):
             try:
-                faults = chan.parse(faults)
+                faults = parse_faults(faults)
             except chan.FaultSpecError as e:
                 raise ConfigError(f"bad faults: {e}") from None
         self.config = EpisodeConfig(traffic=traffic, shield=shield, mixed=mixed, faults=faults,

@@ -37,7 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from v2x_mass import channel, control, insider, topology
+from v2x_mass import control, insider, topology
+from v2x_mass.config import parse_faults, parse_insider
 from v2x_mass.dynamics import TICKS_PER_DECISION, TICKS_PER_EPISODE
 from v2x_mass.observation import PERCEPTION_M
 from v2x_mass.policy import RandomPolicy
@@ -85,7 +86,7 @@ class Scenario:
             sc = cls(**d)
         except (ValueError, TypeError) as e:
             raise FalsifyError(f"not a scenario: {e}") from None
-        channel.parse(sc.faults)
+        parse_faults(sc.faults)
         if sc.insider and (len(sc.insider) != 2 or sc.insider[1] not in insider.ATTACKS):
             raise FalsifyError(f"not a scenario: insider {sc.insider!r} is not [rank, attack]")
         return sc
@@ -125,9 +126,10 @@ def run_scenario(sc: Scenario, tap=None) -> dict:
     by_rank = topology.topological_order((i, w.x[i]) for i in w.cav_ids)
     attacks = ()
     if sc.insider:
-        attacks = insider.parse(f"{by_rank[sc.insider[0] % len(by_rank)]}:{sc.insider[1]}")
+        attacks = parse_insider(
+            f"{by_rank[sc.insider[0] % len(by_rank)]}:{sc.insider[1]}")
     config = EpisodeConfig(traffic=sc.traffic, shield=sc.shield,
-                           faults=channel.parse(sc.faults), sensing_range=sc.sensing_range,
+                           faults=sc.faults, sensing_range=sc.sensing_range,
                            insider=attacks)
     ep = Episode(sc.seed, config)
     ep.tap = tap

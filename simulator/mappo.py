@@ -356,11 +356,10 @@ def evaluate_actor(actor_path: Path, shield: str, episodes: int, seed: int, gree
     the V2V fault spec `faults` with onboard sensing of `sensing_range` m and the shields of
     `profile` (`pool`: an executor to spread the episodes over; `reward`: a reward name, whose
     team reward the metrics then carry)."""
-    from v2x_mass import channel as chan
     from .runner import EpisodeConfig
 
-    config = EpisodeConfig(shield=shield, faults=chan.parse(faults), sensing_range=sensing_range,
-                           profile=profile)
+    config = EpisodeConfig(shield=shield, faults=faults, sensing_range=sensing_range,
+                           profile=profile)            # (parsed there, once)
     weights = None if reward is None else REWARDS[reward]
     jobs = [(str(actor_path), greedy, config, seed + k, weights) for k in range(episodes)]
     if pool is None:

@@ -12,18 +12,16 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-from dataclasses import dataclass
 
 import numpy as np
 
 from v2x_mass import channel as chan
+from v2x_mass.config import EpisodeConfig  # noqa: F401 - one home; re-exported here
 from v2x_mass import insider as ins
 from v2x_mass import keyspace, topology
 from v2x_mass.geometry import pairs_within_x
 from v2x_mass.dynamics import DT_S, TICKS_PER_DECISION, TICKS_PER_EPISODE
 from v2x_mass.messages import BUNDLE, ParentInputs, encode
-from v2x_mass.observation import PERCEPTION_M
-from v2x_mass.paper_shield import ProfileError, parse_profile
 from v2x_mass.vehicle import VehicleCore
 
 from .invariants import reported_exception
@@ -37,18 +35,6 @@ SHIELDS = ("none", "hss", "mass", "cs")
 
 class ConfigError(UserError, ValueError):
     """A bad run configuration (unknown shield, traffic, ...)."""
-
-
-@dataclass
-class EpisodeConfig:
-    traffic: str = "dense"
-    shield: str = "mass"
-    mixed: bool = False
-    faults: chan.FaultSpec = chan.FaultSpec()
-    sensing_range: float = PERCEPTION_M   # onboard sensor range [m]; 0: V2V-only awareness
-    profile: str = "provable"     # the shields: "provable" (the promise) or "paper[:switches]"
-                                  # (paper-time; `v2x_mass.paper_shield.parse_profile`)
-    insider: tuple = ()           # insider attacks (`v2x_mass.insider.parse`): CAVs that lie
 
 
 def radio_reach(x_m, range_m: float) -> list[list[int]]:
@@ -70,10 +56,7 @@ class Episode:
         """`invariants=False` skips the per-tick barrier invariants (training rollouts)."""
         if config.shield not in SHIELDS:
             raise ConfigError(f"unknown shield {config.shield!r}; choose one of {', '.join(SHIELDS)}")
-        try:
-            self.profile = parse_profile(config.profile)[0]
-        except ProfileError as e:
-            raise ConfigError(str(e)) from None
+        self.profile = config.profile.name
         self.config = config
         self.seed = seed
         self.world = world if world is not None else World(config.traffic, seed, config.mixed)

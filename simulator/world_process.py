@@ -237,7 +237,7 @@ class WorldServer:
         self._control(m.EpisodeStart(run=self.run, episode=index, seed=seed, cavs=list(w.cav_ids),
                                      shield=self.config.shield, faults=spec.text,
                                      sensing_range=self.config.sensing_range, policy=self.policy,
-                                     profile=self.config.profile,
+                                     profile=str(self.config.profile),
                                      radio_range=ep.channel.spec.range_m,
                                      start_x=[float(w.x[i]) for i in w.cav_ids],
                                      insider=insider.describe(self.config.insider)))

@@ -86,3 +86,33 @@ def test_no_upward_import():
 
 def test_no_import_cycle():
     assert _cycles(import_graph()) == []
+
+
+def test_run_configuration_is_parsed_in_one_place():
+    """The fault spec, the profile and insider attacks are parsed by `v2x_mass.config` alone
+    (at the edge); no other module calls their parsers (issue #28: a run's faults were parsed 3
+    times and its profile 4 times on the way to a vehicle)."""
+    parsers = {("channel", "parse"), ("chan", "parse"), ("insider", "parse"),
+               ("ins", "parse"), ("paper_shield", "parse_profile")}
+    home = {"v2x_mass/config.py", "v2x_mass/channel.py", "v2x_mass/insider.py",
+            "v2x_mass/paper_shield.py"}
+    calls = []
+    for top in LAYERS:
+        for path in (ROOT / top).rglob("*.py"):
+            rel = str(path.relative_to(ROOT))
+            if rel in home:
+                continue
+            tree = ast.parse(path.read_text(), rel)
+            imported = {a.asname or a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)
+                        and (n.module or "").endswith(("paper_shield", "channel", "insider"))
+                        for a in n.names if a.name in ("parse", "parse_profile")}
+            for n in ast.walk(tree):
+                if not isinstance(n, ast.Call):
+                    continue
+                f = n.func
+                if isinstance(f, ast.Attribute) and isinstance(f.value, ast.Name) and \
+                        (f.value.id, f.attr) in parsers:
+                    calls.append(f"{rel}:{n.lineno}")
+                elif isinstance(f, ast.Name) and f.id in imported:
+                    calls.append(f"{rel}:{n.lineno}")
+    assert calls == []

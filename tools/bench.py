@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 
+from v2x_mass.config import parse_faults
 from v2x_mass import keyspace
 from v2x_mass.observation import PERCEPTION_M
 
@@ -501,10 +502,9 @@ def bench_scale(sizes=(11, 100, 1000), faults: str = "range=300m", episodes=None
     heard per tick (mean, max) against N - 1 (what all-to-all delivers), the samples each
     process received per vehicle-tick, and its digest against the in-process run's."""
     from simulator.runner import EpisodeConfig, run_episode
-    from v2x_mass import channel
     from v2x_mass.policy import make_policy
 
-    spec = channel.parse(faults)
+    spec = parse_faults(faults)
     policy = make_policy("random")
     out: dict = {"faults": faults, "policy": "random", "shield": "mass", "sizes": {}}
     for n in sizes:

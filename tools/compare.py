@@ -15,13 +15,10 @@ from v2x_mass.observation import PERCEPTION_M
 
 
 def _episode(args) -> dict:
-    from simulator.runner import EpisodeConfig, run_episode
-    from v2x_mass import channel
+    from simulator.runner import run_episode
     from v2x_mass.policy import make_policy
 
-    shield, policy, seed, faults, sensing, traffic, profile = args
-    config = EpisodeConfig(traffic=traffic, shield=shield, faults=channel.parse(faults),
-                           sensing_range=sensing, profile=profile)
+    config, policy, seed = args           # the configuration, parsed once in `compare`
     counters: dict[str, int] = {}
 
     def count(ep):
@@ -45,12 +42,15 @@ def compare(a: str, b: str, policy: str, seeds: list[int], faults: str = "",
             sensing_range: float = PERCEPTION_M, traffic: str = "dense", workers: int = 2,
             progress=None, profile: str = "provable") -> dict:
     """Run shields `a` and `b` (of `profile`) on every seed; the paired differences b - a."""
-    jobs = [(sh, policy, s, faults, sensing_range, traffic, profile)
-            for s in seeds for sh in (a, b)]
+    from simulator.runner import EpisodeConfig
+
+    configs = {sh: EpisodeConfig(traffic=traffic, shield=sh, faults=faults,
+                                 sensing_range=sensing_range, profile=profile) for sh in (a, b)}
+    jobs = [(configs[sh], policy, s) for s in seeds for sh in (a, b)]
     results: dict[tuple[str, int], dict] = {}
     with ProcessPoolExecutor(workers) as pool:
         for job, r in zip(jobs, pool.map(_episode, jobs, chunksize=2)):
-            results[(job[0], job[2])] = r
+            results[(job[0].shield, job[2])] = r
             if progress is not None:
                 progress()
     side = {}
@@ -72,7 +72,8 @@ def compare(a: str, b: str, policy: str, seeds: list[int], faults: str = "",
                     "counters": counters}
     diff = {k: _paired([results[(a, s)][k] for s in seeds], [results[(b, s)][k] for s in seeds])
             for k in ("mean_speed_mps", "merge_percent", "min_headway_tick_s")}
-    return {"a": a, "b": b, "policy": policy, "faults": faults, "sensing_range": sensing_range,
+    return {"a": a, "b": b, "policy": policy, "faults": configs[a].faults.text,
+            "sensing_range": sensing_range,
             "profile": profile,
             "episodes": len(seeds), "seeds": [seeds[0], seeds[-1]], "shields": side,
             "paired_b_minus_a": diff}

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from simulator.metrics import standard_error
+from v2x_mass.config import parse_faults, parse_profile
 from v2x_mass.observation import PERCEPTION_M
 from v2x_mass.errors import UserError
 
@@ -50,14 +51,13 @@ def parse_grid(text: str) -> list[tuple[str, list[str]]]:
 
 
 def cells_of(axes, profile: str = "provable") -> list[dict]:
-    from v2x_mass import channel
-    from v2x_mass.paper_shield import ProfileError, parse_profile
+    from v2x_mass.paper_shield import ProfileError
     names = [a for a, _ in axes]
     cells = []
     for combo in itertools.product(*(v for _, v in axes)):
         cell = dict(zip(names, combo))
         spec = ",".join(f"{k}={v}" for k, v in cell.items() if k not in SPECIAL)
-        channel.parse(spec)                       # fail early on a bad value
+        parse_faults(spec)                 # fail early on a bad value
         if "sensing" in cell:
             float(cell["sensing"])
         prof = cell.get("profile", profile)
@@ -83,11 +83,10 @@ def run_cell(job) -> dict:
     """One cell in-process: metrics with standard errors, fallback and cooperation rates."""
     cell, shield, policy_name, episodes, seed = job
     from simulator.runner import EpisodeConfig, run_episode
-    from v2x_mass import channel
     from v2x_mass.policy import make_policy
 
     config = EpisodeConfig(traffic=cell["traffic"], shield=shield,
-                           faults=channel.parse(cell["faults"]), sensing_range=cell["sensing"],
+                           faults=cell["faults"], sensing_range=cell["sensing"],
                            profile=cell.get("profile", "provable"))
     counts = {"calls": 0, "fallback": 0, "parents": 0, "coop": 0}
 

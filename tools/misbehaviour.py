@@ -20,12 +20,12 @@ FALSE_POSITIVE_FAULTS = "drop=0.3,latency=40ms"
 
 def _attacked(job) -> dict:
     from simulator.runner import Episode, EpisodeConfig
-    from v2x_mass import channel, insider
+    from v2x_mass import channel
     from v2x_mass.policy import make_policy
 
     attack, seed, liar, sensing = job
     config = EpisodeConfig("dense", "mass", False, channel.FaultSpec(), sensing, "provable",
-                           insider.parse(f"{liar}:{attack}"))
+                           f"{liar}:{attack}")
     ep = Episode(seed, config)
     pols = {}
     for i in ep.world.cav_ids:
@@ -48,12 +48,11 @@ def _attacked(job) -> dict:
 
 def _honest(job) -> dict:
     from simulator.runner import EpisodeConfig, run_episode
-    from v2x_mass import channel
     from v2x_mass.policy import make_policy
 
     seed, shield, profile = job
     m = run_episode(seed, EpisodeConfig("dense", shield, False,
-                                        channel.parse(FALSE_POSITIVE_FAULTS), 180.0, profile),
+                                        FALSE_POSITIVE_FAULTS, 180.0, profile),
                     make_policy("random"))
     return {"seed": seed, "shield": shield, "profile": profile,
             "reports": m.misbehaviour_reports, "by_reason": m.misbehaviour_by_reason}

@@ -201,7 +201,6 @@ def v2v_messages(records) -> dict[tuple[int, str, int, int], bytes]:
 def resimulate(meta: dict) -> dict[tuple[int, str, int, int], bytes]:
     """Re-run the recorded episodes in-process and collect the V2V messages every core emits."""
     from simulator.runner import Episode, EpisodeConfig
-    from v2x_mass import channel
     from v2x_mass.policy import make_policy
     import copy
 
@@ -224,7 +223,7 @@ def resimulate(meta: dict) -> dict[tuple[int, str, int, int], bytes]:
                                  "re-simulate from")
     try:
         config = EpisodeConfig(traffic=run.get("traffic", "dense"), shield=run["shield"],
-                               faults=channel.parse(run.get("faults", "")),
+                               faults=run.get("faults", ""),
                                sensing_range=float(run.get("sensing_range", PERCEPTION_M)),
                                profile=run.get("profile", "provable"))
     except ValueError as e:     # ConfigError, FaultSpecError, ProfileError, a bad number

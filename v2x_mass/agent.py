@@ -34,7 +34,7 @@ from collections import Counter
 import msgspec
 
 from . import channel as chan
-from . import insider, keyspace
+from . import config, insider, keyspace
 from . import messages as m
 from .dynamics import DT_S
 from .mailbox import Mailbox
@@ -47,19 +47,24 @@ log = logging.getLogger("v2x_mass.agent")
 
 def start_problem(start: m.EpisodeStart) -> str | None:
     """What an EpisodeStart asks that the agents cannot do, in words (None: nothing)."""
-    from .paper_shield import ProfileError, parse_profile
+    from .paper_shield import ProfileError
     from .policy import PolicyError
     from .vehicle import SHIELDS
     if start.shield not in SHIELDS:
         return f"unknown shield {start.shield!r}"
     try:
-        chan.parse(start.faults)
-        parse_profile(start.profile)
+        episode_config(start)
         make_policy(start.policy)
-        insider.parse(start.insider)
     except (chan.FaultSpecError, ProfileError, PolicyError, insider.InsiderError) as e:
         return str(e)
     return None
+
+
+def episode_config(start: m.EpisodeStart) -> config.EpisodeConfig:
+    """The run configuration an EpisodeStart carries, parsed once (this process's edge)."""
+    return config.EpisodeConfig(shield=start.shield, faults=start.faults,
+                                sensing_range=start.sensing_range, profile=start.profile,
+                                insider=start.insider)
 
 
 class WorldLost(ConnectionError):
@@ -251,14 +256,15 @@ class AgentProcess:
 
     async def drive(self, vid: int, start: m.EpisodeStart) -> None:
         """One vehicle through one episode."""
-        spec = chan.parse(start.faults)
+        cfg = episode_config(start)
+        spec = cfg.faults
         core = VehicleCore(vid, start.shield, compute_s=spec.compute,
                            inbox=chan.Inbox(chan.Channel(spec, start.seed), vid, DT_S),
-                           profile=start.profile)
+                           profile=cfg.profile)
         policy = copy.copy(make_policy(start.policy))
         policy.reset(start.seed, vid)
-        liar = next((insider.Liar(a, start.seed) for a in insider.parse(start.insider)
-                     if a.vehicle == vid), None)
+        liar = next((insider.Liar(a, start.seed) for a in cfg.insider if a.vehicle == vid),
+                    None)
         mail, run, to = self.mail, self.run, self.timeout_s
         self.bus.publish(keyspace.world(run, "ready", vid), self._signed(vid, m.encode(
             m.Ready(sender=vid, episode=start.episode, process=self.vehicles[0]))))

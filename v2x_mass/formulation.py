@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 
 from . import control, paper_shield, shield, topology
+from .config import Profile
 from .dynamics import DT_S, LENGTH_M, course_cos, slip_angle
 from .messages import Observed
 from .plan import OBSTACLE_ID, VIRTUAL_ID, Diagnostics, Plan
@@ -172,8 +173,7 @@ class Paper:
         return r.accel, steer
 
 
-def make(profile: str) -> Provable | Paper:
-    """The formulation of a profile spec ("provable", "paper[:switches]"; raises
-    `paper_shield.ProfileError`)."""
-    name, switches = paper_shield.parse_profile(profile)
-    return Provable() if name == "provable" else Paper(switches)
+def make(profile) -> Provable | Paper:
+    """The formulation of a profile (`config.Profile`; its text is parsed there)."""
+    profile = Profile(profile)
+    return Provable() if profile.name == "provable" else Paper(profile.switches)

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 from msgspec.structs import replace

@@ -8,6 +8,7 @@ import sys
 from tools.cli.common import _Parser, _add_profile_arg, _positive, _seed_list
 from tools.cli.options import _config, _profile
 from tools.exits import CliError
+from v2x_mass.config import parse_faults
 
 
 def add_parser(sub, name: str) -> None:
@@ -123,11 +124,10 @@ def main(args) -> int:
                                                file=sys.stderr, flush=True)
             if done % 20 == 0 or done == total else None)
     elif args.bench == "scale":
-        from v2x_mass import channel
         from simulator.scenario import ScenarioError, corridor_cavs
         sizes = _counts(args.sizes, "--sizes", 10 ** 6)
         try:
-            channel.parse(args.faults)
+            parse_faults(args.faults)
             for n in sizes + ((args.distributed,) if args.distributed else ()):
                 corridor_cavs(f"corridor:{n}")
         except (ValueError, ScenarioError) as e:

@@ -39,7 +39,7 @@ def main(args) -> int:
     seeds = [args.seed + k for k in range(args.episodes)]
     with _progress(2 * len(seeds), "compare", True, "episodes") as prog:
         task = prog.add_task("compare", total=2 * len(seeds))
-        doc = compare(args.a, args.b, args.policy, seeds, config.faults.text,
+        doc = compare(args.a, args.b, args.policy, seeds, config.faults,
                       config.sensing_range, workers=args.workers,
                       progress=lambda: prog.advance(task), profile=config.profile)
     if args.json:

@@ -69,7 +69,7 @@ def main(args) -> int:
         from simulator.runner import EpisodeConfig
         from v2x_mass.observation import PERCEPTION_M
         config = EpisodeConfig(traffic=r.get("traffic", "dense"), shield=shield,
-                               faults=channel.parse(r["faults"]),
+                               faults=r["faults"],
                                sensing_range=float(r.get("sensing", PERCEPTION_M)),
                                profile=r.get("profile", profile))
         seeds = [args.seed + k for k in range(args.episodes)]

@@ -4,6 +4,7 @@ when they are bad)."""
 from __future__ import annotations
 
 from tools.exits import CliError
+from v2x_mass.config import parse_faults, parse_insider, parse_profile
 
 
 def _live(args) -> tuple[str, int] | None:
@@ -27,13 +28,11 @@ def _live(args) -> tuple[str, int] | None:
 
 
 def _profile(args) -> str:
-    from v2x_mass.paper_shield import ProfileError, parse_profile
-    prof = getattr(args, "profile", "provable")
+    from v2x_mass.paper_shield import ProfileError
     try:
-        parse_profile(prof)
+        return parse_profile(getattr(args, "profile", "provable"))
     except ProfileError as e:
         raise CliError(str(e)) from None
-    return prof
 
 
 INSIDER_COMMANDS = ("simulate", "run")     # the commands that take --insider
@@ -47,7 +46,7 @@ def _insider(args) -> tuple:
         raise CliError(f"--insider is not supported by {args.command} yet "
                        f"(only by {', '.join(INSIDER_COMMANDS)})")
     try:
-        return insider.parse(text)
+        return parse_insider(text)
     except insider.InsiderError as e:
         raise CliError(str(e)) from None
 
@@ -58,7 +57,7 @@ def _awareness(args):
     from v2x_mass.observation import PERCEPTION_M
     _insider(args)          # refused by the commands that do not take it
     try:
-        faults = channel.parse(getattr(args, "faults", ""))
+        faults = parse_faults(getattr(args, "faults", ""))
     except channel.FaultSpecError as e:
         raise CliError(f"bad --faults: {e}") from None
     rng = getattr(args, "sensing_range", PERCEPTION_M)
