@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-CLI = [sys.executable, "-m", "tools.cli"]
+CLI = [sys.executable, "-m", "v2x_mass.tools.cli"]
 
 
 def _run(*args, timeout=60):
@@ -49,7 +49,7 @@ def test_a_run_folder_before_its_first_evaluation_is_one_line(tmp_path):
 
 
 def _recording(path, **metadata):
-    from tools.record import Recorder
+    from v2x_mass.tools.record import Recorder
     r = Recorder(path, metadata)
     r.close()
     return path
@@ -161,7 +161,7 @@ def test_live_on_a_busy_port_is_one_line():
 def test_the_table_over_one_seed_says_it_has_no_standard_error():
     """One training seed: no SE to print (not '(0.00)'), and the paired table says why it is
     empty."""
-    from tools import table
+    from v2x_mass.tools import table
     row = {"controller": "marl-mass", "paper_row": "MARL-MASS", "seeds": [0],
            "min_headway_s": 1.0, "min_headway_s_se": 0.0, "mean_speed_mps": 25.0,
            "mean_speed_mps_se": 0.0, "merge_percent": 99.0, "merge_percent_se": 0.0,

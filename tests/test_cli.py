@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-CLI = [sys.executable, "-m", "tools.cli"]
+CLI = [sys.executable, "-m", "v2x_mass.tools.cli"]
 
 
 def run(*args, **kw):
@@ -114,7 +114,7 @@ def test_keys_create_refuses_to_overwrite_an_authority(tmp_path):
 
 
 def test_run_problems_are_said_in_words():
-    from tools.cli import runtime_problems
+    from v2x_mass.tools.cli import runtime_problems
     assert runtime_problems({"fallbacks": {}, "rejected": {}}) == "run problems: none"
     line = runtime_problems({"fallbacks": {"infeasible:cbf": 3}, "late_commands": 35,
                              "dead_vehicle_ticks": 35, "rejected": {"garbage": 2}})
@@ -123,7 +123,7 @@ def test_run_problems_are_said_in_words():
 
 
 def test_table_of_a_short_training_run(tmp_path):
-    from simulator.mappo import TrainConfig, train
+    from v2x_mass.simulator.mappo import TrainConfig, train
     train(TrainConfig(controller="marl-mass", episodes=2, episodes_per_update=2, eval_every=2,
                       eval_episodes=1, epochs=1), tmp_path / "marl-mass-s0")
     p = run("table", "--runs", str(tmp_path), "--episodes", "1", "--workers", "1")

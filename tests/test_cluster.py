@@ -27,7 +27,7 @@ import pytest
 
 pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
 
-CLI = [sys.executable, "-m", "tools.cli"]
+CLI = [sys.executable, "-m", "v2x_mass.tools.cli"]
 RAY = shutil.which("ray") or str(Path(sys.executable).with_name("ray"))
 # Ray's token authentication: this module's cluster admits only drivers holding its token
 TOKEN = secrets.token_hex(32)

@@ -7,9 +7,9 @@ import math
 
 import pytest
 
-from simulator.runner import Episode, EpisodeConfig
-from simulator.scenario import Spawn
-from simulator.world import World
+from v2x_mass.simulator.runner import Episode, EpisodeConfig
+from v2x_mass.simulator.scenario import Spawn
+from v2x_mass.simulator.world import World
 from v2x_mass import control, messages as m, roadmap, shield
 
 

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from simulator.runner import Episode, EpisodeConfig, run_episode
-from simulator.scenario import ScenarioError, Spawn, generate, zone_counts
-from simulator.world import World
+from v2x_mass.simulator.runner import Episode, EpisodeConfig, run_episode
+from v2x_mass.simulator.scenario import ScenarioError, Spawn, generate, zone_counts
+from v2x_mass.simulator.world import World
 from v2x_mass import channel, keyspace, messages as m, roadmap
 from v2x_mass.dynamics import DT_S
 from v2x_mass.mailbox import Mailbox
@@ -201,7 +201,7 @@ def test_a_distributed_corridor_hears_only_its_neighbourhood_with_in_process_dig
     import sys
     args = ["--traffic", "corridor:20", "--faults", "range=200m", "--seed", "5",
             "--policy", "random", "--json"]
-    p = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--processes", "2",
+    p = subprocess.run([sys.executable, "-m", "v2x_mass.tools.cli", "run", "--processes", "2",
                         "--routers", "2", "--router-topology", "line"] + args,
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]

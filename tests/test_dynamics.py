@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from simulator.render import build_highway_road
+from v2x_mass.simulator.render import build_highway_road
 from v2x_mass import control
 from v2x_mass.dynamics import DT_S, bicycle_step
 

@@ -3,8 +3,8 @@
 import numpy as np
 from pettingzoo.test import parallel_api_test
 
-import simulator
-from simulator.rewards import REWARDS, local_reward
+from v2x_mass import simulator
+from v2x_mass.simulator.rewards import REWARDS, local_reward
 
 
 def test_parallel_api():

@@ -7,12 +7,12 @@ import sys
 
 import pytest
 
-from simulator.falsify import MIN_BUDGET
-from tools import mutants
+from v2x_mass.simulator.falsify import MIN_BUDGET
+from v2x_mass.tools import mutants
 
 pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
 
-CLI = [sys.executable, "-m", "tools.cli"]
+CLI = [sys.executable, "-m", "v2x_mass.tools.cli"]
 BUDGET = ["--budget", str(MIN_BUDGET), "--ticks", "60"]
 
 
@@ -80,7 +80,7 @@ def test_the_search_space_has_cooperation_v2v_only_and_insiders():
     and insiders: the falsifier searches where the cooperative path is used."""
     import numpy as np
 
-    from simulator.falsify import DIMENSIONS, decode
+    from v2x_mass.simulator.falsify import DIMENSIONS, decode
     xs = np.random.default_rng(0).random((400, DIMENSIONS))
     scs = [decode(x, "mass") for x in xs]
     perfect = sum(1 for s in scs if s.faults == "") / len(scs)

@@ -8,7 +8,7 @@ import pytest
 
 pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
 
-CLI = [sys.executable, "-m", "tools.cli"]
+CLI = [sys.executable, "-m", "v2x_mass.tools.cli"]
 
 
 def test_sweep_writes_results_and_resumes(tmp_path):
@@ -39,7 +39,7 @@ def test_bad_grid_is_one_line(tmp_path):
 
 
 def test_heatmap_colours_do_not_stretch_noise():
-    from tools.faults import colour_limits
+    from v2x_mass.tools.faults import colour_limits
     assert colour_limits([25.01, 25.05], 2.0, 0.0, None) == pytest.approx((24.03, 26.03))
     assert colour_limits([99.5, 100.0], 10.0, 0.0, 100.0) == (90.0, 100.0)
     assert colour_limits([10.0, 20.0], 2.0, 0.0, None) == (10.0, 20.0)     # a real spread

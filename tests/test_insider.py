@@ -10,8 +10,8 @@ import sys
 
 import pytest
 
-from simulator.runner import EpisodeConfig, run_episode
-from simulator.world import World
+from v2x_mass.simulator.runner import EpisodeConfig, run_episode
+from v2x_mass.simulator.world import World
 from v2x_mass import channel, insider, plausibility, shield
 from v2x_mass.messages import GParam, SafeInput, State
 from v2x_mass.policy import make_policy
@@ -110,7 +110,7 @@ def _fields(msg):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "v2x_mass.tools.cli", *args], capture_output=True,
                           text=True, timeout=300)
 
 
@@ -133,8 +133,8 @@ def test_a_bad_insider_spec_is_one_line_and_exit_2(spec, says):
 
 
 def _scene(vehicles, attack, shield_mode="mass"):
-    from simulator.runner import Episode
-    from simulator.scenario import Spawn
+    from v2x_mass.simulator.runner import Episode
+    from v2x_mass.simulator.scenario import Spawn
     from v2x_mass import roadmap
     spawns = [Spawn(i, True, lane, x, roadmap.centre_y(lane, x), v, False)
               for i, (lane, x, v) in enumerate(vehicles)]

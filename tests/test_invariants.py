@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from simulator import invariants
+from v2x_mass.simulator import invariants
 from v2x_mass import shield
 from v2x_mass.dynamics import A_MAX_MPS2, DT_S, bicycle_step
 from v2x_mass.messages import State
@@ -109,8 +109,8 @@ def test_an_aged_neighbour_is_predicted_braking_over_its_age():
 
 def test_observer_sees_a_broken_barrier():
     """The observer is not blind: a follower placed inside the barrier is counted."""
-    from simulator.scenario import Spawn
-    from simulator.world import World
+    from v2x_mass.simulator.scenario import Spawn
+    from v2x_mass.simulator.world import World
     from v2x_mass import roadmap
     spawns = [Spawn(0, True, 0, 100.0, roadmap.centre_y(0, 100.0), 25.0, False),
               Spawn(1, True, 0, 120.0, roadmap.centre_y(0, 120.0), 25.0, False)]

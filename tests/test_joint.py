@@ -1,6 +1,6 @@
 """Leader-to-follower resolution against the joint QP of the same tick."""
 
-from simulator.runner import Episode, EpisodeConfig
+from v2x_mass.simulator.runner import Episode, EpisodeConfig
 from v2x_mass.joint import tick_gap
 from v2x_mass.policy import RandomPolicy
 

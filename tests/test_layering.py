@@ -8,20 +8,30 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-LAYERS = {"v2x_mass": 0, "simulator": 1, "tools": 2}
+LAYERS = {"v2x_mass": 0, "simulator": 1, "tools": 2}       # folders, lowest first
 
 
 def _module_name(path: Path) -> str:
+    """The import name of a source file: the folders simulator/ and tools/ are the packages
+    v2x_mass.simulator and v2x_mass.tools (pyproject's package-dir)."""
     rel = path.relative_to(ROOT).with_suffix("")
     parts = list(rel.parts)
     if parts[-1] == "__init__":
         parts = parts[:-1]
+    if parts[0] in ("simulator", "tools"):
+        parts = ["v2x_mass", *parts]
     return ".".join(parts)
+
+
+def _layer(module: str) -> int:
+    parts = module.split(".")
+    return LAYERS[parts[1]] if len(parts) > 1 and parts[1] in ("simulator", "tools") else 0
 
 
 def import_graph() -> dict[str, set[str]]:
     """module -> the project modules it imports (resolved to modules, not packages)."""
-    files = {_module_name(p): p for top in LAYERS for p in (ROOT / top).rglob("*.py")}
+    files = {_module_name(p): p for top in LAYERS for p in (ROOT / top).rglob("*.py")
+             if "reference_env" not in p.parts}
     graph: dict[str, set[str]] = {}
     for mod, path in files.items():
         pkg = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
@@ -79,8 +89,7 @@ def _cycles(graph):
 
 
 def test_no_upward_import():
-    up = [(a, b) for a, deps in import_graph().items() for b in deps
-          if LAYERS[b.split(".")[0]] > LAYERS[a.split(".")[0]]]
+    up = [(a, b) for a, deps in import_graph().items() for b in deps if _layer(b) > _layer(a)]
     assert up == []
 
 
@@ -116,3 +125,36 @@ def test_run_configuration_is_parsed_in_one_place():
                 elif isinstance(f, ast.Name) and f.id in imported:
                     calls.append(f"{rel}:{n.lineno}")
     assert calls == []
+
+
+def test_the_install_has_one_top_level_name():
+    """`pip install` puts v2x_mass alone in site-packages: no generic `simulator` or `tools`
+    (they install as v2x_mass.simulator and v2x_mass.tools), and outside the repository those
+    names do not import."""
+    import subprocess
+    import sys
+    import tempfile
+    from importlib.metadata import distribution
+    assert distribution("v2x-mass").read_text("top_level.txt").split() == ["v2x_mass"]
+    with tempfile.TemporaryDirectory() as away:
+        p = subprocess.run([sys.executable, "-c", "import importlib.util as u; "
+                            "print([u.find_spec(n) is None for n in ('simulator', 'tools')], "
+                            "u.find_spec('v2x_mass.simulator.runner') is not None)"],
+                           cwd=away, capture_output=True, text=True, env={"PATH": ""})
+        assert p.stdout.split() == ["[True,", "True]", "True"], p.stderr
+
+
+def test_no_module_imports_the_folders_by_their_own_names():
+    """Every import of the simulator and tools names the package v2x_mass.simulator or
+    v2x_mass.tools (the bare names would import in the repository only, a second copy)."""
+    bare = []
+    for top in LAYERS:
+        for path in (ROOT / top).rglob("*.py"):
+            if "reference_env" in path.parts:
+                continue
+            for n in ast.walk(ast.parse(path.read_text(), str(path))):
+                names = ([a.name for a in n.names] if isinstance(n, ast.Import) else
+                         [n.module or ""] if isinstance(n, ast.ImportFrom) and not n.level else [])
+                bare += [f"{path.relative_to(ROOT)}:{n.lineno}" for x in names
+                         if x.split(".")[0] in ("simulator", "tools")]
+    assert bare == []

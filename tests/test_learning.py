@@ -7,12 +7,12 @@ import sys
 import numpy as np
 import pytest
 
-from simulator.mappo import CheckpointError, TrainConfig, Trainer, load_checkpoint, train
+from v2x_mass.simulator.mappo import CheckpointError, TrainConfig, Trainer, load_checkpoint, train
 from v2x_mass.policy import load_actor
 
 pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
 
-CLI = [sys.executable, "-m", "tools.cli"]
+CLI = [sys.executable, "-m", "v2x_mass.tools.cli"]
 SMALL = dict(episodes=8, episodes_per_update=2, eval_every=8, eval_episodes=2, epochs=2)
 
 
@@ -41,8 +41,8 @@ def test_the_best_reward_actor_is_the_evaluation_with_the_best_team_reward(tmp_p
     whose mean evaluation reward was highest."""
     import csv
 
-    from simulator.env import make_env
-    from simulator.mappo import evaluate_actor
+    from v2x_mass.simulator.env import make_env
+    from v2x_mass.simulator.mappo import evaluate_actor
     cfg = TrainConfig(controller="marl-mass", **dict(SMALL, eval_every=2))
     train(cfg, tmp_path)
     rows = list(csv.DictReader((tmp_path / "eval.csv").open()))

@@ -11,7 +11,7 @@ import pytest
 
 pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
 
-CLI = [sys.executable, "-m", "tools.cli"]
+CLI = [sys.executable, "-m", "v2x_mass.tools.cli"]
 NS = ("v2xmassA", "v2xmassB")
 ADDR = ("10.231.77.1", "10.231.77.2")     # the test's own hosts, inside its own namespaces
 

@@ -10,7 +10,7 @@ import pytest
 
 pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
 
-CLI = [sys.executable, "-m", "tools.cli"]
+CLI = [sys.executable, "-m", "v2x_mass.tools.cli"]
 
 
 def _run(args, timeout=600):
@@ -77,8 +77,8 @@ def test_foreign_and_other_schema_files_fail_clearly(tmp_path, recordings):
     junk.write_bytes(b"this is not mcap at all")
     p = _run(["inspect", str(junk)])
     assert p.returncode == 2 and "not an MCAP file" in p.stderr and "Traceback" not in p.stderr
-    from tools.record import Recorder
-    import tools.record as rec
+    from v2x_mass.tools.record import Recorder
+    import v2x_mass.tools.record as rec
     orig = rec.versions
     rec.versions = lambda: {**orig(), "schema_version": "99"}
     try:
@@ -168,8 +168,8 @@ def test_headway_events_count_the_obstacle_as_the_metrics_do():
     the metrics; the recording's events say the same (they once ignored the obstacle)."""
     import numpy as np
 
-    from simulator.metrics import gaps_ahead_m, time_headways_s
-    from tools.record import headway_events
+    from v2x_mass.simulator.metrics import gaps_ahead_m, time_headways_s
+    from v2x_mass.tools.record import headway_events
     from v2x_mass import roadmap
     from v2x_mass.messages import State, encode
     x, y = roadmap.OBSTACLE_X_M - 10.0, roadmap.OBSTACLE_Y_M

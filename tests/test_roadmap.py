@@ -4,7 +4,7 @@
 import numpy as np
 import pytest
 
-from simulator.render import build_highway_road
+from v2x_mass.simulator.render import build_highway_road
 from v2x_mass import roadmap
 
 

@@ -19,7 +19,7 @@ from v2x_mass import messages as m
 
 pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
 
-CLI = [sys.executable, "-m", "tools.cli"]
+CLI = [sys.executable, "-m", "v2x_mass.tools.cli"]
 FAULTS = "drop=0.3,latency=uniform:5ms:40ms,jitter=5ms,safe_input:ge=0.1:0.4"
 
 
@@ -251,8 +251,8 @@ def test_asyncio_shell_over_the_in_memory_bus_equals_simulate(simulated_20):
     """The same world server and agents, one event loop, the in-memory bus behind the same
     interface: same digests as the in-process runner on the 20 seeds, in both awareness
     settings."""
-    from simulator.runner import EpisodeConfig
-    from simulator.world_process import WorldServer
+    from v2x_mass.simulator.runner import EpisodeConfig
+    from v2x_mass.simulator.world_process import WorldServer
     from v2x_mass import channel
     from v2x_mass.agent import AgentProcess
     from v2x_mass.transport import InMemoryBus

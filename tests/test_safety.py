@@ -2,7 +2,7 @@
 
 import pytest
 
-from simulator.runner import EpisodeConfig, run_episode
+from v2x_mass.simulator.runner import EpisodeConfig, run_episode
 from v2x_mass.policy import RandomPolicy
 
 pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only

@@ -2,9 +2,9 @@
 
 import pytest
 
-from simulator.metrics import headways
-from simulator.runner import Episode, EpisodeConfig
-from simulator.scenario import Spawn
+from v2x_mass.simulator.metrics import headways
+from v2x_mass.simulator.runner import Episode, EpisodeConfig
+from v2x_mass.simulator.scenario import Spawn
 from v2x_mass import control, roadmap
 from v2x_mass.shield import OBSTACLE_STOP_GAP_M
 
@@ -12,7 +12,7 @@ from v2x_mass.shield import OBSTACLE_STOP_GAP_M
 def _episode(vehicles, shield="mass"):
     spawns = [Spawn(i, True, lane, x, roadmap.centre_y(lane, x), v, lane in (3, 4, 5))
               for i, (lane, x, v) in enumerate(vehicles)]
-    from simulator.world import World
+    from v2x_mass.simulator.world import World
     return Episode(0, EpisodeConfig(shield=shield), World(spawns=spawns))
 
 

@@ -15,7 +15,7 @@ from v2x_mass import security
 
 pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
 
-CLI = [sys.executable, "-m", "tools.cli"]
+CLI = [sys.executable, "-m", "v2x_mass.tools.cli"]
 
 
 def _free_port():

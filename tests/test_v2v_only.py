@@ -4,7 +4,7 @@ only from their States, and the shield must still keep the braking barrier at ev
 
 import pytest
 
-from simulator.runner import EpisodeConfig, run_episode
+from v2x_mass.simulator.runner import EpisodeConfig, run_episode
 from v2x_mass import channel
 from v2x_mass.policy import make_policy
 

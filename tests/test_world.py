@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from simulator import scenario
-from simulator.metrics import headways
-from simulator.runner import EpisodeConfig, run_episode
-from simulator.world import World
+from v2x_mass.simulator import scenario
+from v2x_mass.simulator.metrics import headways
+from v2x_mass.simulator.runner import EpisodeConfig, run_episode
+from v2x_mass.simulator.world import World
 from v2x_mass.policy import IdlePolicy, RandomPolicy
 
 

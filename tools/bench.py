@@ -17,7 +17,7 @@ from v2x_mass.observation import PERCEPTION_M
 
 def bench_sim(config, policy_name: str, episodes: int) -> dict:
     """Decision steps per second of the in-process runner (dense, one process)."""
-    from simulator.runner import run_episode
+    from v2x_mass.simulator.runner import run_episode
     from v2x_mass.policy import make_policy
 
     policy = make_policy(policy_name)
@@ -37,7 +37,7 @@ def bench_sim(config, policy_name: str, episodes: int) -> dict:
 
 def _random_episodes(n_episodes: int, seed: int, shield_mode: str, on_tick) -> None:
     """Run random-policy episodes in-process, calling on_tick(episode) after every tick."""
-    from simulator.runner import Episode, EpisodeConfig
+    from v2x_mass.simulator.runner import Episode, EpisodeConfig
     from v2x_mass.policy import RandomPolicy
 
     for s in range(n_episodes):
@@ -106,7 +106,7 @@ def mean_joint_gap(n_episodes: int = 2, seed: int = 700) -> dict:
 
 def eleven_cav_seeds(n: int) -> list[int]:
     """The first `n` seeds whose dense scenario has 11 CAVs (the runtime benchmarks' seeds)."""
-    from simulator.scenario import generate
+    from v2x_mass.simulator.scenario import generate
     return [s for s in range(2000) if len(generate("dense", s)) == 11][:n]
 
 
@@ -114,7 +114,7 @@ def topology_depths(seeds: list[int], config) -> list[int]:
     """Every tick's depth of the interaction topology (the longest chain of parents, in
     vehicles: 1 when no CAV waits for another), from the in-process runner with the rule policy
     on `seeds`: the same ticks as a lockstep run of the same seeds (equal digests)."""
-    from simulator.runner import run_episode
+    from v2x_mass.simulator.runner import run_episode
     from v2x_mass.policy import RulePolicy
 
     depths = []
@@ -162,9 +162,9 @@ def bench_runtime(episodes: int = 3, probe_rounds: int = 300,
     in the same run, the relay-chain probe (`tools.chain`: a token through 11 processes, no
     work), and the figures as ratios to it; `concurrent`: how many lockstep runs at once on
     one router (`concurrent_runs`). Also the cost of one signature and one verification."""
-    from simulator.runner import EpisodeConfig, run_episode
-    from tools import run as rt
-    from tools.chain import chain_probe
+    from v2x_mass.simulator.runner import EpisodeConfig, run_episode
+    from v2x_mass.tools import run as rt
+    from v2x_mass.tools.chain import chain_probe
     from v2x_mass.policy import RulePolicy
 
     seeds = eleven_cav_seeds(episodes)
@@ -239,7 +239,7 @@ def main_job(runs: int = 2) -> list[dict]:
     out = []
     for _ in range(runs):
         t0 = time.perf_counter()
-        p = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--json"],
+        p = subprocess.run([sys.executable, "-m", "v2x_mass.tools.cli", "run", "--json"],
                            capture_output=True, text=True)
         wall = time.perf_counter() - t0
         if p.returncode != 0:
@@ -280,11 +280,11 @@ def concurrent_runs(counts=(1, 2, 4, 8)) -> dict:
     import subprocess
     import sys
 
-    from simulator.runner import EpisodeConfig, run_episode
-    from tools.run import free_port
+    from v2x_mass.simulator.runner import EpisodeConfig, run_episode
+    from v2x_mass.tools.run import free_port
     from v2x_mass.policy import RulePolicy
 
-    cli = [sys.executable, "-m", "tools.cli"]
+    cli = [sys.executable, "-m", "v2x_mass.tools.cli"]
     seeds = eleven_cav_seeds(max(counts))
     config = EpisodeConfig(shield="mass")
     reference = {s: run_episode(s, config, RulePolicy()).digest for s in seeds}
@@ -375,8 +375,8 @@ def bench_seek(hours: float = 1.0, seeks: int = 50, path: str = "runs/bench-seek
 def _make_seek_recording(p, episodes: int) -> None:
     import json as _json
 
-    from simulator.runner import Episode, EpisodeConfig
-    from tools.record import Recorder
+    from v2x_mass.simulator.runner import Episode, EpisodeConfig
+    from v2x_mass.tools.record import Recorder
     from v2x_mass import messages as m
     from v2x_mass.policy import RandomPolicy
 
@@ -449,7 +449,7 @@ def _train_throughput(controller: str, updates: int, profile: str, target_episod
     import tempfile
     from pathlib import Path
 
-    from simulator.mappo import Trainer, TrainConfig, evaluate_actor, export_actor
+    from v2x_mass.simulator.mappo import Trainer, TrainConfig, evaluate_actor, export_actor
 
     config = TrainConfig(controller=controller, seed=0, episodes=updates * 4, profile=profile)
     out = Path(tempfile.mkdtemp(prefix="v2x-mass-bench-train-"))
@@ -501,7 +501,7 @@ def bench_scale(sizes=(11, 100, 1000), faults: str = "range=300m", episodes=None
     agent processes, lockstep, signed, access rules on; 0 skips it): the States each vehicle
     heard per tick (mean, max) against N - 1 (what all-to-all delivers), the samples each
     process received per vehicle-tick, and its digest against the in-process run's."""
-    from simulator.runner import EpisodeConfig, run_episode
+    from v2x_mass.simulator.runner import EpisodeConfig, run_episode
     from v2x_mass.policy import make_policy
 
     spec = parse_faults(faults)
@@ -528,7 +528,7 @@ def bench_scale(sizes=(11, 100, 1000), faults: str = "range=300m", episodes=None
         out[f"per_vehicle_cost_ratio_{sizes[-1]}_to_{sizes[-2]}"] = (
             b["vehicle_tick_us_median"] / a["vehicle_tick_us_median"])
     if distributed:
-        from tools.run import local_run
+        from v2x_mass.tools.run import local_run
         config = EpisodeConfig(traffic=f"corridor:{distributed}", shield="mass", faults=spec)
         t0 = time.perf_counter()
         doc = local_run(config, "random", [2000], processes=processes)

@@ -55,7 +55,7 @@ def chain_probe(processes: int = 11, rounds: int = 300) -> dict:
 
 
 async def _probe(processes: int, rounds: int) -> dict:
-    from tools.run import free_port
+    from v2x_mass.tools.run import free_port
     from v2x_mass.transport import ZenohBus
 
     run = os.urandom(4).hex()

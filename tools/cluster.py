@@ -116,7 +116,7 @@ def train_remote(job) -> dict[str, bytes]:
     import tempfile
     from pathlib import Path
 
-    from simulator.mappo import train
+    from v2x_mass.simulator.mappo import train
 
     config, files = job
     with tempfile.TemporaryDirectory(prefix="v2x-mass-train-") as tmp:

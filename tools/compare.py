@@ -15,7 +15,7 @@ from v2x_mass.observation import PERCEPTION_M
 
 
 def _episode(args) -> dict:
-    from simulator.runner import run_episode
+    from v2x_mass.simulator.runner import run_episode
     from v2x_mass.policy import make_policy
 
     config, policy, seed = args           # the configuration, parsed once in `compare`
@@ -32,7 +32,7 @@ def _episode(args) -> dict:
 
 
 def _paired(a: list[float], b: list[float]) -> dict:
-    from simulator.metrics import standard_error
+    from v2x_mass.simulator.metrics import standard_error
 
     d = np.asarray(b, dtype=float) - np.asarray(a, dtype=float)
     return {"mean": float(d.mean()), "se": standard_error(d) if len(d) > 1 else None}
@@ -42,7 +42,7 @@ def compare(a: str, b: str, policy: str, seeds: list[int], faults: str = "",
             sensing_range: float = PERCEPTION_M, traffic: str = "dense", workers: int = 2,
             progress=None, profile: str = "provable") -> dict:
     """Run shields `a` and `b` (of `profile`) on every seed; the paired differences b - a."""
-    from simulator.runner import EpisodeConfig
+    from v2x_mass.simulator.runner import EpisodeConfig
 
     configs = {sh: EpisodeConfig(traffic=traffic, shield=sh, faults=faults,
                                  sensing_range=sensing_range, profile=profile) for sh in (a, b)}

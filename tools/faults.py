@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from simulator.metrics import standard_error
+from v2x_mass.simulator.metrics import standard_error
 from v2x_mass.config import parse_faults, parse_profile
 from v2x_mass.observation import PERCEPTION_M
 from v2x_mass.errors import UserError
@@ -82,7 +82,7 @@ def cell_key(cell: dict, shield: str, policy: str, episodes: int, seed: int) -> 
 def run_cell(job) -> dict:
     """One cell in-process: metrics with standard errors, fallback and cooperation rates."""
     cell, shield, policy_name, episodes, seed = job
-    from simulator.runner import EpisodeConfig, run_episode
+    from v2x_mass.simulator.runner import EpisodeConfig, run_episode
     from v2x_mass.policy import make_policy
 
     config = EpisodeConfig(traffic=cell["traffic"], shield=shield,
@@ -119,7 +119,7 @@ def sweep(axes, shield: str, policy: str, episodes: int, seed: int, workers: int
           progress=None, profile: str = "provable", cluster: str | None = None) -> list[dict]:
     """Every cell of the grid (kept per cell: an interrupted sweep resumes), in `workers` local
     processes or as tasks on the Ray cluster at `cluster` (`tools.cluster`; same rows)."""
-    from tools.cluster import executor
+    from v2x_mass.tools.cluster import executor
 
     out.mkdir(parents=True, exist_ok=True)
     cdir = out / "cells"

@@ -65,7 +65,7 @@ class LiveView:
     # -- samples (Zenoh threads) -------------------------------------------------------------
     def on_sample(self, key: str, payload: bytes) -> None:
         """Every message of the run: its export topic, and what the scene needs."""
-        from tools.record import KINDS, inner_payload
+        from v2x_mass.tools.record import KINDS, inner_payload
         data = inner_payload(payload)
         try:
             msg = m.decode(data)

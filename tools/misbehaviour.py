@@ -19,7 +19,7 @@ FALSE_POSITIVE_FAULTS = "drop=0.3,latency=40ms"
 
 
 def _attacked(job) -> dict:
-    from simulator.runner import Episode, EpisodeConfig
+    from v2x_mass.simulator.runner import Episode, EpisodeConfig
     from v2x_mass import channel
     from v2x_mass.policy import make_policy
 
@@ -47,7 +47,7 @@ def _attacked(job) -> dict:
 
 
 def _honest(job) -> dict:
-    from simulator.runner import EpisodeConfig, run_episode
+    from v2x_mass.simulator.runner import EpisodeConfig, run_episode
     from v2x_mass.policy import make_policy
 
     seed, shield, profile = job
@@ -59,7 +59,7 @@ def _honest(job) -> dict:
 
 
 def _liars(seed: int) -> tuple[int, int, int]:
-    from simulator.world import World
+    from v2x_mass.simulator.world import World
     ids = World("dense", seed).cav_ids
     return ids[0], ids[len(ids) // 2], ids[-2]
 

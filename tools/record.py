@@ -200,7 +200,7 @@ def v2v_messages(records) -> dict[tuple[int, str, int, int], bytes]:
 
 def resimulate(meta: dict) -> dict[tuple[int, str, int, int], bytes]:
     """Re-run the recorded episodes in-process and collect the V2V messages every core emits."""
-    from simulator.runner import Episode, EpisodeConfig
+    from v2x_mass.simulator.runner import Episode, EpisodeConfig
     from v2x_mass.policy import make_policy
     import copy
 
@@ -213,7 +213,7 @@ def resimulate(meta: dict) -> dict[tuple[int, str, int, int], bytes]:
             out[(episode, key, msg.tick, msg.seq)] = data
         return tap
     if "scenario" in run:          # a falsifier's scenario (simulator.falsify)
-        from simulator import falsify
+        from v2x_mass.simulator import falsify
         falsify.run_scenario(falsify.Scenario.from_json(run["scenario"]), collect(0))
         return out
     seeds = _recorded_seeds(run)
@@ -300,7 +300,7 @@ def headway_events(records, tau_s: float = TAU_S) -> list[dict]:
     and the obstacle; HDVs are not recorded) fell below tau."""
     import numpy as np
 
-    from simulator.metrics import gaps_ahead_m, time_headways_s
+    from v2x_mass.simulator.metrics import gaps_ahead_m, time_headways_s
     from v2x_mass import roadmap
 
     out, episode = [], -1
@@ -391,7 +391,7 @@ def inspect(path: str | Path) -> dict:
 def record_scenario(sc, path: str | Path) -> dict:
     """Run a scenario once more, recording every V2V message to MCAP (`replay --verify` re-runs
     it from the recording's metadata)."""
-    from simulator.falsify import run_scenario
+    from v2x_mass.simulator.falsify import run_scenario
 
     rec = Recorder(path, {"run": "falsify", "seeds": json.dumps([sc.seed]), "shield": sc.shield,
                           "policy": "random", "faults": sc.faults, "scenario": sc.to_json()})

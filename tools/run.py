@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from simulator.metrics import summarise
+from v2x_mass.simulator.metrics import summarise
 from v2x_mass import keyspace
 from v2x_mass.errors import UserError
 
@@ -49,7 +49,7 @@ def groups_of(vehicles: list[int], processes: int | None, per_process: int | Non
 
 
 def max_cavs(config, seeds: list[int]) -> int:
-    from simulator.scenario import generate
+    from v2x_mass.simulator.scenario import generate
     return max(sum(s.is_cav for s in generate(config.traffic, seed, config.mixed)) for seed in seeds)
 
 
@@ -65,7 +65,7 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
     world links (default: the access rules' folder; None without access rules: unsigned);
     `per_tick`: the runtime's document carries every tick's latency (`tick_latency_ms`, in
     order; lockstep without faults: one per tick of the episodes)."""
-    from simulator.world_process import WorldServer
+    from v2x_mass.simulator.world_process import WorldServer
     from v2x_mass.access import RECORDER, load_identity
     from v2x_mass.transport import ZenohBus
 
@@ -77,12 +77,12 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
     rec_bus = recorder = view = None
     try:
         if live:
-            from tools.live import LiveView
+            from v2x_mass.tools.live import LiveView
             view = LiveView(*live)
             print(f"live: Foxglove, Open connection, ws://{live[0]}:{view.port}",
                   file=sys.stderr, flush=True)
         if record:
-            from tools.record import Recorder
+            from v2x_mass.tools.record import Recorder
             recorder = Recorder(record, {
                 "run": run_id, "seeds": json.dumps(seeds), "shield": config.shield,
                 "faults": config.faults.text, "sensing_range": config.sensing_range,
@@ -225,7 +225,7 @@ def spawn_routers(endpoints: list[str], world: str, keys: str | None,
     procs = []
     for k, ep in enumerate(endpoints):
         connect = [endpoints[k - 1]] if k and topology == "line" else [world]
-        args = [sys.executable, "-m", "tools.cli", "router", "--listen", ep]
+        args = [sys.executable, "-m", "v2x_mass.tools.cli", "router", "--listen", ep]
         for c in connect:
             args += ["--connect", c]
         args += ["--keys", keys] if keys else ["--insecure"]
@@ -307,7 +307,7 @@ def _forked_agent(job: tuple, env: dict, cwd: str) -> None:
     """In the forked agent process: `agent_process(*job)` as `v2x-mass spawn` would run it, in
     a session of its own (a terminal's Ctrl-C reaches the world only), with the parent's
     environment and folder of the moment it was started; its exit code is spawn's."""
-    from tools.exits import guarded
+    from v2x_mass.tools.exits import guarded
     os.setsid()
     os.chdir(cwd)
     os.environ.clear()
@@ -417,7 +417,7 @@ async def record_main(run_id: str, connect: list[str], path: str, identity=None)
     the run's read-only recorder identity (None: an open router)."""
     import signal
 
-    from tools.record import Recorder, classify
+    from v2x_mass.tools.record import Recorder, classify
     from v2x_mass.transport import ZenohBus
 
     # before any file is written
@@ -446,7 +446,7 @@ async def replay_main(records, listen: list[str], connect: list[str], rate: floa
     """Re-publish recorded samples (exact bytes) onto Zenoh, paced by log time / rate."""
     import time
 
-    from tools.record import classify
+    from v2x_mass.tools.record import classify
     from v2x_mass.transport import ZenohBus
 
     bus = ZenohBus(listen=listen, connect=connect, mode="router" if listen else "client")

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from simulator import controllers
-from simulator.metrics import standard_error
+from v2x_mass.simulator import controllers
+from v2x_mass.simulator.metrics import standard_error
 from v2x_mass.observation import PERCEPTION_M
 
 
@@ -16,7 +16,7 @@ def _evaluate(job):
     import hashlib
     import json
 
-    from simulator.mappo import evaluate_actor
+    from v2x_mass.simulator.mappo import evaluate_actor
     name, seed, path, episodes, faults, sensing_range, profile, greedy = job
     h = hashlib.sha256(Path(path).read_bytes())
     if not greedy:
@@ -65,7 +65,7 @@ def build_table(actors, episodes: int = 100, workers: int = 2, faults: str = "",
     actions (`greedy`) or sampled ones."""
     jobs = [(n, s, str(p), episodes, faults, sensing_range, profile, greedy)
             for n, s, p in actors]
-    from tools.cluster import executor
+    from v2x_mass.tools.cluster import executor
     with executor(cluster, workers) as pool:
         results = list(pool.map(_evaluate, jobs))
     rows = {}

@@ -12,9 +12,9 @@ from __future__ import annotations
 import argparse
 import importlib
 
-from tools.cli.common import _Parser, _document
-from tools.cli.report import degradations, runtime_problems
-from tools.exits import guarded
+from v2x_mass.tools.cli.common import _Parser, _document
+from v2x_mass.tools.cli.report import degradations, runtime_problems
+from v2x_mass.tools.exits import guarded
 
 __all__ = ["COMMANDS", "build_parser", "degradations", "main", "runtime_problems"]
 
@@ -29,7 +29,7 @@ COMMANDS = {
 
 
 def _module(command: str):
-    return importlib.import_module(f"tools.cli.{COMMANDS[command]}")
+    return importlib.import_module(f"v2x_mass.tools.cli.{COMMANDS[command]}")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 import sys
 
-from tools.cli.common import _Parser, _add_profile_arg, _positive, _seed_list
-from tools.cli.options import _config, _profile
-from tools.exits import CliError
+from v2x_mass.tools.cli.common import _Parser, _add_profile_arg, _positive, _seed_list
+from v2x_mass.tools.cli.options import _config, _profile
+from v2x_mass.tools.exits import CliError
 from v2x_mass.config import parse_faults
 
 
@@ -99,7 +99,7 @@ def add_parser(sub, name: str) -> None:
 
 
 def main(args) -> int:
-    from tools import bench
+    from v2x_mass.tools import bench
 
     if args.bench == "sim":
         args.traffic, args.mixed = "dense", False
@@ -107,7 +107,7 @@ def main(args) -> int:
     elif args.bench == "shield":
         result = bench.bench_shield(args.calls)
     elif args.bench == "train":
-        from simulator import controllers
+        from v2x_mass.simulator import controllers
         try:
             controllers.get(args.controller)
         except ValueError as e:
@@ -117,14 +117,14 @@ def main(args) -> int:
     elif args.bench == "seek":
         result = bench.bench_seek(args.hours)
     elif args.bench == "misbehaviour":
-        from tools.misbehaviour import bench_misbehaviour
+        from v2x_mass.tools.misbehaviour import bench_misbehaviour
         result = bench_misbehaviour(
             _seed_list(args.seeds), args.honest, args.workers,
             progress=lambda done, total: print(f"misbehaviour episodes: {done}/{total}",
                                                file=sys.stderr, flush=True)
             if done % 20 == 0 or done == total else None)
     elif args.bench == "scale":
-        from simulator.scenario import ScenarioError, corridor_cavs
+        from v2x_mass.simulator.scenario import ScenarioError, corridor_cavs
         sizes = _counts(args.sizes, "--sizes", 10 ** 6)
         try:
             parse_faults(args.faults)
@@ -140,7 +140,7 @@ def main(args) -> int:
     elif args.bench == "runtime":
         result = bench.bench_runtime(args.episodes, concurrent=_counts(args.concurrent))
     elif args.bench == "mutants":
-        from tools import mutants
+        from v2x_mass.tools import mutants
 
         def show(r):
             state = "killed by " + str(r["killed_by"]) if r["killed"] else "SURVIVED"

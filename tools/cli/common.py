@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from tools.exits import CliError
+from v2x_mass.tools.exits import CliError
 
 
 class _Parser(argparse.ArgumentParser):

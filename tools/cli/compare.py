@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import json
 
-from tools.cli.common import _add_awareness_args, _positive
-from tools.cli.options import _check_policy, _config
-from tools.cli.report import _progress
-from tools.exits import CliError
+from v2x_mass.tools.cli.common import _add_awareness_args, _positive
+from v2x_mass.tools.cli.options import _check_policy, _config
+from v2x_mass.tools.cli.report import _progress
+from v2x_mass.tools.exits import CliError
 
 
 def add_parser(sub, name: str) -> None:
@@ -28,7 +28,7 @@ def add_parser(sub, name: str) -> None:
 
 
 def main(args) -> int:
-    from tools.compare import compare
+    from v2x_mass.tools.compare import compare
 
     for sh in (args.a, args.b):
         if sh not in ("none", "hss", "mass"):

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import json
 
-from tools.cli.common import _add_awareness_args, _add_cluster_arg, _positive, command_group
-from tools.cli.options import _awareness, _profile
-from tools.cli.report import _print_table
-from tools.exits import CliError
+from v2x_mass.tools.cli.common import _add_awareness_args, _add_cluster_arg, _positive, command_group
+from v2x_mass.tools.cli.options import _awareness, _profile
+from v2x_mass.tools.cli.report import _print_table
+from v2x_mass.tools.exits import CliError
 
 
 def _add_evaluate(sub) -> None:
@@ -41,7 +41,7 @@ def _add_table(sub) -> None:
     tb.add_argument("--sample", action="store_true",
                     help="sample evaluation actions from the policy (as the reference does; "
                          "seeded per episode and vehicle) instead of argmax")
-    from simulator.controllers import CHECKPOINTS
+    from v2x_mass.simulator.controllers import CHECKPOINTS
     tb.add_argument("--checkpoint", choices=tuple(CHECKPOINTS), default="best",
                     help="which actor of each run: best (the best evaluation score, speed/30 + "
                          "merge/100 - 10 collisions; default), best-reward (the best mean "
@@ -55,9 +55,9 @@ def _add_table(sub) -> None:
 def cmd_evaluate(args) -> int:
     from pathlib import Path
 
-    from simulator import controllers
-    from simulator.mappo import evaluate_actor
-    from simulator.metrics import summarise
+    from v2x_mass.simulator import controllers
+    from v2x_mass.simulator.mappo import evaluate_actor
+    from v2x_mass.simulator.metrics import summarise
 
     if not args.checkpoint and not args.controller:
         raise CliError("give --controller NAME (bundled policy) or --checkpoint PATH")
@@ -80,7 +80,7 @@ def cmd_evaluate(args) -> int:
         path = path / "actor-best.npz"
     faults, rng = _awareness(args)
     profile = _profile(args)
-    from tools import cluster
+    from v2x_mass.tools import cluster
     try:
         with cluster.executor(args.cluster, args.workers) as pool:
             ms = evaluate_actor(path, shield, args.episodes, args.seed, greedy=not args.sample,
@@ -102,7 +102,7 @@ def cmd_evaluate(args) -> int:
 def cmd_table(args) -> int:
     from pathlib import Path
 
-    from tools import table
+    from v2x_mass.tools import table
     from v2x_mass.policy import BUNDLED_DIR
 
     plots = []
@@ -119,7 +119,7 @@ def cmd_table(args) -> int:
     if not actors:
         raise CliError(f"no trained policies found in {args.runs or BUNDLED_DIR}")
     faults, rng = _awareness(args)
-    from tools import cluster
+    from v2x_mass.tools import cluster
     try:
         doc = table.build_table(actors, args.episodes, args.workers, faults.text, rng,
                                 _profile(args), args.cluster, greedy=not args.sample)

@@ -6,8 +6,8 @@ import json
 import sys
 import time
 
-from tools.cli.common import _positive
-from tools.exits import CliError
+from v2x_mass.tools.cli.common import _positive
+from v2x_mass.tools.exits import CliError
 
 
 def add_parser(sub, name: str) -> None:
@@ -24,7 +24,7 @@ def add_parser(sub, name: str) -> None:
                         "found (robustness < 0); 2: bad input.")
     fz.add_argument("--shield", nargs="+", default=["hss", "mass"],
                     help="shields to falsify (default: hss mass)")
-    from simulator.falsify import DIMENSIONS, MIN_BUDGET
+    from v2x_mass.simulator.falsify import DIMENSIONS, MIN_BUDGET
     fz.add_argument("--budget", type=_positive, default=1000,
                     help=f"scenarios per shield (default 1000; at least {MIN_BUDGET}, two "
                          f"generations of {2 * DIMENSIONS}): the search runs whole generations, "
@@ -43,8 +43,8 @@ def add_parser(sub, name: str) -> None:
 def main(args) -> int:
     from pathlib import Path
 
-    from simulator import falsify
-    from tools.record import record_scenario
+    from v2x_mass.simulator import falsify
+    from v2x_mass.tools.record import record_scenario
 
     if args.scenario:
         try:

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import json
 
-from tools.cli.common import _add_cluster_arg, _add_profile_arg, _positive
-from tools.cli.options import _check_policy, _profile
-from tools.cli.report import _progress
-from tools.exits import CliError
+from v2x_mass.tools.cli.common import _add_cluster_arg, _add_profile_arg, _positive
+from v2x_mass.tools.cli.options import _check_policy, _profile
+from v2x_mass.tools.cli.report import _progress
+from v2x_mass.tools.exits import CliError
 
 
 def add_parser(sub, name: str) -> None:
@@ -34,9 +34,9 @@ def add_parser(sub, name: str) -> None:
 def main(args) -> int:
     from pathlib import Path
 
-    from simulator import controllers
-    from tools import faults
-    from tools import run as rt
+    from v2x_mass.simulator import controllers
+    from v2x_mass.tools import faults
+    from v2x_mass.tools import run as rt
     from v2x_mass import channel
 
     shield, policy = args.shield, args.policy
@@ -56,7 +56,7 @@ def main(args) -> int:
     out = Path(args.out)
     with _progress(1, "faults", True, "episodes") as prog:
         task = prog.add_task("faults", total=1)
-        from tools import cluster
+        from v2x_mass.tools import cluster
         try:
             rows = faults.sweep(axes, shield, policy, args.episodes, args.seed, args.workers,
                                 out, lambda done, total: prog.update(task, completed=done,
@@ -66,7 +66,7 @@ def main(args) -> int:
             raise CliError(str(e)) from None
     checks = []
     for r in rows[: args.distributed]:
-        from simulator.runner import EpisodeConfig
+        from v2x_mass.simulator.runner import EpisodeConfig
         from v2x_mass.observation import PERCEPTION_M
         config = EpisodeConfig(traffic=r.get("traffic", "dense"), shield=shield,
                                faults=r["faults"],

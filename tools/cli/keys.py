@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import json
 
-from tools.cli.common import _Parser, _seconds, _vehicles
-from tools.exits import CliError
+from v2x_mass.tools.cli.common import _Parser, _seconds, _vehicles
+from v2x_mass.tools.exits import CliError
 
 
 def add_parser(sub, name: str) -> None:

@@ -3,7 +3,7 @@ when they are bad)."""
 
 from __future__ import annotations
 
-from tools.exits import CliError
+from v2x_mass.tools.exits import CliError
 from v2x_mass.config import parse_faults, parse_insider, parse_profile
 
 
@@ -12,7 +12,7 @@ def _live(args) -> tuple[str, int] | None:
         return None
     import socket
 
-    from tools.live import parse_live
+    from v2x_mass.tools.live import parse_live
     try:
         host, port = parse_live(args.live)
     except ValueError as e:
@@ -76,8 +76,8 @@ def _what(args) -> str:
 
 
 def _config(args):
-    from simulator.runner import SHIELDS, EpisodeConfig
-    from simulator.scenario import ScenarioError, check_traffic
+    from v2x_mass.simulator.runner import SHIELDS, EpisodeConfig
+    from v2x_mass.simulator.scenario import ScenarioError, check_traffic
 
     try:
         check_traffic(args.traffic)
@@ -110,7 +110,7 @@ def _check_policy(spec: str) -> None:
 
 def _check_insiders(config, seed: int, episodes: int) -> None:
     """Every --insider vehicle is a CAV of every episode to run (one line, exit 2, else)."""
-    from simulator.scenario import generate
+    from v2x_mass.simulator.scenario import generate
     for a in config.insider:
         for s in range(seed, seed + episodes):
             if not any(sp.is_cav and sp.id == a.vehicle

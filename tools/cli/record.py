@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from tools.cli.common import _add_keys_args, command_group
-from tools.exits import CliError
+from v2x_mass.tools.cli.common import _add_keys_args, command_group
+from v2x_mass.tools.exits import CliError
 
 
 def _rate(text: str) -> float:
@@ -71,7 +71,7 @@ def _add_diff(sub) -> None:
 
 def cmd_record(args) -> int:
     import asyncio
-    from tools import run as rt
+    from v2x_mass.tools import run as rt
     identity = None
     if args.keys:
         from v2x_mass import access
@@ -83,8 +83,8 @@ def cmd_record(args) -> int:
 
 def cmd_replay(args) -> int:
     import asyncio
-    from tools import record
-    from tools import run as rt
+    from v2x_mass.tools import record
+    from v2x_mass.tools import run as rt
 
     if args.verify:
         result = record.verify(args.file)
@@ -105,7 +105,7 @@ def cmd_replay(args) -> int:
 
 
 def cmd_inspect(args) -> int:
-    from tools import record
+    from v2x_mass.tools import record
     doc = record.inspect(args.file)
     if args.json:
         print(json.dumps(doc))
@@ -126,7 +126,7 @@ def cmd_inspect(args) -> int:
 
 
 def cmd_diff(args) -> int:
-    from tools import record
+    from v2x_mass.tools import record
     doc = record.diff(args.a, args.b)
     first = doc["first_divergence"]
     print(json.dumps(doc) if args.json else
@@ -136,7 +136,7 @@ def cmd_diff(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from tools import record
+    from v2x_mass.tools import record
     n = record.export_json(args.file, args.out)
     print(f"wrote {n} JSON messages to {args.out}")
     return 0

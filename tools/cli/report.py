@@ -7,7 +7,7 @@ import json
 import os
 import sys
 
-from tools.exits import EXIT_DEGRADED
+from v2x_mass.tools.exits import EXIT_DEGRADED
 
 
 class _PlainProgress:

@@ -3,11 +3,11 @@ several."""
 
 from __future__ import annotations
 
-from tools.cli.common import (command_group, _add_degraded_arg, _add_keys_args, _add_live_arg, _add_world_args,
+from v2x_mass.tools.cli.common import (command_group, _add_degraded_arg, _add_keys_args, _add_live_arg, _add_world_args,
                               _positive, _seconds, _vehicles)
-from tools.cli.options import _access, _check_insiders, _check_policy, _config, _live, _what
-from tools.cli.report import _emit, _exit_code, _progress, degradations
-from tools.exits import CliError
+from v2x_mass.tools.cli.options import _access, _check_insiders, _check_policy, _config, _live, _what
+from v2x_mass.tools.cli.report import _emit, _exit_code, _progress, degradations
+from v2x_mass.tools.exits import CliError
 
 
 def _add_run(sub) -> None:
@@ -90,7 +90,7 @@ def _add_router(sub) -> None:
 
 
 def cmd_run(args) -> int:
-    from tools import run as rt
+    from v2x_mass.tools import run as rt
 
     if args.mode not in ("lockstep", "realtime"):
         raise CliError(f"unknown --mode {args.mode!r}; choose lockstep or realtime")
@@ -136,7 +136,7 @@ def cmd_run(args) -> int:
 def cmd_world(args) -> int:
     import asyncio
 
-    from tools import run as rt
+    from v2x_mass.tools import run as rt
 
     config = _config(args)
     _check_policy(args.policy)
@@ -151,7 +151,7 @@ def cmd_world(args) -> int:
 
 
 def cmd_spawn(args) -> int:
-    from tools import run as rt
+    from v2x_mass.tools import run as rt
 
     return rt.agent_process(args.run, _vehicles(args.vehicles), args.connect, args.timeout,
                             args.keys)
@@ -160,7 +160,7 @@ def cmd_spawn(args) -> int:
 def cmd_router(args) -> int:
     import asyncio
 
-    from tools import run as rt
+    from v2x_mass.tools import run as rt
     access = None
     if args.keys:
         from v2x_mass import access as acc

@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 import sys
 
-from tools.cli.common import _add_world_args, _positive
-from tools.cli.options import _check_insiders, _config, _what
-from tools.cli.report import _print_table, _progress
-from tools.exits import EXIT_DEGRADED, EXIT_PROMISE_BROKEN, CliError
+from v2x_mass.tools.cli.common import _add_world_args, _positive
+from v2x_mass.tools.cli.options import _check_insiders, _config, _what
+from v2x_mass.tools.cli.report import _print_table, _progress
+from v2x_mass.tools.exits import EXIT_DEGRADED, EXIT_PROMISE_BROKEN, CliError
 
 
 def add_parser(sub, name: str) -> None:
@@ -22,10 +22,10 @@ def add_parser(sub, name: str) -> None:
 
 
 def main(args) -> int:
-    from simulator.render import Renderer, write_video
+    from v2x_mass.simulator.render import Renderer, write_video
     from v2x_mass.dynamics import TICKS_PER_EPISODE
-    from simulator.runner import run_episode
-    from simulator.metrics import summarise
+    from v2x_mass.simulator.runner import run_episode
+    from v2x_mass.simulator.metrics import summarise
     from v2x_mass.policy import make_policy
 
     config = _config(args)

@@ -7,10 +7,10 @@ import json
 import sys
 import time
 
-from tools.cli.common import _add_awareness_args, _add_cluster_arg, _positive, _seed_list
-from tools.cli.options import _awareness, _profile
-from tools.cli.report import _progress
-from tools.exits import CliError
+from v2x_mass.tools.cli.common import _add_awareness_args, _add_cluster_arg, _positive, _seed_list
+from v2x_mass.tools.cli.options import _awareness, _profile
+from v2x_mass.tools.cli.report import _progress
+from v2x_mass.tools.exits import CliError
 
 
 def add_parser(sub, name: str) -> None:
@@ -41,8 +41,8 @@ _RUN_FILES = ("checkpoint.pt", "actor-best.npz", "actor-best-reward.npz", "actor
 def main(args) -> int:
     from pathlib import Path
 
-    from simulator import controllers
-    from simulator.mappo import TrainConfig
+    from v2x_mass.simulator import controllers
+    from v2x_mass.simulator.mappo import TrainConfig
 
     names = [n for n in args.controller.split(",") if n]
     for n in names:
@@ -83,8 +83,8 @@ def _run_result(config, out, best, wall_s, resumed_at) -> dict:
 
 def _train_one(config, out, args) -> dict:
     """One run here: its rollouts on --workers local processes, or on the cluster."""
-    from simulator.mappo import train
-    from tools import cluster
+    from v2x_mass.simulator.mappo import train
+    from v2x_mass.tools import cluster
 
     pool = None
     if args.cluster:
@@ -121,8 +121,8 @@ def _train_on_cluster(runs, args) -> list[dict]:
     task and back, so it lands here and a partial run resumes."""
     from concurrent.futures import as_completed
 
-    from simulator.mappo import CheckpointError, load_checkpoint
-    from tools import cluster
+    from v2x_mass.simulator.mappo import CheckpointError, load_checkpoint
+    from v2x_mass.tools import cluster
 
     resumed = {}
     for config, out in runs:
