@@ -164,14 +164,16 @@ def test_a_follower_closing_fast_on_a_lying_parent_keeps_its_barrier(attack):
 
 
 @pytest.mark.slow
-def test_a_lying_agent_process_is_seen_by_the_world_and_its_neighbours():
+def test_a_lying_agent_process_is_seen_by_the_world_and_its_neighbours(tmp_path):
     """The liar is a real agent process with its vehicle's real keys (`run --insider`): it
     broadcasts +6 m/s^2 and brakes at -12.5 m/s^2 with a Command that says so. The world's
     observer sees the broadcast differ from what was applied, its neighbours report it, the
     honest CAVs keep the promise, the run exits 3 with the reason, and the trajectory is
-    simulate's, bit for bit."""
+    simulate's, bit for bit; its recording carries the attack, so that `replay --verify`
+    re-runs it identically."""
+    rec = tmp_path / "insider.mcap"
     p = _cli("run", "--seed", "0", "--policy", "random", "--insider", "3:announce-accel",
-             "--json")
+             "--record", str(rec), "--json")
     assert p.returncode == 3, p.stderr
     doc = json.loads(p.stdout)
     s = doc["summary"]
@@ -184,3 +186,5 @@ def test_a_lying_agent_process_is_seen_by_the_world_and_its_neighbours():
              "--json")
     assert [e["digest"] for e in json.loads(q.stdout)["episodes"]] == \
         [e["digest"] for e in doc["episodes"]]
+    v = _cli("replay", str(rec), "--verify", "--json")
+    assert v.returncode == 0 and json.loads(v.stdout)["identical"] is True, v.stdout

@@ -225,8 +225,9 @@ def resimulate(meta: dict) -> dict[tuple[int, str, int, int], bytes]:
         config = EpisodeConfig(traffic=run.get("traffic", "dense"), shield=run["shield"],
                                faults=run.get("faults", ""),
                                sensing_range=float(run.get("sensing_range", PERCEPTION_M)),
-                               profile=run.get("profile", "provable"))
-    except ValueError as e:     # ConfigError, FaultSpecError, ProfileError, a bad number
+                               profile=run.get("profile", "provable"),
+                               insider=run.get("insider", ""))
+    except ValueError as e:     # ConfigError, FaultSpecError, ProfileError, InsiderError, ...
         raise RecordingError(f"the recording's run metadata: {e}") from None
     base = make_policy(run["policy"])
     for e, seed in enumerate(seeds):

@@ -86,7 +86,7 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
             recorder = Recorder(record, {
                 "run": run_id, "seeds": json.dumps(seeds), "shield": config.shield,
                 "faults": config.faults.text, "sensing_range": config.sensing_range,
-                "profile": config.profile,
+                "profile": config.profile, "insider": config.insider_text,
                 "traffic": config.traffic, "policy": policy,
                 "mode": "realtime" if realtime else "lockstep"})
         taps = [t.on_sample for t in (recorder, view) if t is not None]
