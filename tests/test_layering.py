@@ -158,3 +158,10 @@ def test_no_module_imports_the_folders_by_their_own_names():
                 bare += [f"{path.relative_to(ROOT)}:{n.lineno}" for x in names
                          if x.split(".")[0] in ("simulator", "tools")]
     assert bare == []
+
+
+def test_no_cli_module_is_over_300_lines():
+    """The CLI is a package of small modules, one per command or group (issue #28)."""
+    long = {p.name: n for p in (ROOT / "tools" / "cli").glob("*.py")
+            if (n := len(p.read_text().splitlines())) > 300}
+    assert long == {}
