@@ -278,6 +278,9 @@ def load_signer(keys: Path, run: str, vehicle: int) -> Signer:
 def describe(path: Path) -> dict:
     """What a key or certificate file holds (for `v2x-mass keys inspect`)."""
     p = Path(path)
+    if p.is_dir():
+        raise SecurityError(f"{p} is a folder: give one of its key or certificate files "
+                            f"(e.g. {p / 'authority.pub'})")
     try:
         data = p.read_bytes()
     except FileNotFoundError:

@@ -90,6 +90,9 @@ def _print_table(doc: dict, title: str) -> None:
     if s.get("episodes") and doc.get("profile", "provable").startswith("paper"):
         print("promise: not offered (the paper profile's shields have no braking barrier; "
               "collisions and headways below 0.5 s are measured, not excluded)")
+    elif s.get("episodes") and doc.get("promise_offered") is False:
+        print("promise: not offered (no provable shield with sensing on: shield none or cs, "
+              "or V2V-only awareness; collisions and headways are measured, not excluded)")
     elif s.get("episodes"):
         kept = s["collisions"] == 0 and s["min_headway_tick_s"] >= 0.5
         print(f"promise kept (0 collisions, headway >= 0.5 s at every tick): "

@@ -51,7 +51,8 @@ def main(args) -> int:
         write_video(args.video, frames)
         renderer.close()
     doc = {"episodes": [e.to_dict() for e in episodes], "summary": summarise(episodes),
-           "profile": config.profile, "files": [args.video] if args.video else []}
+           "profile": config.profile, "promise_offered": promise_offered(config),
+           "files": [args.video] if args.video else []}
     if args.json:
         print(json.dumps(doc))
     else:
