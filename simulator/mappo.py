@@ -58,6 +58,11 @@ class TrainConfig:
     sensing_range: float = PERCEPTION_M  # onboard sensor range [m]; 0: V2V-only awareness
     profile: str = "provable"           # the shields: "provable" or "paper" (paper-time)
 
+    def __post_init__(self):
+        # its text (a parsed `config.Profile` is a str): a checkpoint holds plain data only
+        # (torch.load(weights_only=True) refuses any other class)
+        object.__setattr__(self, "profile", str(self.profile))
+
     @property
     def shield(self) -> str:
         return controllers.get(self.controller).shield
