@@ -24,14 +24,15 @@ from pathlib import Path
 
 import numpy as np
 
-from v2x_mass.observation import PERCEPTION_M
+from v2x_mass.control import N_ACTIONS
+from v2x_mass.observation import OBS_SIZE, PERCEPTION_M
 
 from . import controllers
+from .acting import Buffer, act
 from .rewards import REWARDS
 from v2x_mass.errors import UserError
 
-OBS = 30
-N_ACTIONS = 5
+OBS = OBS_SIZE
 CKPT_FORMAT = "v2x-mass-mappo-1"
 
 
@@ -92,13 +93,6 @@ def build_nets(hidden: int):
     return actor, critic
 
 
-def critic_input(obs: np.ndarray) -> np.ndarray:
-    """(n, 90): own obs, mean and max over the episode's CAVs (permutation invariant)."""
-    mean = np.repeat(obs.mean(axis=0, keepdims=True), len(obs), axis=0)
-    mx = np.repeat(obs.max(axis=0, keepdims=True), len(obs), axis=0)
-    return np.concatenate([obs, mean, mx], axis=1).astype(np.float32)
-
-
 def export_actor(actor, path: Path) -> None:
     """Write the actor as numpy weights (`v2x_mass.policy` format)."""
     from v2x_mass.policy import save_actor
@@ -123,16 +117,6 @@ def _layers(net) -> list[tuple[np.ndarray, np.ndarray]]:
             for m in net if hasattr(m, "weight")]
 
 
-def _forward(layers, x: np.ndarray) -> np.ndarray:
-    """The MLP (ReLU between layers) on a batch, in float64 numpy."""
-    h = np.asarray(x, dtype=np.float64)
-    for k, (w, b) in enumerate(layers):
-        h = h @ w + b
-        if k < len(layers) - 1:
-            h = np.maximum(h, 0.0)
-    return h
-
-
 def rollout(job) -> tuple[dict, dict]:
     """One training episode: (buffer, episode info). `job` = (TrainConfig, actor layers, critic
     layers, env seed, action-sampling seed); pure, so it runs in any process with the same
@@ -145,38 +129,27 @@ def rollout(job) -> tuple[dict, dict]:
                    sensing_range=c.sensing_range, faults=c.faults, profile=c.profile,
                    invariants=False)
     obs, _ = env.reset()
-    buf = {"obs": [], "cobs": [], "act": [], "logp": [], "rew": [], "val": [], "done": []}
+    buf = Buffer()
     info = None
-    team_reward = 0.0
     while env.agents:
         agents = list(env.agents)
         o = np.stack([obs[a] for a in agents])
-        co = critic_input(o)
-        logits = _forward(actor, o)
-        val = _forward(critic, co)[:, 0]
-        p = np.exp(logits - logits.max(axis=1, keepdims=True))
-        p /= p.sum(axis=1, keepdims=True)
-        acts = np.array([rng.choice(N_ACTIONS, p=pi) for pi in p])
-        obs, rew, term, trunc, infos = env.step({a: int(x) for a, x in zip(agents, acts)})
+        step = act(actor, critic, o, rng)
+        obs, rew, term, trunc, infos = env.step({a: int(x) for a, x in zip(agents, step[1])})
         done = not env.agents
-        buf["obs"].append(o)
-        buf["cobs"].append(co)
-        buf["act"].append(acts)
-        buf["logp"].append(np.log(p[np.arange(len(acts)), acts]))
-        r = np.array([rew[a] for a in agents])
-        team_reward += float(r.mean())
-        buf["rew"].append(r / c.reward_scale)
-        buf["val"].append(val)
-        buf["done"].append(done)
+        buf.record(o, step, np.array([rew[a] for a in agents]), c.reward_scale, done)
         if done:
-            info = dict(next(iter(infos.values()))["episode"], reward=team_reward)
+            info = dict(next(iter(infos.values()))["episode"], reward=buf.team_reward)
     return buf, info
 
 
 class Trainer:
-    def __init__(self, config: TrainConfig, out: Path, workers: int = 1, pool=None):
+    def __init__(self, config: TrainConfig, out: Path, workers: int = 1, pool=None,
+                 batch: int = 1):
         """`workers`: processes collecting an update's episodes, or `pool` an executor to use
-        instead (a Ray cluster's; not shut down here). Results depend on neither."""
+        instead (a Ray cluster's; not shut down here); `batch` > 1: the episodes run as arrays,
+        `batch` at a time, in this process (`simulator.batch`; where the controller's
+        configuration allows, else as `workers` says). Results depend on none of them."""
         torch = _torch()
         self.torch = torch
         self.config = config
@@ -191,6 +164,7 @@ class Trainer:
         self.extended_from: int | None = None   # the episodes the run was started with, if longer
         self.timing: dict = {}      # the last update's wall time [s]: rollouts, learning, steps
         self.workers = workers
+        self.batch = batch if batch > 1 and pool is None and _batched(config) else 1
         self._pool = None
         self._given_pool = pool
         if self.ckpt.exists():
@@ -237,6 +211,10 @@ class Trainer:
     def _rollouts(self, jobs: list) -> list:
         """Each job's episode, in this process or spread over the worker pool (the same
         result either way: a job carries its own seeds and the nets' weights)."""
+        if self.batch > 1:
+            from .batch.rollouts import rollouts
+            return [r for k in range(0, len(jobs), self.batch)
+                    for r in rollouts(jobs[k:k + self.batch])]
         pool = self.pool()
         if pool is None:
             return [rollout(j) for j in jobs]
@@ -336,6 +314,12 @@ class Trainer:
         return row
 
 
+def _batched(config: TrainConfig) -> bool:
+    """Whether the batched simulator runs this training configuration's episodes."""
+    from .batch.rollouts import supported
+    return supported(config)
+
+
 def load_checkpoint(path: Path) -> dict:
     """Read a training checkpoint; raises CheckpointError naming the file and the problem."""
     path = Path(path)
@@ -356,16 +340,24 @@ def load_checkpoint(path: Path) -> dict:
 
 def evaluate_actor(actor_path: Path, shield: str, episodes: int, seed: int, greedy: bool = True,
                    faults: str = "", sensing_range: float = PERCEPTION_M,
-                   profile: str = "provable", pool=None, reward: str | None = None):
+                   profile: str = "provable", pool=None, reward: str | None = None,
+                   batch: int = 1):
     """Per-episode metrics of an exported actor on `episodes` dense episodes from `seed`, under
     the V2V fault spec `faults` with onboard sensing of `sensing_range` m and the shields of
     `profile` (`pool`: an executor to spread the episodes over; `reward`: a reward name, whose
-    team reward the metrics then carry)."""
+    team reward the metrics then carry; `batch` > 1: the batched simulator, where it runs the
+    configuration; the same metrics)."""
     from .runner import EpisodeConfig
 
     config = EpisodeConfig(shield=shield, faults=faults, sensing_range=sensing_range,
                            profile=profile)            # (parsed there, once)
     weights = None if reward is None else REWARDS[reward]
+    if batch > 1:
+        from v2x_mass.policy import load_actor
+        from .batch import episodes as batched
+        if batched.unsupported(config) is None:
+            return batched.run(list(range(seed, seed + episodes)), config,
+                               load_actor(Path(actor_path), greedy=greedy), batch, reward=weights)
     jobs = [(str(actor_path), greedy, config, seed + k, weights) for k in range(episodes)]
     if pool is None:
         return [_eval_episode(j) for j in jobs]
@@ -383,12 +375,12 @@ def _eval_episode(job):
 
 
 def train(config: TrainConfig, out: Path, progress=None, on_start=None, workers: int = 1,
-          pool=None) -> Path:
+          pool=None, batch: int = 1) -> Path:
     """Train (or resume, or extend to more episodes) a run; returns the path of the exported
     best actor. `on_start(trainer)` is called once the checkpoint, if any, is loaded; `workers`
     processes (or the executor `pool`) collect each update's episodes (the result does not
     depend on either)."""
-    tr = Trainer(config, out, workers, pool)
+    tr = Trainer(config, out, workers, pool, batch)
     if on_start is not None:
         on_start(tr)
     out = tr.out
@@ -424,7 +416,8 @@ def _train_loop(tr: Trainer, config: TrainConfig, out: Path, metrics: Path, eval
             ms = evaluate_actor(out / "actor-last.npz", config.shield, config.eval_episodes,
                                 seed=10_000_000 + config.seed * 1000, greedy=True,
                                 faults=config.faults, sensing_range=config.sensing_range,
-                                profile=config.profile, pool=tr.pool(), reward=config.reward)
+                                profile=config.profile, pool=tr.pool(), reward=config.reward,
+                                batch=tr.batch)
             ev = {"episodes": tr.state.episodes,
                   "reward": float(np.mean([m.team_reward for m in ms])),
                   "speed": float(np.mean([m.mean_speed_mps for m in ms])),

@@ -15,8 +15,9 @@ from v2x_mass import keyspace
 from v2x_mass.observation import PERCEPTION_M
 
 
-def bench_sim(config, policy_name: str, episodes: int) -> dict:
-    """Decision steps per second of the in-process runner (dense, one process)."""
+def bench_sim(config, policy_name: str, episodes: int, batch: int = 1) -> dict:
+    """Decision steps per second of the in-process runner (dense, one process); with `batch`
+    > 1 also of the batched simulator on the same episodes, and their ratio (same run)."""
     from v2x_mass.simulator.runner import run_episode
     from v2x_mass.policy import make_policy
 
@@ -30,9 +31,18 @@ def bench_sim(config, policy_name: str, episodes: int) -> dict:
         rates.append(steps / dt)
         steps_total += steps
         t_total += dt
-    return {"decision_steps_per_s": steps_total / t_total,
-            "median_episode_steps_per_s": float(np.median(rates)),
-            "episodes": episodes, "shield": config.shield, "policy": policy_name}
+    out = {"decision_steps_per_s": steps_total / t_total,
+           "median_episode_steps_per_s": float(np.median(rates)),
+           "episodes": episodes, "shield": config.shield, "policy": policy_name}
+    if batch > 1:
+        from v2x_mass.simulator.batch import episodes as batched
+        t0 = time.perf_counter()
+        ms = batched.run(list(range(1000, 1000 + episodes)), config, policy, batch)
+        dt = time.perf_counter() - t0
+        rate = sum(m.ticks / 3 for m in ms) / dt
+        out.update(batch=batch, batched_decision_steps_per_s=rate,
+                   batched_over_scalar=rate / out["decision_steps_per_s"])
+    return out
 
 
 def _random_episodes(n_episodes: int, seed: int, shield_mode: str, on_tick) -> None:
@@ -428,19 +438,49 @@ def crypto_costs(n: int = 2000) -> dict:
 
 
 def bench_train(controller: str = "marl-mass", updates: int = 3, profile: str = "provable",
-                target_episodes: int = 20_000, workers: int = 2) -> dict:
-    """`_train_throughput` with one rollout worker (the baseline) and with `workers`, in the
-    same run; the projection uses `workers`."""
-    base = _train_throughput(controller, updates, profile, target_episodes, 1)
-    if workers <= 1:
-        return base
-    fast = _train_throughput(controller, updates, profile, target_episodes, workers)
-    return {**fast, "baseline_1_worker": base,
-            "speedup": base["wall_s_per_episode"] / fast["wall_s_per_episode"]}
+                target_episodes: int = 20_000, workers: int = 2, batch: int = 32) -> dict:
+    """`_train_throughput` on the scalar path with `workers` rollout workers (the baseline) and
+    batched (`batch` episodes at a time, in this process), in the same run: their episodes per
+    second, the ratio `batched_over_scalar`, and the projections; plus the batched simulator's
+    memory at B = 256."""
+    scalar = _train_throughput(controller, updates, profile, target_episodes, workers, 1)
+    out = {"scalar": scalar}
+    if batch > 1:
+        batched = _train_throughput(controller, updates, profile, target_episodes, workers,
+                                    batch)
+        out.update(batched=batched, batched_over_scalar=(
+            scalar["wall_s_per_episode_with_evals"] / batched["wall_s_per_episode_with_evals"]),
+            batched_memory=batch_memory(256))
+    return out
+
+
+def batch_memory(b: int) -> dict:
+    """Peak memory [MB] numpy and Python allocate for `b` dense MASS episodes stepped
+    together (tracemalloc; three decisions), and the peak resident size of this process."""
+    import resource
+    import tracemalloc
+
+    from v2x_mass.config import EpisodeConfig
+    from v2x_mass.policy import make_policy
+    from v2x_mass.simulator.batch.episodes import Group
+    from v2x_mass.simulator.world import World
+
+    config = EpisodeConfig(shield="mass")
+    tracemalloc.start()
+    try:
+        seeds = list(range(5000, 5000 + b))
+        g = Group(seeds, config, [World("dense", s) for s in seeds], make_policy("random"), True)
+        for _ in range(3):
+            g.step_decision(np.ones(g.x.shape, dtype=np.int64))
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    return {"episodes": b, "peak_traced_mb": peak / 1e6,
+            "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3}
 
 
 def _train_throughput(controller: str, updates: int, profile: str, target_episodes: int,
-                      workers: int) -> dict:
+                      workers: int, batch: int = 1) -> dict:
     """Training throughput on this machine: decision steps per second in rollouts, updates per
     second, and the projected wall time of a `target_episodes` run (its evaluations included:
     `eval_episodes` greedy episodes every `eval_every`, timed here too). A throwaway run in a
@@ -454,9 +494,8 @@ def _train_throughput(controller: str, updates: int, profile: str, target_episod
     config = TrainConfig(controller=controller, seed=0, episodes=updates * 4, profile=profile)
     out = Path(tempfile.mkdtemp(prefix="v2x-mass-bench-train-"))
     try:
-        tr = Trainer(config, out, workers)
-        tr.pool()
-        if workers > 1:                         # start the workers outside the timing
+        tr = Trainer(config, out, workers, batch=batch)
+        if tr.batch == 1 and workers > 1:       # start the workers outside the timing
             list(tr.pool().map(abs, range(workers)))
         rows = []
         try:
@@ -466,9 +505,10 @@ def _train_throughput(controller: str, updates: int, profile: str, target_episod
                 rows.append({**tr.timing, "wall_s": time.perf_counter() - t0})
             export_actor(tr.actor, out / "actor.npz")
             t0 = time.perf_counter()
-            evaluate_actor(out / "actor.npz", config.shield, 4, seed=10_000_000,
-                           profile=profile, pool=tr.pool())
-            eval_episode_s = (time.perf_counter() - t0) / 4
+            evaluate_actor(out / "actor.npz", config.shield, config.eval_episodes,
+                           seed=10_000_000, profile=profile,
+                           pool=tr.pool() if tr.batch == 1 else None, batch=tr.batch)
+            eval_episode_s = (time.perf_counter() - t0) / config.eval_episodes
         finally:
             tr.close()
     finally:
@@ -481,14 +521,19 @@ def _train_throughput(controller: str, updates: int, profile: str, target_episod
     per_episode = wall / episodes
     evals = target_episodes // config.eval_every * config.eval_episodes
     projected = target_episodes * per_episode + evals * eval_episode_s
-    return {"controller": controller, "profile": profile, "workers": workers, "updates": updates,
+    return {"controller": controller, "profile": profile, "workers": workers,
+            "batch": tr.batch, "updates": updates,
             "episodes": episodes, "episodes_per_update": config.episodes_per_update,
             "decision_steps_per_s": steps / roll,
             "agent_steps_per_s": sum(r["agent_steps"] for r in rows) / roll,
             "updates_per_s": updates / wall, "rollout_share": roll / wall,
+            "update_share": learn / wall,
             "learn_s_per_update": learn / updates, "wall_s_per_episode": per_episode,
+            "episodes_per_s": 1.0 / per_episode,
             "eval_s_per_episode": eval_episode_s,
-            "projected_hours": projected / 3600.0, "projected_for_episodes": target_episodes,
+            "wall_s_per_episode_with_evals": projected / target_episodes,
+            "projected_hours": projected / 3600.0, "projected_minutes": projected / 60.0,
+            "projected_for_episodes": target_episodes,
             "median_update_s": float(np.median([r["wall_s"] for r in rows]))}
 
 

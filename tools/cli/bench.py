@@ -19,6 +19,9 @@ def add_parser(sub, name: str) -> None:
     bs.add_argument("--shield", default="none", help="none | hss | mass | cs (default none)")
     bs.add_argument("--policy", default="idle", help="idle | random (default idle)")
     bs.add_argument("--episodes", type=_positive, default=10)
+    bs.add_argument("--batch", type=_positive, default=1, metavar="B",
+                    help="also run the same episodes batched, B at a time, and report both and "
+                         "their ratio (default 1: the scalar runner only)")
     bs.add_argument("--json", action="store_true")
     bt = bsub.add_parser("train", help="training throughput and the projected 20,000-episode time",
                          description="A throwaway MAPPO run (a temporary folder): decision steps "
@@ -32,7 +35,10 @@ def add_parser(sub, name: str) -> None:
                     help="the run length to project")
     _add_profile_arg(bt)
     bt.add_argument("--workers", type=_positive, default=2,
-                    help="rollout workers of the measured run (the baseline is 1, same run)")
+                    help="rollout workers of the scalar baseline (default 2)")
+    bt.add_argument("--batch", type=_positive, default=32, metavar="B",
+                    help="episodes at a time of the batched run measured beside the baseline "
+                         "(1: the baseline only; default 32)")
     bt.add_argument("--json", action="store_true")
     br = bsub.add_parser("runtime", help="11 agents: real-time tick latency, lockstep episode time",
                          description="11 agents over loopback Zenoh. Real-time tick latency "
@@ -103,7 +109,7 @@ def main(args) -> int:
 
     if args.bench == "sim":
         args.traffic, args.mixed = "dense", False
-        result = bench.bench_sim(_config(args), args.policy, args.episodes)
+        result = bench.bench_sim(_config(args), args.policy, args.episodes, args.batch)
     elif args.bench == "shield":
         result = bench.bench_shield(args.calls)
     elif args.bench == "train":
@@ -113,7 +119,7 @@ def main(args) -> int:
         except ValueError as e:
             raise CliError(str(e)) from None
         result = bench.bench_train(args.controller, args.updates, _profile(args),
-                                   args.episodes_target, args.workers)
+                                   args.episodes_target, args.workers, args.batch)
     elif args.bench == "seek":
         result = bench.bench_seek(args.hours)
     elif args.bench == "misbehaviour":

@@ -19,6 +19,12 @@ def add_parser(sub, name: str) -> None:
     sim.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
     sim.add_argument("--json", action="store_true", help="one JSON document on stdout")
     sim.add_argument("--video", metavar="FILE", help="render the first episode to FILE.mp4|.gif")
+    sim.add_argument("--batch", type=_positive, default=1, metavar="B",
+                     help="run the episodes B at a time as arrays (the batched simulator: the "
+                          "same JSON and digests, faster); it runs light/moderate/dense pure "
+                          "CAV traffic, shields none/hss/mass, the provable profile, the perfect "
+                          "channel, no insider, no --video (anything else: exit 2); default 1 "
+                          "(one episode at a time)")
 
 
 def main(args) -> int:
@@ -31,6 +37,7 @@ def main(args) -> int:
     config = _config(args)
     _check_insiders(config, args.seed, args.episodes)
     _check_video(args.video)
+    _check_batch(args, config)
     policy = make_policy(args.policy)
     episodes = []
     frames: list = []
@@ -38,7 +45,12 @@ def main(args) -> int:
     total = args.episodes * TICKS_PER_EPISODE
     with _progress(total, "simulate", True, "ticks") as prog:
         task = prog.add_task("simulate", total=total)
-        for k in range(args.episodes):
+        if args.batch > 1:
+            from v2x_mass.simulator.batch import episodes as batch
+            seeds = [args.seed + k for k in range(args.episodes)]
+            episodes = batch.run(seeds, config, policy, args.batch,
+                                 on_tick=lambda live: prog.advance(task, live))
+        for k in range(args.episodes if args.batch == 1 else 0):
             record = renderer is not None and k == 0
 
             def hook(ep):
@@ -60,6 +72,18 @@ def main(args) -> int:
         if args.video:
             print(f"wrote {args.video} ({len(frames)} frames, the first episode)")
     return _simulate_exit(doc["summary"], config)
+
+
+def _check_batch(args, config) -> None:
+    """--batch B > 1: a configuration the batched simulator runs (one line, exit 2)."""
+    if args.batch == 1:
+        return
+    from v2x_mass.simulator.batch.episodes import unsupported
+    why = unsupported(config) or ("--video (it renders one episode's cores)" if args.video
+                                  else None)
+    if why is not None:
+        raise CliError(f"--batch {args.batch}: the batched simulator does not run {why}; "
+                       f"use --batch 1")
 
 
 VIDEO_SUFFIXES = (".mp4", ".gif")      # what `simulator.render.write_video` writes

@@ -31,6 +31,12 @@ def add_parser(sub, name: str) -> None:
     tr.add_argument("--workers", type=_positive, default=2,
                     help="processes collecting each update's episodes and the evaluations "
                          "(the trained weights do not depend on it)")
+    tr.add_argument("--batch", type=_positive, default=32, metavar="B",
+                    help="run the rollouts and evaluations as arrays, B episodes at a time, in "
+                         "this process (the batched simulator; the same weights, faster), where "
+                         "the controller's configuration allows (marl-cs, the paper profile and "
+                         "V2V faults use --workers processes instead); 1: always --workers; "
+                         "default 32")
     tr.add_argument("--json", action="store_true")
 
 
@@ -109,7 +115,8 @@ def _train_one(config, out, args) -> dict:
                        if tr.extended_from is not None else "")
                 print(f"resuming {out} at episode {tr.state.episodes}{how}", file=sys.stderr)
         try:
-            best = train(config, out, hook, on_start, workers=args.workers, pool=pool)
+            best = train(config, out, hook, on_start, workers=args.workers, pool=pool,
+                         batch=args.batch)
         finally:
             if pool is not None:
                 pool.shutdown()

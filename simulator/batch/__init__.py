@@ -1,0 +1,1 @@
+"""Batched (vectorised numpy) kernels of the simulator: B episodes stepped at once."""

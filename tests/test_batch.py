@@ -1,0 +1,96 @@
+"""The batched simulator equals the scalar runner, episode by episode, bit for bit.
+
+Every EpisodeMetrics field (digest, collisions, headways, speeds, merging, the ground-truth
+invariants, the team reward) of `simulator.batch.episodes.run` must equal `run_episode`'s for
+the same seed and configuration. The fast tier runs a few seeds per case; the slow tier the
+issue's 200 seeds per (shield, policy) case.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from v2x_mass.policy import make_policy
+from v2x_mass.simulator.batch import episodes as batch
+from v2x_mass.simulator.rewards import REWARDS
+from v2x_mass.simulator.runner import EpisodeConfig, run_episode
+
+CASES = [(shield, policy) for shield in ("none", "hss", "mass") for policy in ("random", "rule")]
+
+
+def _scalar(seeds, config, policy, reward=None):
+    return [run_episode(s, config, make_policy(policy), reward=reward).to_dict() for s in seeds]
+
+
+def _batched(seeds, config, policy, batch_size, reward=None):
+    return [m.to_dict() for m in batch.run(seeds, config, make_policy(policy), batch_size,
+                                           reward=reward)]
+
+
+def _assert_same(scalar, batched):
+    assert len(scalar) == len(batched)
+    for s, b in zip(scalar, batched):
+        diff = {k: (s[k], b[k]) for k in s if s[k] != b[k]}
+        assert not diff, f"seed {s['seed']}: {diff}"
+
+
+@pytest.mark.parametrize("shield,policy", CASES)
+def test_batched_equals_scalar(shield, policy):
+    seeds = list(range(6))
+    config = EpisodeConfig(shield=shield)
+    _assert_same(_scalar(seeds, config, policy), _batched(seeds, config, policy, 4))
+
+
+def test_batched_team_reward_and_v2v_only_sensing():
+    """The reward an evaluation counts, and sensing off (V2V-only awareness: the same
+    knowledge on a perfect channel)."""
+    seeds = [3, 4, 5]
+    config = EpisodeConfig(shield="mass", sensing_range=0.0)
+    w = REWARDS["custom"]
+    _assert_same(_scalar(seeds, config, "random", w), _batched(seeds, config, "random", 8, w))
+
+
+def test_batched_trained_policy():
+    """A trained actor (the bundled best), greedy."""
+    seeds = [7, 8, 9, 10]
+    config = EpisodeConfig(shield="mass")
+    _assert_same(_scalar(seeds, config, "best"), _batched(seeds, config, "best", 4))
+
+
+def test_batched_rollouts_equal_the_scalar_rollouts():
+    """One update's training rollouts: every buffer array and the episode info."""
+    import numpy as np
+    import torch
+
+    from v2x_mass.simulator.batch.rollouts import rollouts
+    from v2x_mass.simulator.mappo import TrainConfig, _layers, build_nets, rollout
+
+    c = TrainConfig(controller="marl-mass", seed=3, episodes=4)
+    torch.manual_seed(3)
+    actor, critic = build_nets(c.hidden)
+    jobs = [(c, _layers(actor), _layers(critic), 3_000_009 + k, [3, 0, k, 0xA11])
+            for k in range(3)]
+    for (sb, si), (bb, bi) in zip([rollout(j) for j in jobs], rollouts(jobs)):
+        assert si == bi
+        for key in sb:
+            assert len(sb[key]) == len(bb[key])
+            for a, b in zip(sb[key], bb[key]):
+                assert np.array_equal(np.asarray(a), np.asarray(b)), key
+
+
+def test_unsupported_configurations_say_why():
+    assert batch.unsupported(EpisodeConfig()) is None
+    assert "faults" in batch.unsupported(EpisodeConfig(faults="drop=0.1"))
+    assert "profile" in batch.unsupported(EpisodeConfig(profile="paper"))
+    assert "shield" in batch.unsupported(EpisodeConfig(shield="cs"))
+    assert "mixed" in batch.unsupported(EpisodeConfig(mixed=True))
+    with pytest.raises(ValueError, match="cannot run batched"):
+        batch.run([0], EpisodeConfig(faults="drop=0.1"), make_policy("random"), 4)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shield,policy", CASES)
+def test_batched_equals_scalar_200_seeds(shield, policy):
+    seeds = list(range(1000, 1200))
+    config = EpisodeConfig(shield=shield)
+    _assert_same(_scalar(seeds, config, policy), _batched(seeds, config, policy, 32))
