@@ -250,16 +250,26 @@ class Trainer:
         s.ret_var = (s.ret_var * s.ret_count + b_var * n + delta ** 2 * s.ret_count * n / tot) / tot
         s.ret_count = tot
 
-    def update(self) -> dict:
+    def jobs(self) -> list:
+        """The rollout jobs of the next update (`rollout`'s argument each)."""
+        c = self.config
+        actor, critic = _layers(self.actor), _layers(self.critic)
+        return [(c, actor, critic, c.seed * 1_000_003 + self.state.episodes + k,
+                 [c.seed, self.state.update, k, 0xA11]) for k in range(c.episodes_per_update)]
+
+    def update(self, results: list | None = None, rollout_s: float | None = None) -> dict:
+        """One update from the rollouts of `jobs()`: collected here, or `results` collected by
+        the caller (`train_lockstep`, in `rollout_s` seconds)."""
         torch = self.torch
         c = self.config
         rng = np.random.default_rng([c.seed, self.state.update, 0xA11])
         batch, infos = {k: [] for k in ("obs", "cobs", "act", "logp", "adv", "ret")}, []
         t0 = time.perf_counter()
-        actor, critic = _layers(self.actor), _layers(self.critic)
-        jobs = [(c, actor, critic, c.seed * 1_000_003 + self.state.episodes + k,
-                 [c.seed, self.state.update, k, 0xA11]) for k in range(c.episodes_per_update)]
-        for buf, info in self._rollouts(jobs):
+        if results is None:
+            results = self._rollouts(self.jobs())
+        else:
+            t0 -= rollout_s or 0.0
+        for buf, info in results:
             adv, ret = self._advantages(buf)
             for key in ("obs", "cobs", "act", "logp"):
                 batch[key] += buf[key]
@@ -380,61 +390,146 @@ def train(config: TrainConfig, out: Path, progress=None, on_start=None, workers:
     best actor. `on_start(trainer)` is called once the checkpoint, if any, is loaded; `workers`
     processes (or the executor `pool`) collect each update's episodes (the result does not
     depend on either)."""
-    tr = Trainer(config, out, workers, pool, batch)
-    if on_start is not None:
-        on_start(tr)
-    out = tr.out
-    (out / "config.json").write_text(json.dumps(asdict(config), indent=2))
-    metrics = out / "metrics.csv"
-    evals = out / "eval.csv"
-    # a kill between writing a row and saving the checkpoint redoes that update on resume: keep
-    # only the rows the checkpoint accounts for
-    _rewrite(metrics, tr.state.history)
-    if evals.exists():
-        with evals.open(newline="") as f:
-            kept = [r for r in csv.DictReader(f) if int(r["episodes"]) <= tr.state.episodes]
-        _rewrite(evals, kept)
+    run = _Run(Trainer(config, out, workers, pool, batch), on_start)
     try:
-        _train_loop(tr, config, out, metrics, evals, progress)
+        while not run.finished:
+            run.after_update(run.tr.update())
+            if run.eval_due:
+                run.record_eval(run.evaluate())
+            run.save(progress)
     finally:
-        tr.close()
-    plot_run(out)
-    return out / "actor-best.npz"
+        run.tr.close()
+    plot_run(run.out)
+    return run.out / "actor-best.npz"
 
 
-def _train_loop(tr: Trainer, config: TrainConfig, out: Path, metrics: Path, evals: Path,
-                progress) -> None:
-    t0 = time.perf_counter()
-    while tr.state.episodes < config.episodes:
-        row = tr.update()
-        row["wall_s"] = time.perf_counter() - t0
-        tr.state.history.append(row)
-        _append(metrics, row)
-        if tr.state.episodes % config.eval_every < config.episodes_per_update \
-                or tr.state.episodes >= config.episodes:
-            export_actor(tr.actor, out / "actor-last.npz")
-            ms = evaluate_actor(out / "actor-last.npz", config.shield, config.eval_episodes,
-                                seed=10_000_000 + config.seed * 1000, greedy=True,
-                                faults=config.faults, sensing_range=config.sensing_range,
-                                profile=config.profile, pool=tr.pool(), reward=config.reward,
-                                batch=tr.batch)
-            ev = {"episodes": tr.state.episodes,
-                  "reward": float(np.mean([m.team_reward for m in ms])),
-                  "speed": float(np.mean([m.mean_speed_mps for m in ms])),
-                  "merge": float(np.mean([m.merge_percent for m in ms])),
-                  "collisions": sum(m.collisions for m in ms),
-                  "min_headway": min(m.min_headway_s for m in ms)}
-            score = ev["speed"] / 30.0 + ev["merge"] / 100.0 - 10.0 * ev["collisions"]
-            _append(evals, ev)
-            if score > tr.state.best_eval_reward:
-                tr.state.best_eval_reward = score
-                export_actor(tr.actor, out / "actor-best.npz")
-            if ev["reward"] > tr.state.best_eval_team_reward:     # the reference's choice
-                tr.state.best_eval_team_reward = ev["reward"]
-                export_actor(tr.actor, out / "actor-best-reward.npz")
-        tr.save()
+def train_lockstep(runs: list[tuple[TrainConfig, Path]], progress=None, batch: int = 32,
+                   on_start=None) -> list[Path]:
+    """Several runs (each resumable, as `train`) stepped together: each round collects every
+    unfinished run's update episodes in one batched simulator (`simulator.batch`; the runs
+    must differ only in controller (shield hss or mass, reward) and seed, on a configuration the
+    batched simulator runs), then updates each run, then evaluates the runs that are due in one
+    batch too. Each run's weights, files and metrics equal those of `train` on its own (the
+    batched rollouts equal the scalar ones). `progress(index, episodes, row)`; returns each
+    run's best actor path."""
+    from .batch.episodes import run as run_batched
+    from .batch.rollouts import rollouts
+    from v2x_mass.policy import load_actor
+
+    rs = [_Run(Trainer(c, out, batch=batch), on_start) for c, out in runs]
+    if any(r.tr.batch == 1 for r in rs):
+        raise ValueError("lockstep training needs configurations the batched simulator runs")
+    try:
+        while not all(r.finished for r in rs):
+            live = [r for r in rs if not r.finished]
+            jobs = [(r, j) for r in live for j in r.tr.jobs()]
+            t0 = time.perf_counter()
+            results = [x for k in range(0, len(jobs), batch)
+                       for x in rollouts([j for _, j in jobs[k:k + batch]])]
+            share = (time.perf_counter() - t0) / len(live)
+            for r in live:
+                mine = [x for (owner, _), x in zip(jobs, results) if owner is r]
+                r.after_update(r.tr.update(mine, share))
+            due = [r for r in live if r.eval_due]
+            if due:
+                seeds, policies, rewards, shields, spans = [], [], [], [], []
+                for r in due:
+                    c = r.config
+                    export_actor(r.tr.actor, r.out / "actor-last.npz")
+                    actor = load_actor(r.out / "actor-last.npz", greedy=True)
+                    start = len(seeds)
+                    seeds += [r.eval_seed + k for k in range(c.eval_episodes)]
+                    policies += [actor] * c.eval_episodes
+                    rewards += [REWARDS[c.reward]] * c.eval_episodes
+                    shields += [c.shield] * c.eval_episodes
+                    spans.append((r, start, len(seeds)))
+                from .batch.rollouts import episode_config
+                ms = run_batched(seeds, episode_config(due[0].config), policies, batch,
+                                 reward=rewards, shields=shields)
+                for r, a, b in spans:
+                    r.record_eval(ms[a:b])
+            for k, r in enumerate(rs):
+                if r in live:
+                    r.save(None if progress is None else
+                           (lambda done, row, k=k: progress(k, done, row)))
+    finally:
+        for r in rs:
+            r.tr.close()
+    for r in rs:
+        plot_run(r.out)
+    return [r.out / "actor-best.npz" for r in rs]
+
+
+class _Run:
+    """One training run's files and bookkeeping around its Trainer: the metrics and
+    evaluation rows, the best actors, the checkpoint after every update."""
+
+    def __init__(self, tr: Trainer, on_start=None):
+        self.tr, self.config, self.out = tr, tr.config, tr.out
+        if on_start is not None:
+            on_start(tr)
+        (self.out / "config.json").write_text(json.dumps(asdict(self.config), indent=2))
+        self.metrics = self.out / "metrics.csv"
+        self.evals = self.out / "eval.csv"
+        # a kill between writing a row and saving the checkpoint redoes that update on resume:
+        # keep only the rows the checkpoint accounts for
+        _rewrite(self.metrics, tr.state.history)
+        if self.evals.exists():
+            with self.evals.open(newline="") as f:
+                kept = [r for r in csv.DictReader(f) if int(r["episodes"]) <= tr.state.episodes]
+            _rewrite(self.evals, kept)
+        self.t0 = time.perf_counter()
+        self.row: dict | None = None
+
+    @property
+    def finished(self) -> bool:
+        return self.tr.state.episodes >= self.config.episodes
+
+    @property
+    def eval_seed(self) -> int:
+        return 10_000_000 + self.config.seed * 1000
+
+    @property
+    def eval_due(self) -> bool:
+        c, done = self.config, self.tr.state.episodes
+        return done % c.eval_every < c.episodes_per_update or done >= c.episodes
+
+    def after_update(self, row: dict) -> None:
+        row["wall_s"] = time.perf_counter() - self.t0
+        self.tr.state.history.append(row)
+        _append(self.metrics, row)
+        self.row = row
+
+    def evaluate(self) -> list:
+        c, tr = self.config, self.tr
+        export_actor(tr.actor, self.out / "actor-last.npz")
+        return evaluate_actor(self.out / "actor-last.npz", c.shield, c.eval_episodes,
+                              seed=self.eval_seed, greedy=True, faults=c.faults,
+                              sensing_range=c.sensing_range, profile=c.profile, pool=tr.pool(),
+                              reward=c.reward, batch=tr.batch)
+
+    def record_eval(self, ms: list) -> None:
+        """An evaluation's episodes (of actor-last.npz): its row, and the best actors."""
+        tr = self.tr
+        ev = {"episodes": tr.state.episodes,
+              "reward": float(np.mean([m.team_reward for m in ms])),
+              "speed": float(np.mean([m.mean_speed_mps for m in ms])),
+              "merge": float(np.mean([m.merge_percent for m in ms])),
+              "collisions": sum(m.collisions for m in ms),
+              "min_headway": min(m.min_headway_s for m in ms)}
+        score = ev["speed"] / 30.0 + ev["merge"] / 100.0 - 10.0 * ev["collisions"]
+        _append(self.evals, ev)
+        if score > tr.state.best_eval_reward:
+            tr.state.best_eval_reward = score
+            export_actor(tr.actor, self.out / "actor-best.npz")
+        if ev["reward"] > tr.state.best_eval_team_reward:     # the reference's choice
+            tr.state.best_eval_team_reward = ev["reward"]
+            export_actor(tr.actor, self.out / "actor-best-reward.npz")
+
+    def save(self, progress) -> None:
+        self.tr.save()
         if progress is not None:
-            progress(tr.state.episodes, row)
+            progress(self.tr.state.episodes, self.row)
 
 
 def _rewrite(path: Path, rows: list[dict]) -> None:

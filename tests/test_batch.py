@@ -94,3 +94,33 @@ def test_batched_equals_scalar_200_seeds(shield, policy):
     seeds = list(range(1000, 1200))
     config = EpisodeConfig(shield=shield)
     _assert_same(_scalar(seeds, config, policy), _batched(seeds, config, policy, 32))
+
+
+def test_lockstep_training_equals_separate_runs(tmp_path):
+    """Two runs (MARL-MASS seed 0, MARL-HSS seed 1) trained in lockstep, their rollouts and
+    evaluations in shared batches, end with the same weights, metrics and evaluation rows as
+    each trained alone on the scalar path."""
+    import csv
+
+    import numpy as np
+
+    from v2x_mass.simulator.mappo import TrainConfig, load_checkpoint, train, train_lockstep
+
+    configs = [TrainConfig(controller="marl-mass", seed=0, episodes=4, eval_every=4,
+                           eval_episodes=2),
+               TrainConfig(controller="marl-hss", seed=1, episodes=4, eval_every=4,
+                           eval_episodes=2)]
+    for c in configs:
+        train(c, tmp_path / f"alone-{c.controller}", batch=1)
+    train_lockstep([(c, tmp_path / f"lock-{c.controller}") for c in configs], batch=8)
+
+    def rows(path, drop=("wall_s",)):
+        with path.open(newline="") as f:
+            return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(f)]
+    for c in configs:
+        a, b = tmp_path / f"alone-{c.controller}", tmp_path / f"lock-{c.controller}"
+        assert rows(a / "metrics.csv") == rows(b / "metrics.csv")
+        assert rows(a / "eval.csv") == rows(b / "eval.csv")
+        ca, cb = load_checkpoint(a / "checkpoint.pt"), load_checkpoint(b / "checkpoint.pt")
+        for k in ca["actor"]:
+            assert np.array_equal(ca["actor"][k].numpy(), cb["actor"][k].numpy())

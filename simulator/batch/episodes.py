@@ -84,9 +84,18 @@ class Group:
     """B episodes stepped together (pure CAV), as (B, n) arrays: n the most vehicles of any of
     them; an episode with fewer has absent vehicles in its last columns (`present`)."""
 
-    def __init__(self, seeds: list[int], config, worlds: list[World], policy, invariants: bool):
+    def __init__(self, seeds: list[int], config, worlds: list[World], policy, invariants: bool,
+                 shields: list[str] | None = None):
+        """`policy`: one for every episode, or a list (one per episode), or None (actions come
+        from the caller, `step_decision`); `shields`: each episode's shield where they differ
+        ("hss" or "mass", with a shielded `config.shield`: several training runs in one
+        batch); default `config.shield`."""
         self.config = config
         self.shield = config.shield
+        shields = shields or [config.shield] * len(seeds)
+        if any((s == "none") != (self.shield == "none") for s in shields):
+            raise ValueError("a batch is all unshielded or all shielded")
+        self.mass = np.array([s == "mass" for s in shields])
         self.seeds = np.array(seeds)
         self.index = np.arange(len(seeds))        # each row's episode (rows leave when done)
         b, n = len(seeds), max(w.n for w in worlds)
@@ -118,10 +127,11 @@ class Group:
         self.announced_lane = self.lane.copy()
         self.cap = np.full((b, n), np.nan)                      # nan: no commitment
         self.policies = []
-        for s, w in zip(seeds, worlds) if policy is not None else ():
+        each = policy if isinstance(policy, list) else [policy] * len(seeds)
+        for s, w, pol in zip(seeds, worlds, each) if policy is not None else ():
             row = []
             for i in range(w.n):
-                p = copy.copy(policy)
+                p = copy.copy(pol)
                 p.reset(int(s), i)
                 row.append(p)
             self.policies.append(row)
@@ -257,9 +267,8 @@ class Group:
         cut_in = has_oal & oal_merging & (~has_ol | ol_before)
         parent1 = np.where(cut_in, oal, np.where(has_ol, ol, -1))
         parent2 = np.where(has_oal & changing & (parent1 != oal), oal, -1)
-        if self.shield != "mass":
-            parent1 = np.full_like(parent1, -1)
-            parent2 = np.full_like(parent2, -1)
+        parent1 = np.where(self.mass[:, None], parent1, -1)     # HSS: no parents
+        parent2 = np.where(self.mass[:, None], parent2, -1)
         jj = np.arange(n)[None, None, :]
         is_leader = has_ol[:, :, None] & (jj == ol[:, :, None])
         is_adj = has_oal[:, :, None] & (jj == oal[:, :, None])
@@ -271,10 +280,7 @@ class Group:
         r_overlap = base & ~r_leader & overlap
         r_target = base & ~r_leader & ~r_overlap & changing[:, :, None] & is_adj
         r_yield = base & ~r_leader & ~r_overlap & ~r_target
-        if self.shield == "mass":
-            r_yield &= bc.adjacent(lane_i, lane_j) & merging_j
-        else:
-            r_yield &= False
+        r_yield &= bc.adjacent(lane_i, lane_j) & merging_j & self.mass[:, None, None]
         front = r_leader | r_overlap | r_target | r_yield
         coop = front & ((jj == parent1[:, :, None]) | (jj == parent2[:, :, None]))
         gap0 = np.where(r_yield, sh.STANDSTILL_GAP_M + bs.yield_buffer(v[:, :, None],
@@ -345,7 +351,7 @@ class Group:
                                    np.broadcast_to(ex_opt, (b, n, 3))], axis=2)
         is_yield = np.concatenate([yld, np.zeros((b, n, n + 6), dtype=bool)], axis=2)
         rhs_all = np.concatenate([rhs_cbf, rhs_brake, rhs_ex_cbf, rhs_ex_brake], axis=2)
-        if self.shield != "mass" or not coop.any():
+        if not coop.any():
             return _closed_form(coef_all, rhs_all, on, optional, is_yield, lo, hi, v_nom)
         # MASS: a parent's next speed enters its children's CBF rows. Each ego's bound from its
         # other rows first; then, level by level of the parent graph (a DAG: parents are
@@ -479,8 +485,7 @@ class Group:
                 on_tick(len(self.seeds))
             last = k == TICKS_PER_DECISION - 1
             if reward is not None and (last or self.done.any()):
-                r = om.regional_rewards(self.x, self.lane, self.speed, self.crashed, reward,
-                                        self.present)
+                r = self._rewards(reward)
                 for e in range(len(self.seeds)) if last else np.nonzero(self.done)[0]:
                     rk = r[e, :self.counts[e]]
                     rewards[int(self.index[e])] = rk
@@ -494,6 +499,21 @@ class Group:
         if len(self.seeds):
             self._sense()
         return rewards, ended
+
+    def _rewards(self, reward) -> np.ndarray:
+        """(B, n) regional rewards with `reward`: `RewardWeights`, or a list of them indexed by
+        episode (`index`)."""
+        if not isinstance(reward, list):
+            return om.regional_rewards(self.x, self.lane, self.speed, self.crashed, reward,
+                                       self.present)
+        rows = [reward[e] for e in self.index]
+        out = np.empty(self.x.shape)
+        for w in set(rows):
+            r = om.regional_rewards(self.x, self.lane, self.speed, self.crashed, w,
+                                    self.present)
+            pick = np.array([x == w for x in rows])
+            out[pick] = r[pick]
+        return out
 
     def run(self, reward=None, on_tick: Callable | None = None) -> list[EpisodeMetrics]:
         """Every episode to its end with the group's policies; metrics in the seeds' order."""
@@ -539,7 +559,7 @@ class Group:
 
     def _keep(self, keep: np.ndarray) -> None:
         """Drop the episodes that ended."""
-        for name in ("index", "seeds", "counts", "present", "x", "y", "heading", "speed", "steering", "accel", "lane",
+        for name in ("mass", "index", "seeds", "counts", "present", "x", "y", "heading", "speed", "steering", "accel", "lane",
                      "crashed", "on_ramp", "collisions", "target_lane", "target_speed",
                      "hl_action", "requested", "yielding", "announced_lane", "cap", "min_tick",
                      "min_decision", "min_barrier", "min_gap", "barrier_violations",
@@ -567,17 +587,20 @@ def _closed_form(coef, rhs, on, optional, is_yield, lo, hi, v_nom):
 
 
 def run(seeds: list[int], config, policy, batch: int, reward=None, invariants: bool = True,
-        on_tick: Callable | None = None) -> list[EpisodeMetrics]:
+         on_tick: Callable | None = None, shields: list[str] | None = None
+         ) -> list[EpisodeMetrics]:
     """Episodes of `seeds`, `batch` at a time, in seed order; `unsupported(config)` must be
-    None."""
+    None. `policy`, `reward` and `shields` may be lists aligned with `seeds` (several runs'
+    evaluations in one batch; `Group`)."""
     why = unsupported(config)
     if why is not None:
         raise ValueError(f"cannot run batched: {why}")
+    each = lambda v, a, b: v[a:b] if isinstance(v, list) else v      # noqa: E731
     out: list[EpisodeMetrics] = []
     for start in range(0, len(seeds), batch):
-        chunk = seeds[start:start + batch]
-        g = Group(chunk, config, [World(config.traffic, s, False) for s in chunk], policy,
-                  invariants)
-        done = {m.seed: m for m in g.run(reward, on_tick)}
-        out += [done[s] for s in chunk]
+        end = start + batch
+        chunk = seeds[start:end]
+        g = Group(chunk, config, [World(config.traffic, s, False) for s in chunk],
+                  each(policy, start, end), invariants, each(shields, start, end))
+        out += g.run(each(reward, start, end), on_tick)
     return out

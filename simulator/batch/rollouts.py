@@ -9,6 +9,8 @@ scalar rollout does, so each job's buffer and episode info are the scalar rollou
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from v2x_mass.config import EpisodeConfig
@@ -31,14 +33,18 @@ def supported(c) -> bool:
 
 
 def rollouts(jobs: list) -> list[tuple[dict, dict]]:
-    """The (buffer, episode info) of each `mappo.rollout` job, in the jobs' order; the jobs
-    share their config and nets (one update's)."""
-    c, actor, critic = jobs[0][:3]
+    """The (buffer, episode info) of each `mappo.rollout` job, in the jobs' order. Jobs may
+    come from several runs (their own nets, controllers and seeds) whose episodes differ only
+    in the shield ("hss" or "mass") and the reward."""
+    configs = [episode_config(j[0]) for j in jobs]
+    base = configs[0]
+    if any(dataclasses.replace(cf, shield=base.shield) != base for cf in configs):
+        raise ValueError("batched rollouts: the jobs' episodes differ in more than the shield")
     seeds = [j[3] for j in jobs]
     rngs = [np.random.default_rng(j[4]) for j in jobs]
-    g = Group(seeds, episode_config(c), [World("dense", s, False) for s in seeds], None,
-              invariants=False)
-    weights = REWARDS[c.reward]
+    g = Group(seeds, base, [World("dense", s, False) for s in seeds], None, invariants=False,
+              shields=[cf.shield for cf in configs])
+    weights = [REWARDS[j[0].reward] for j in jobs]
     bufs = [Buffer() for _ in jobs]
     infos: list = [None] * len(jobs)
     while len(g.seeds):
@@ -47,12 +53,13 @@ def rollouts(jobs: list) -> list[tuple[dict, dict]]:
         steps = []
         for k, e in enumerate(g.index.tolist()):
             o = obs[k, :g.counts[k]]
+            c, actor, critic = jobs[e][:3]
             step = act(actor, critic, o, rngs[e])
             acts[k, :len(o)] = step[1]
             steps.append((e, o, step))
         rewards, ended = g.step_decision(acts, weights)
         for e, o, step in steps:
-            bufs[e].record(o, step, rewards[e], c.reward_scale, e in ended)
+            bufs[e].record(o, step, rewards[e], jobs[e][0].reward_scale, e in ended)
             if e in ended:
                 infos[e] = dict(ended[e].to_dict(), reward=bufs[e].team_reward)
     return list(zip(bufs, infos))

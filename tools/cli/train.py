@@ -67,6 +67,8 @@ def main(args) -> int:
     t0 = time.perf_counter()
     if len(runs) > 1 and args.cluster:
         results = _train_on_cluster(runs, args)
+    elif len(runs) > 1 and args.batch > 1 and _lockstep_ok(runs):
+        results = _train_lockstep(runs, args)
     else:
         results = [_train_one(config, out, args) for config, out in runs]
     for r in results:
@@ -121,6 +123,48 @@ def _train_one(config, out, args) -> dict:
             if pool is not None:
                 pool.shutdown()
     return _run_result(config, out, best, time.perf_counter() - t0, started.get("from", 0))
+
+
+def _lockstep_ok(runs) -> bool:
+    """Whether several runs can be stepped together in one batched simulator (their episodes
+    differ only in the shield, hss or mass, and the reward)."""
+    from v2x_mass.simulator.batch.rollouts import episode_config, supported
+
+    shielded = {episode_config(c).shield != "none" for c, _ in runs}
+    base = {(c.faults, c.sensing_range, c.profile) for c, _ in runs}
+    return len(base) == 1 and shielded == {True} and all(supported(c) for c, _ in runs)
+
+
+def _train_lockstep(runs, args) -> list[dict]:
+    """Several runs stepped together (`mappo.train_lockstep`): their rollouts and evaluations
+    share batches; each run's result equals its training alone."""
+    from v2x_mass.simulator.mappo import CheckpointError, train_lockstep
+
+    total = sum(c.episodes for c, _ in runs)
+    started: dict = {}
+    done = [0] * len(runs)
+    t0 = time.perf_counter()
+    with _progress(total, f"train {len(runs)} runs in lockstep", True, "episodes") as prog:
+        task = prog.add_task("train", total=total)
+
+        def on_start(tr):
+            started[tr.out] = tr.state.episodes
+            if tr.state.episodes and not args.json:
+                print(f"resuming {tr.out} at episode {tr.state.episodes}", file=sys.stderr)
+
+        def hook(k, episodes, row):
+            done[k] = episodes
+            prog.update(task, completed=sum(d or started.get(out, 0)
+                                            for d, (_, out) in zip(done, runs)),
+                description=f"{runs[k][0].controller} s{runs[k][0].seed}: r {row['reward']:.1f} "
+                            f"v {row['speed']:.1f} m/s merge {row['merge']:.0f}%")
+        try:
+            bests = train_lockstep(runs, hook, args.batch, on_start)
+        except CheckpointError as e:
+            raise CliError(str(e)) from None
+    wall = time.perf_counter() - t0
+    return [_run_result(c, out, best, wall, started.get(out, 0))
+            for (c, out), best in zip(runs, bests)]
 
 
 def _train_on_cluster(runs, args) -> list[dict]:
