@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from v2x_mass.control import N_ACTIONS
 
 
 def critic_input(obs: np.ndarray) -> np.ndarray:
@@ -39,8 +38,17 @@ def act(actor, critic, obs: np.ndarray, rng: np.random.Generator) -> tuple:
     val = forward(critic, co)[:, 0]
     p = np.exp(logits - logits.max(axis=1, keepdims=True))
     p /= p.sum(axis=1, keepdims=True)
-    acts = np.array([rng.choice(N_ACTIONS, p=pi) for pi in p])
+    acts = sample(p, rng)
     return co, acts, np.log(p[np.arange(len(acts)), acts]), val
+
+
+def sample(p: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One action per row of the (n, N_ACTIONS) probabilities `p`: the same draws as
+    `[rng.choice(N_ACTIONS, p=row) for row in p]` (one uniform each, in row order, against the
+    row's normalised cumulative sum; `tests/test_learning.py` checks it), in one pass."""
+    cdf = np.cumsum(p, axis=1)
+    cdf /= cdf[:, -1:]
+    return (cdf <= rng.random(len(p))[:, None]).sum(axis=1)
 
 
 class Buffer(dict):

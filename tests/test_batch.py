@@ -124,3 +124,20 @@ def test_lockstep_training_equals_separate_runs(tmp_path):
         ca, cb = load_checkpoint(a / "checkpoint.pt"), load_checkpoint(b / "checkpoint.pt")
         for k in ca["actor"]:
             assert np.array_equal(ca["actor"][k].numpy(), cb["actor"][k].numpy())
+
+
+def test_action_sampling_draws_what_generator_choice_draws():
+    """`acting.sample` replaced one `Generator.choice` per CAV: the same actions from the same
+    stream, peaked and flat distributions alike (so runs resume and reproduce as before)."""
+    import numpy as np
+
+    from v2x_mass.simulator.acting import sample
+    rng = np.random.default_rng(1)
+    a_rng, b_rng = np.random.default_rng(7), np.random.default_rng(7)
+    for _ in range(500):
+        n = int(rng.integers(1, 12))
+        z = rng.normal(size=(n, 5)) * rng.uniform(0, 30)
+        p = np.exp(z - z.max(axis=1, keepdims=True))
+        p /= p.sum(axis=1, keepdims=True)
+        want = [a_rng.choice(5, p=row) for row in p]
+        assert sample(p, b_rng).tolist() == want
