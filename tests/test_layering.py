@@ -165,3 +165,26 @@ def test_no_cli_module_is_over_300_lines():
     long = {p.name: n for p in (ROOT / "tools" / "cli").glob("*.py")
             if (n := len(p.read_text().splitlines())) > 300}
     assert long == {}
+
+
+def test_every_mutant_plants_in_a_copy_that_imports_itself(tmp_path):
+    """Each planted bug of `bench mutants` still finds its text (once) after code moves, and a
+    copy of the tree imports its own modules, not the development install's (a mutant in
+    simulator/ or tools/ would otherwise never run)."""
+    import os
+    import subprocess
+    import sys
+
+    from v2x_mass.tools import mutants
+
+    mutants._copy_tree(tmp_path)
+    for m in mutants.MUTANTS:
+        top, _, rest = m.module.partition("/")
+        src = (tmp_path / mutants._LAYOUT[top] / rest).read_text()
+        assert src.count(m.old) == 1, m.name
+    code = ("import v2x_mass.simulator.invariants as a, v2x_mass.tools.mutants as b, "
+            "v2x_mass.vehicle as c; print(a.__file__, b.__file__, c.__file__)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                         text=True, env=dict(os.environ, PYTHONPATH=str(tmp_path)))
+    assert out.returncode == 0, out.stderr
+    assert all(f.startswith(str(tmp_path)) for f in out.stdout.split()), out.stdout

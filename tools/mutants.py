@@ -64,9 +64,9 @@ MUTANTS = (
     Mutant("no-adjacent-front-check", "v2x_mass/shield.py",
            '        if h < 0.0:\n            return False, "adjacent-front"', "        pass"),
     # vehicle.py
-    Mutant("announces-nominal-speed", "v2x_mass/vehicle.py",
-           "accel, next_speed = r.accel, r.next_speed",
-           "accel, next_speed = r.accel, r.nominal_next_speed"),
+    Mutant("announces-nominal-speed", "v2x_mass/formulation.py",
+           "return r.accel, p.steering, r.next_speed, p.g, coop",
+           "return r.accel, p.steering, r.nominal_next_speed, p.g, coop"),
     Mutant("hss-front-keeps-speed", "v2x_mass/vehicle.py",
            "else shield.worst_case_next_speed(o.speed)", "else o.speed"),
     Mutant("no-age-of-information", "v2x_mass/vehicle.py",
@@ -77,7 +77,7 @@ MUTANTS = (
            "reach = AGED_LATERAL_SHARE * o.speed * o.age_ticks * DT_S", "reach = 0.0"),
     Mutant("obstacle-row-dropped", "v2x_mass/vehicle.py",
            'out[OBSTACLE_ID] = (ob, "obstacle", False, shield.OBSTACLE_PASS_GAP_M)', "pass"),
-    Mutant("lane-changes-never-aborted", "v2x_mass/vehicle.py",
+    Mutant("lane-changes-never-aborted", "v2x_mass/formulation.py",
            "            if not ok:     # abort", "            if False:     # abort"),
     Mutant("no-virtual-front", "v2x_mass/vehicle.py",
            "        if links.leader is None:   # unknown", "        if False:   # unknown"),
@@ -116,7 +116,7 @@ MUTANTS = (
     Mutant("cooperative-next-speed-is-current", "v2x_mass/vehicle.py",
            "o.speed, gp.g, si.next_speed, gap,", "o.speed, gp.g, o.speed, gap,"),
     Mutant("flaky-parents-trusted", "v2x_mass/vehicle.py",
-           "if j not in last or now - last[j] > quiet", "if True", safety=False),
+           "(j not in last or now - last[j] > quiet)", "True", safety=False),
     # topology.py
     Mutant("nearest-ahead-is-farthest", "v2x_mass/topology.py",
            "if best is None or ahead(best, o):", "if best is None or ahead(o, best):"),
@@ -148,10 +148,28 @@ class MutantError(RuntimeError):
     """A mutant's source text is not in its module (the code moved on: update the mutant)."""
 
 
+# where each source folder lives in a copy: as installed (`v2x_mass.simulator`, `v2x_mass.tools`),
+# so that with the copy first on PYTHONPATH every import finds the copy's module, never the
+# development install's (whose finder maps v2x_mass.simulator to this checkout's folder)
+_LAYOUT = {"v2x_mass": "v2x_mass", "simulator": "v2x_mass/simulator", "tools": "v2x_mass/tools",
+           "tests": "tests"}
+
+
 def _copy_tree(dst: Path) -> None:
-    for d in ("v2x_mass", "simulator", "tools", "tests"):
-        shutil.copytree(ROOT / d, dst / d, ignore=shutil.ignore_patterns("__pycache__"))
+    for d, to in _LAYOUT.items():
+        shutil.copytree(ROOT / d, dst / to, ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(ROOT / "pyproject.toml", dst / "pyproject.toml")
+
+
+def _apply(m: Mutant, dst: Path) -> None:
+    """Plant mutant `m` in the copy at `dst` (MutantError unless its text occurs once)."""
+    top, _, rest = m.module.partition("/")
+    path = dst / _LAYOUT[top] / rest
+    src = path.read_text()
+    if src.count(m.old) != 1:
+        raise MutantError(f"mutant {m.name}: its text occurs {src.count(m.old)} times in "
+                          f"{m.module} (expected once)")
+    path.write_text(src.replace(m.old, m.new))
 
 
 def run_in_copy(name: str, argv: list[str], timeout_s: float = 600.0) -> subprocess.CompletedProcess:
@@ -160,8 +178,7 @@ def run_in_copy(name: str, argv: list[str], timeout_s: float = 600.0) -> subproc
     with tempfile.TemporaryDirectory(prefix="v2x-mutant-") as tmp:
         tmp = Path(tmp)
         _copy_tree(tmp)
-        path = tmp / m.module
-        path.write_text(path.read_text().replace(m.old, m.new))
+        _apply(m, tmp)
         env = dict(os.environ, PYTHONPATH=str(tmp), PYTHONDONTWRITEBYTECODE="1")
         return subprocess.run(argv, cwd=tmp, env=env, capture_output=True, text=True,
                               timeout=timeout_s)
@@ -172,12 +189,7 @@ def run_one(m: Mutant, tests=FAST_TESTS, timeout_s: float = 900.0) -> dict:
     with tempfile.TemporaryDirectory(prefix="v2x-mutant-") as tmp:
         tmp = Path(tmp)
         _copy_tree(tmp)
-        path = tmp / m.module
-        src = path.read_text()
-        if src.count(m.old) != 1:
-            raise MutantError(f"mutant {m.name}: its text occurs {src.count(m.old)} times in "
-                              f"{m.module} (expected once)")
-        path.write_text(src.replace(m.old, m.new))
+        _apply(m, tmp)
         env = dict(os.environ, PYTHONPATH=str(tmp), PYTHONDONTWRITEBYTECODE="1")
         t0 = time.time()
         try:
