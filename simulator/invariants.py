@@ -125,7 +125,7 @@ def pair_margins(world, exclude=frozenset()) -> tuple[np.ndarray, np.ndarray, np
     n = np.ceil(ev / BRAKE_STEP_MPS)
     low = now - DT_S * (n * ev - BRAKE_STEP_MPS * n * (n - 1) / 2)
     barrier = now.copy()
-    run = low <= max(float(now.min(initial=0.0)), 0.0)     # only these can be the minimum or < 0
+    run = low <= max(float(now.min(initial=np.inf)), 0.0)  # only these can be the minimum or < 0
     if run.any():
         barrier[run] = braking_run_margin(gap[run], ev[run], wv[run], ws[run], d0[run])
     return ego_ids, front_ids, barrier, now

@@ -2,8 +2,8 @@
 
 Every EpisodeMetrics field (digest, collisions, headways, speeds, merging, the ground-truth
 invariants, the team reward) of `simulator.batch.episodes.run` must equal `run_episode`'s for
-the same seed and configuration. The fast tier runs a few seeds per case; the slow tier the
-issue's 200 seeds per (shield, policy) case.
+the same seed and configuration. The fast tier runs a few seeds per case, the slow tier 40 per
+(shield, policy) case; `v2x-mass bench batch` runs 200.
 """
 
 from __future__ import annotations
@@ -90,8 +90,9 @@ def test_unsupported_configurations_say_why():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("shield,policy", CASES)
-def test_batched_equals_scalar_200_seeds(shield, policy):
-    seeds = list(range(1000, 1200))
+def test_batched_equals_scalar_40_seeds(shield, policy):
+    """(The issue's 200 seeds per case: `v2x-mass bench batch`, docs/results/batch.md.)"""
+    seeds = list(range(1000, 1040))
     config = EpisodeConfig(shield=shield)
     _assert_same(_scalar(seeds, config, policy), _batched(seeds, config, policy, 32))
 

@@ -223,7 +223,8 @@ def bench_mutants(names: list[str] | None = None, on_result=None) -> dict:
     def share(rs):
         return round(100.0 * sum(r["killed"] for r in rs) / len(rs), 1) if rs else None
     modules = sorted({r["module"] for r in results})
-    core = [r for r in results if r["module"] in ("v2x_mass/shield.py", "v2x_mass/vehicle.py")]
+    core = [r for r in results if r["module"] in ("v2x_mass/shield.py", "v2x_mass/vehicle.py",
+                                                  "v2x_mass/formulation.py")]
     return {"mutants": len(results), "killed": sum(r["killed"] for r in results),
             "killed_percent": share(results), "safety_core_killed_percent": share(core),
             "by_module": {mod: share([r for r in results if r["module"] == mod])

@@ -228,11 +228,12 @@ def invariant_margins(x, y, heading, speed, steering, lane, crashed) -> Invarian
     now = g - TAU_S * e - d0                    # the run's first term: an upper bound
     gapm[flat] = now
     # pair_margins' lower bound (the ego travels its stopping distance, the front stays) and
-    # its choice of the pairs to run: low <= max(min(now.min(), 0), 0), which is low <= 0 (the
-    # `initial=0.0` of its min); the others report `now`
+    # its choice of the pairs to run: low <= max(the episode's least `now`, 0) (only those can
+    # hold the minimum or be < 0); the others report `now`
     k_stop = np.ceil(e / BRAKE_STEP_MPS)
     low = now - DT_S * (k_stop * e - BRAKE_STEP_MPS * k_stop * (k_stop - 1) / 2)
-    run = low <= 0.0
+    least = np.where(valid.ravel(), gapm, np.inf).reshape(valid.shape).min(axis=1)
+    run = low <= np.maximum(least, 0.0)[flat // valid.shape[1]]
     margin = now.copy()
     margin[run] = _braking_run(g[run], e[run], wv_all.ravel()[flat][run],
                                ws_all.ravel()[flat][run], d0[run])

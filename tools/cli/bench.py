@@ -7,7 +7,7 @@ import sys
 
 from v2x_mass.tools.cli.common import _Parser, _add_profile_arg, _positive, _seed_list
 from v2x_mass.tools.cli.options import _config, _profile
-from v2x_mass.tools.exits import CliError
+from v2x_mass.tools.exits import EXIT_DIFFERENT, CliError
 from v2x_mass.config import parse_faults
 
 
@@ -91,6 +91,19 @@ def add_parser(sub, name: str) -> None:
     bk = bsub.add_parser("seek", help="seek latency in a long MCAP recording")
     bk.add_argument("--hours", type=float, default=1.0)
     bk.add_argument("--json", action="store_true")
+    bb = bsub.add_parser("batch", help="the batched simulator against the scalar runner: equal "
+                         "episodes and the speed ratio",
+                         description="Runs the same dense episodes with the scalar runner and "
+                         "batched, for every shield (none, hss, mass) and policy (random, rule), "
+                         "and reports how many are equal in every metric (digest included), the "
+                         "fields that differ, and both wall times. Exit 1 if any differs.")
+    bb.add_argument("--seeds", type=_positive, default=200,
+                    help="episodes per (shield, policy), seeds 1000.. (default 200)")
+    bb.add_argument("--batch", type=_positive, default=32, metavar="B",
+                    help="episodes at a time (default 32)")
+    bb.add_argument("--policies", default="random,rule",
+                    help="comma-separated policies (default random,rule; e.g. best)")
+    bb.add_argument("--json", action="store_true")
     bh = bsub.add_parser("shield", help="latency of one shield call (constraints + solve)")
     bh.add_argument("--calls", type=_positive, default=100_000)
     bh.add_argument("--json", action="store_true")
@@ -110,6 +123,13 @@ def main(args) -> int:
     if args.bench == "sim":
         args.traffic, args.mixed = "dense", False
         result = bench.bench_sim(_config(args), args.policy, args.episodes, args.batch)
+    elif args.bench == "batch":
+        result = bench.bench_batch(args.seeds, args.batch,
+                                   policies=tuple(p for p in args.policies.split(",") if p),
+                                   progress=lambda r: print(
+                                       f"{r['shield']}/{r['policy']}: {r['equal']}/"
+                                       f"{r['episodes']} equal, x{r['batched_over_scalar']:.1f}",
+                                       file=sys.stderr, flush=True))
     elif args.bench == "shield":
         result = bench.bench_shield(args.calls)
     elif args.bench == "train":
@@ -156,13 +176,15 @@ def main(args) -> int:
         except mutants.MutantError as e:
             raise CliError(str(e)) from None
     else:
-        raise CliError("v2x-mass bench: choose what to benchmark: sim | shield | train | runtime "
-                       "| scale | seek | mutants")
+        raise CliError("v2x-mass bench: choose what to benchmark: sim | batch | shield | train | "
+                       "runtime | scale | seek | misbehaviour | mutants")
     if args.json:
         print(json.dumps(result))
     else:
         for k, v in result.items():
             print(f"{k:>28}: {v}")
+    if args.bench == "batch" and not result["all_equal"]:
+        return EXIT_DIFFERENT           # the batched simulator differs from the scalar one
     return 0
 
 
