@@ -481,8 +481,58 @@ def bench_train(controller: str = "marl-mass", updates: int = 3, profile: str = 
                                     batch)
         out.update(batched=batched, batched_over_scalar=(
             scalar["wall_s_per_episode_with_evals"] / batched["wall_s_per_episode_with_evals"]),
-            batched_memory=batch_memory(256))
+            batched_memory=batch_memory(256),
+            lockstep=_lockstep_throughput(updates, target_episodes, batch=max(batch, 40)))
+        out["lockstep_over_scalar"] = (scalar["wall_s_per_episode_with_evals"]
+                                       / out["lockstep"]["wall_s_per_episode_with_evals"])
     return out
+
+
+def _lockstep_throughput(updates: int, target_episodes: int, batch: int = 40,
+                         controllers=("marl-mass", "marl-hss"), seeds=range(5)) -> dict:
+    """The paper budget's shape: MARL-MASS and MARL-HSS x 5 seeds trained in lockstep
+    (`mappo.train_lockstep`): the median wall time of a round (every run's update: rollouts
+    and learning), of an evaluation round (every run's `eval_episodes`, batched), and the
+    projection for every run to `target_episodes`."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from v2x_mass.simulator.mappo import TrainConfig, train_lockstep
+
+    import csv
+
+    from v2x_mass.config import EpisodeConfig
+    from v2x_mass.policy import make_policy
+    from v2x_mass.simulator.batch import episodes as batched
+    from v2x_mass.simulator.rewards import REWARDS
+
+    out = Path(tempfile.mkdtemp(prefix="v2x-mass-bench-lockstep-"))
+    try:
+        runs = [(TrainConfig(controller=c, seed=s, episodes=(updates + 1) * 4,
+                             eval_every=10 ** 9), out / f"{c}-s{s}")
+                for c in controllers for s in seeds]
+        train_lockstep(runs, batch=batch)      # a round's wall time: one run's metrics rows
+        with (runs[0][1] / "metrics.csv").open(newline="") as f:
+            walls = [float(r["wall_s"]) for r in csv.DictReader(f)]
+        round_s = float(np.median(np.diff(walls)))
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    c = TrainConfig()                          # an evaluation round: every run's episodes
+    n = len(controllers) * len(seeds)
+    t0 = time.perf_counter()
+    batched.run(list(range(10_000_000, 10_000_000 + n * c.eval_episodes)),
+                EpisodeConfig(shield="mass"), make_policy("best"), batch,
+                reward=REWARDS["custom"], shields=["mass", "hss"] * (n * c.eval_episodes // 2))
+    eval_round_s = time.perf_counter() - t0
+    per_episode = round_s / (c.episodes_per_update * n)
+    evals = target_episodes // c.eval_every
+    projected = target_episodes * n * per_episode + evals * max(eval_round_s, 0.0)
+    return {"runs": n, "batch": batch, "rounds": updates, "round_s": round_s,
+            "run_episodes_per_s": 1.0 / per_episode,
+            "eval_round_s": eval_round_s,
+            "wall_s_per_episode_with_evals": projected / (target_episodes * n),
+            "projected_hours_all_runs": projected / 3600.0, "projected_for_episodes": target_episodes}
 
 
 def batch_memory(b: int) -> dict:
