@@ -22,6 +22,7 @@ FAST_TESTS = ("tests/test_shield.py", "tests/test_invariants.py", "tests/test_ve
               "tests/test_topology.py", "tests/test_channel.py", "tests/test_scenarios.py",
               "tests/test_v2v_only.py", "tests/test_insider.py", "tests/test_barrier_oracle.py",
               "tests/test_cooperation.py")
+BATCH_TESTS = ("tests/test_batch.py",)   # the batched simulator's: equal to the scalar runner
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,7 @@ class Mutant:
     old: str
     new: str
     safety: bool = True  # changes what the shield guarantees (not only efficiency)
+    tests: tuple | None = None   # the tests that must kill it (default FAST_TESTS)
 
 
 MUTANTS = (
@@ -117,6 +119,14 @@ MUTANTS = (
            "o.speed, gp.g, si.next_speed, gap,", "o.speed, gp.g, o.speed, gap,"),
     Mutant("flaky-parents-trusted", "v2x_mass/vehicle.py",
            "(j not in last or now - last[j] > quiet)", "True", safety=False),
+    # the batched simulator (its equivalence tests hold it to the scalar runner)
+    Mutant("batch-parent-speed-is-nominal", "simulator/batch/episodes.py",
+           "            r_c = (sh.ETA * h_p + (g_p * up - gv) * DT_S) / coef[:, :, None]",
+           "            r_c = (sh.ETA * h_p + (g_p * v_nom[:, :1, None] - gv) * DT_S)"
+           " / coef[:, :, None]", tests=BATCH_TESTS),
+    Mutant("batch-barrier-trusts-announced-g", "simulator/batch/episodes.py",
+           "        g_front = np.where(coop, np.minimum(F(g), F(cosc)), F(cosc))",
+           "        g_front = np.where(coop, F(g), F(cosc))", tests=BATCH_TESTS),
     # topology.py
     Mutant("nearest-ahead-is-farthest", "v2x_mass/topology.py",
            "if best is None or ahead(best, o):", "if best is None or ahead(o, best):"),
@@ -184,8 +194,10 @@ def run_in_copy(name: str, argv: list[str], timeout_s: float = 600.0) -> subproc
                               timeout=timeout_s)
 
 
-def run_one(m: Mutant, tests=FAST_TESTS, timeout_s: float = 900.0) -> dict:
-    """Apply one mutant to a copy of the tree and run the tests there."""
+def run_one(m: Mutant, tests=None, timeout_s: float = 900.0) -> dict:
+    """Apply one mutant to a copy of the tree and run the tests there (`tests`, else the
+    mutant's own, else FAST_TESTS)."""
+    tests = tests or m.tests or FAST_TESTS
     with tempfile.TemporaryDirectory(prefix="v2x-mutant-") as tmp:
         tmp = Path(tmp)
         _copy_tree(tmp)
@@ -230,4 +242,4 @@ def bench_mutants(names: list[str] | None = None, on_result=None) -> dict:
             "by_module": {mod: share([r for r in results if r["module"] == mod])
                           for mod in modules},
             "survivors": [r["mutant"] for r in results if not r["killed"]],
-            "tests": list(FAST_TESTS), "results": results}
+            "tests": list(FAST_TESTS), "batch_tests": list(BATCH_TESTS), "results": results}
