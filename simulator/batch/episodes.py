@@ -15,13 +15,14 @@ runner's bit for bit (`tests/test_batch.py` checks it):
    adjacent front worst case (abort: back to the current lane), the parents of Algorithm 1 and
    the fronts with their roles (leader, overlap, target-front, yield, obstacle, obstacle-stop,
    the virtual edge); every barrier row of every ego as (B, n, K) arrays;
-4. `resolve`: the closed-form shield. HSS and shield none need no order; MASS sweeps the
-   topological ranks front to rear (rank r of every episode at once), a parent's announced next
-   speed entering its children's CBF rows (the braking barrier never takes announcements);
+4. `resolve`: the closed-form shield. HSS and shield none need no order; under MASS a
+   parent's announced next speed enters its children's CBF rows (the braking barrier never
+   takes announcements), resolved level by level of the parent graph (every episode at once);
 5. the world: actuation limits, the bicycle step, lanes, collisions (the scalar rectangle test
    on the few close pairs, in the scalar order), the per-tick digest; then the metrics and the
    ground-truth invariants. An episode that ended leaves the batch.
 
+Episodes of different sizes share a batch: absent vehicles fill the last columns (`present`).
 Supported: light / moderate / dense pure CAV traffic, shields none, hss and mass of the
 provable profile, any sensing range, the perfect channel, no insider; `unsupported(config)`
 says why a configuration is not (the caller then runs the scalar path). Plausibility checks
@@ -32,7 +33,6 @@ report the batch missed, as a different digest or report count).
 from __future__ import annotations
 
 import copy
-import hashlib
 import math
 from collections.abc import Callable
 
@@ -57,8 +57,6 @@ SHIELDS = ("none", "hss", "mass")
 _PRECHECK_M = math.hypot(LENGTH_M, WIDTH_M)       # the world's collision pre-check distance
 _HALF_DIAG_M = half_diagonal(LENGTH_M, WIDTH_M)
 _OB_HALF_DIAG_M = half_diagonal(roadmap.OBSTACLE_SIZE_M, roadmap.OBSTACLE_SIZE_M)
-# front slots after the n vehicles: the obstacle, its optional stop row, the virtual edge
-_OB, _STOP, _VIRT = 0, 1, 2
 ABSENT_X_M = -1.0e5      # where an absent vehicle waits (every range and radio: < 2,000 m)
 
 
@@ -170,7 +168,7 @@ class Group:
         request = (actions == LANE_LEFT) | (actions == LANE_RIGHT)
         self.requested = np.where(request, self.target_lane, -1)
 
-    def _tick(self, reward) -> None:
+    def _tick(self) -> None:
         x, y, h, v, lane = self.x, self.y, self.heading, self.speed, self.lane
         course = h + bc.slip_angle(self.steering)
         cos_course = np.cos(course)
@@ -181,10 +179,8 @@ class Group:
         xi, xj = x[:, :, None], x[:, None, :]
         ahead = (xj > xi) | ((xj == xi) & (ids[None, None, :] < ids[:, None][None]))
         if self.shield == "none":
-            accel = a_nom
-            next_speed = np.maximum(0.0, v + accel * DT_S)
             self.target_lane = t_lane
-            self._step(accel, steer, None, None, None)
+            self._step(a_nom, steer, None, None, None)
             return
         changing = bc.is_changing_lane(lane, t_lane)
         if changing.any():
@@ -480,7 +476,7 @@ class Group:
         for k in range(TICKS_PER_DECISION):
             if k:
                 self._sense()
-            self._tick(reward)
+            self._tick()
             if on_tick is not None:
                 on_tick(len(self.seeds))
             last = k == TICKS_PER_DECISION - 1
