@@ -181,8 +181,8 @@ def main(args) -> int:
     if args.json:
         print(json.dumps(result))
     else:
-        for k, v in result.items():
-            print(f"{k:>28}: {v}")
+        for k, v in result.items():      # nested values as JSON, not Python reprs
+            print(f"{k:>28}: {v if isinstance(v, (int, float, str)) else json.dumps(v)}")
     if args.bench == "batch" and not result["all_equal"]:
         return EXIT_DIFFERENT           # the batched simulator differs from the scalar one
     return 0
