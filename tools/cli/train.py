@@ -35,8 +35,9 @@ def add_parser(sub, name: str) -> None:
                     help="run the rollouts and evaluations as arrays, B episodes at a time, in "
                          "this process (the batched simulator; the same weights, faster), where "
                          "the controller's configuration allows (marl-cs, the paper profile and "
-                         "V2V faults use --workers processes instead); 1: always --workers; "
-                         "default 32")
+                         "V2V faults use --workers processes instead); several runs (--seeds, "
+                         "several controllers) are then trained in lockstep, their episodes in "
+                         "shared batches; 1: always --workers; default 32")
     tr.add_argument("--json", action="store_true")
 
 
