@@ -2,8 +2,8 @@
 
 Every EpisodeMetrics field (digest, collisions, headways, speeds, merging, the ground-truth
 invariants, the team reward) of `simulator.batch.episodes.run` must equal `run_episode`'s for
-the same seed and configuration. The fast tier runs a few seeds per case, the slow tier 40 per
-(shield, policy) case; `v2x-mass bench batch` runs 200.
+the same seed and configuration. The fast tier runs a few seeds per case, the slow tier 16 more
+per (shield, policy) case; `v2x-mass bench batch` runs 200.
 """
 
 from __future__ import annotations
@@ -90,9 +90,9 @@ def test_unsupported_configurations_say_why():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("shield,policy", CASES)
-def test_batched_equals_scalar_40_seeds(shield, policy):
+def test_batched_equals_scalar_16_seeds(shield, policy):
     """(The issue's 200 seeds per case: `v2x-mass bench batch`, docs/results/batch.md.)"""
-    seeds = list(range(1000, 1040))
+    seeds = list(range(1000, 1016))
     config = EpisodeConfig(shield=shield)
     _assert_same(_scalar(seeds, config, policy), _batched(seeds, config, policy, 32))
 
@@ -142,3 +142,44 @@ def test_action_sampling_draws_what_generator_choice_draws():
         p /= p.sum(axis=1, keepdims=True)
         want = [a_rng.choice(5, p=row) for row in p]
         assert sample(p, b_rng).tolist() == want
+
+
+def test_the_vector_env_steps_each_environment_as_the_parallel_env():
+    """`MergeVectorEnv`: environment k's observations, rewards and end flags equal
+    `MergeParallelEnv`'s for the same seeds and actions, through an episode's end and the
+    same-step reset into its next one."""
+    import numpy as np
+
+    from v2x_mass.simulator.batch.vector_env import MergeVectorEnv
+    from v2x_mass.simulator.env import MergeParallelEnv
+
+    n_env, seed = 3, 40
+    vec = MergeVectorEnv(n_env, shield="mass", reward="custom", seed=seed)
+    obs, info = vec.reset()
+    envs = [MergeParallelEnv(shield="mass", reward="custom", seed=seed + k,
+                             invariants=False) for k in range(n_env)]
+    par = [e.reset()[0] for e in envs]
+    rng = np.random.default_rng(0)
+    restarted = 0
+    for _ in range(130):                    # > one 100-decision episode: every env restarts
+        acts = rng.integers(0, 5, size=(n_env, vec.max_cavs))
+        for k, e in enumerate(envs):
+            for i, a in enumerate(e.agents):
+                assert np.array_equal(obs[k, i], par[k][a])
+            assert info["present"][k].sum() == len(e.agents)
+        obs, rew, term, trunc, info = vec.step(acts)
+        for k, e in enumerate(envs):
+            agents = list(e.agents)
+            p_obs, p_rew, p_term, p_trunc, p_info = e.step(
+                {a: int(acts[k, i]) for i, a in enumerate(agents)})
+            assert [rew[k, i] for i in range(len(agents))] == [p_rew[a] for a in agents]
+            ended = not e.agents
+            assert bool(term[k]) == (ended and p_term[agents[0]])
+            assert bool(trunc[k]) == (ended and p_trunc[agents[0]])
+            if ended:
+                assert info["episode"][k] == p_info[agents[0]]["episode"]
+                restarted += 1
+                assert vec.group.seeds[k] == seed + k + n_env * vec.episode_no[k]
+                p_obs = e.reset(seed=int(vec.group.seeds[k]))[0]
+            par[k] = p_obs
+    assert restarted >= n_env

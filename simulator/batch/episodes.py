@@ -83,11 +83,12 @@ class Group:
     them; an episode with fewer has absent vehicles in its last columns (`present`)."""
 
     def __init__(self, seeds: list[int], config, worlds: list[World], policy, invariants: bool,
-                 shields: list[str] | None = None):
+                 shields: list[str] | None = None, pad_to: int = 0):
         """`policy`: one for every episode, or a list (one per episode), or None (actions come
         from the caller, `step_decision`); `shields`: each episode's shield where they differ
         ("hss" or "mass", with a shielded `config.shield`: several training runs in one
-        batch); default `config.shield`."""
+        batch); default `config.shield`; `pad_to`: at least this many columns (room for any
+        episode `replace` may bring)."""
         self.config = config
         self.shield = config.shield
         shields = shields or [config.shield] * len(seeds)
@@ -96,7 +97,7 @@ class Group:
         self.mass = np.array([s == "mass" for s in shields])
         self.seeds = np.array(seeds)
         self.index = np.arange(len(seeds))        # each row's episode (rows leave when done)
-        b, n = len(seeds), max(w.n for w in worlds)
+        b, n = len(seeds), max(pad_to, *(w.n for w in worlds))
         self.n = n
         self.counts = np.array([w.n for w in worlds])
         self.present = np.arange(n)[None, :] < self.counts[:, None]
@@ -116,6 +117,8 @@ class Group:
         self.digests = [w._digest.copy() for w in worlds]
         self.collisions = np.zeros(b, dtype=np.int64)
         self.tick = 0
+        self.t0 = np.zeros(b, dtype=np.int64)     # each row's first tick (`replace`)
+        self.emitted = np.zeros(b, dtype=bool)    # an ended row already reported (no compaction)
         # the cores' own state
         self.target_lane = self.lane.copy()
         self.target_speed = bc.initial_target_speed(self.speed)
@@ -407,7 +410,8 @@ class Group:
         for k, (dg, nk) in enumerate(zip(self.digests, self.counts)):
             dg.update(np.ascontiguousarray(state[k, :, :nk]).tobytes())
         self._metrics(announced, explained, caps)
-        self.done = (self.crashed & self.present).any(axis=1) | (self.tick >= TICKS_PER_EPISODE)
+        self.done = ((self.crashed & self.present).any(axis=1)
+                     | (self.tick - self.t0 >= TICKS_PER_EPISODE))
 
     def _collide(self) -> None:
         x, y, h = self.x, self.y, self.heading
@@ -465,11 +469,13 @@ class Group:
 
     # -- the loop ------------------------------------------------------------------------------
     def step_decision(self, actions: np.ndarray, reward=None,
-                      on_tick: Callable | None = None) -> tuple[dict, dict]:
+                      on_tick: Callable | None = None, compact: bool = True
+                      ) -> tuple[dict, dict]:
         """One decision (3 ticks) of every episode still running, with `actions` (B, n) (absent
         vehicles' ignored). Returns ({episode index: its CAVs' regional rewards (n_k,)} when
         `reward` (`RewardWeights`) is given, {episode index: EpisodeMetrics} of the episodes that
-        ended); an ended episode leaves the batch (`index`: the episodes still in it)."""
+        ended); an ended episode leaves the batch (`index`: the episodes still in it), or with
+        `compact=False` keeps its row (stepped on, reported once) until `replace`d."""
         self.decide(actions)
         rewards: dict[int, np.ndarray] = {}
         ended: dict[int, EpisodeMetrics] = {}
@@ -480,17 +486,20 @@ class Group:
             if on_tick is not None:
                 on_tick(len(self.seeds))
             last = k == TICKS_PER_DECISION - 1
-            if reward is not None and (last or self.done.any()):
+            newly = self.done & ~self.emitted
+            if reward is not None and (last or newly.any()):
                 r = self._rewards(reward)
-                for e in range(len(self.seeds)) if last else np.nonzero(self.done)[0]:
+                for e in np.nonzero(~self.emitted if last else newly)[0]:
                     rk = r[e, :self.counts[e]]
                     rewards[int(self.index[e])] = rk
                     self.team[e] += float(np.mean(rk))
-            if self.done.any():
-                for e in np.nonzero(self.done)[0]:
+            if newly.any():
+                for e in np.nonzero(newly)[0]:
                     ended[int(self.index[e])] = self._finish(e, reward)
-                self._keep(~self.done)
-                if not len(self.seeds):
+                self.emitted |= newly
+                if compact:
+                    self._keep(~self.done)
+                if not len(self.seeds) or self.emitted.all():
                     break
         if len(self.seeds):
             self._sense()
@@ -510,6 +519,47 @@ class Group:
             pick = np.array([x == w for x in rows])
             out[pick] = r[pick]
         return out
+
+    def replace(self, k: int, seed: int, world: World, index: int) -> None:
+        """Start a new episode (`seed`, its `world`) in row k at the current tick (a decision
+        boundary): the vector environment's reset of one of its environments. The row's
+        policies are not kept (actions come from the caller)."""
+        n = self.n
+        if world.n > n:
+            raise ValueError(f"episode {seed}: {world.n} vehicles, the batch has room for {n}")
+        if self.tick % TICKS_PER_DECISION:
+            raise ValueError("a row is replaced at a decision boundary")
+        pad = n - world.n
+
+        def row(name, fill):
+            a = getattr(world, name)
+            return np.concatenate([a, np.full(pad, fill, dtype=a.dtype)])
+        self.present[k] = np.arange(n) < world.n
+        self.counts[k] = world.n
+        self.x[k] = np.where(self.present[k], row("x", 0.0), ABSENT_X_M - 100.0 * np.arange(n))
+        for name, arr, fill in (("y", self.y, 0.0), ("heading", self.heading, 0.0),
+                                ("speed", self.speed, 0.0), ("steering", self.steering, 0.0),
+                                ("accel", self.accel, 0.0), ("lane", self.lane, 0),
+                                ("crashed", self.crashed, True),
+                                ("on_ramp_at_start", self.on_ramp, False)):
+            arr[k] = row(name, fill)
+        self.digests[k] = world._digest.copy()
+        self.seeds[k], self.index[k], self.t0[k] = seed, index, self.tick
+        self.collisions[k] = 0
+        self.target_lane[k] = self.lane[k]
+        self.target_speed[k] = bc.initial_target_speed(self.speed[k])
+        self.hl_action[k] = self.requested[k] = -1
+        self.yielding[k] = False
+        self.announced_lane[k] = self.lane[k]
+        self.cap[k] = np.nan
+        self.min_tick[k] = self.min_decision[k] = self.min_barrier[k] = self.min_gap[k] = np.inf
+        self.speeds[k] = []
+        for a in (self.barrier_violations, self.gap_violations, self.unexplained,
+                  self.mismatches):
+            a[k] = 0
+        self.team[k] = 0.0
+        self.done[k] = self.emitted[k] = False
+        self._sense()
 
     def run(self, reward=None, on_tick: Callable | None = None) -> list[EpisodeMetrics]:
         """Every episode to its end with the group's policies; metrics in the seeds' order."""
@@ -547,7 +597,7 @@ class Group:
             seed=int(self.seeds[k]), n_cavs=nk, n_ramp_cavs=n_merge,
             collisions=int(self.collisions[k]), min_headway_s=float(min_decision),
             min_headway_tick_s=float(self.min_tick[k]), mean_speed_mps=float(np.mean(speeds)),
-            merge_percent=float(merge), ticks=int(self.tick), digest=self.digests[k].hexdigest(),
+            merge_percent=float(merge), ticks=int(self.tick - self.t0[k]), digest=self.digests[k].hexdigest(),
             **inv)
         if reward is not None and self.report_team:
             m.team_reward = float(self.team[k])
@@ -555,7 +605,7 @@ class Group:
 
     def _keep(self, keep: np.ndarray) -> None:
         """Drop the episodes that ended."""
-        for name in ("mass", "index", "seeds", "counts", "present", "x", "y", "heading", "speed", "steering", "accel", "lane",
+        for name in ("t0", "emitted", "mass", "index", "seeds", "counts", "present", "x", "y", "heading", "speed", "steering", "accel", "lane",
                      "crashed", "on_ramp", "collisions", "target_lane", "target_speed",
                      "hl_action", "requested", "yielding", "announced_lane", "cap", "min_tick",
                      "min_decision", "min_barrier", "min_gap", "barrier_violations",
