@@ -86,6 +86,17 @@ def test_unsupported_configurations_say_why():
     assert "mixed" in batch.unsupported(EpisodeConfig(mixed=True))
     with pytest.raises(ValueError, match="cannot run batched"):
         batch.run([0], EpisodeConfig(faults="drop=0.1"), make_policy("random"), 4)
+    from v2x_mass.simulator.batch.vector_env import MergeVectorEnv
+    from v2x_mass.simulator.runner import ConfigError
+    for bad in (dict(num_envs=0), dict(shield="cs"), dict(reward="nope")):
+        with pytest.raises(ConfigError):
+            MergeVectorEnv(**bad)
+    env = MergeVectorEnv(2)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step([[1] * env.max_cavs] * 2)
+    env.reset()
+    with pytest.raises(ValueError, match="meta-actions"):
+        env.step([[7] * env.max_cavs] * 2)
 
 
 @pytest.mark.slow
