@@ -124,6 +124,20 @@ def test_an_attacked_simulate_exits_3_with_the_reason_and_counts_it():
     assert "misbehaviour reports" in p.stderr and "next-speed" in p.stderr
 
 
+def test_compare_attacks_both_shields_alike_and_counts_what_mass_saw():
+    """`compare --insider`: the same lie on both sides; the promise holds on both, and the
+    MASS side (which reads the liar's SafeInputs) reports it."""
+    p = _cli("compare", "--episodes", "2", "--workers", "1", "--insider", "1:next-speed=100",
+             "--json")
+    assert p.returncode == 0, p.stderr
+    d = json.loads(p.stdout)
+    assert d["insider"] == "1:next-speed=100"
+    for side in d["shields"].values():
+        assert side["collisions"] == 0 and side["min_headway_tick_s"] >= 0.5
+        assert side["barrier_violations"] == 0
+    assert d["shields"]["mass"]["misbehaviour_reports"] > 0
+
+
 @pytest.mark.parametrize("spec,says", [("3", "expected V:ATTACK"), ("3:lie", "unknown insider"),
                                        ("99:next-speed", "no CAV"),
                                        ("3:announce-accel=2", "takes no argument")])

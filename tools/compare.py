@@ -40,12 +40,14 @@ def _paired(a: list[float], b: list[float]) -> dict:
 
 def compare(a: str, b: str, policy: str, seeds: list[int], faults: str = "",
             sensing_range: float = PERCEPTION_M, traffic: str = "dense", workers: int = 2,
-            progress=None, profile: str = "provable") -> dict:
-    """Run shields `a` and `b` (of `profile`) on every seed; the paired differences b - a."""
+            progress=None, profile: str = "provable", insider: tuple = ()) -> dict:
+    """Run shields `a` and `b` (of `profile`) on every seed, with the same `insider` attacks
+    (parsed `v2x_mass.insider.Attack`s); the paired differences b - a."""
     from v2x_mass.simulator.runner import EpisodeConfig
 
     configs = {sh: EpisodeConfig(traffic=traffic, shield=sh, faults=faults,
-                                 sensing_range=sensing_range, profile=profile) for sh in (a, b)}
+                                 sensing_range=sensing_range, profile=profile, insider=insider)
+               for sh in (a, b)}
     jobs = [(configs[sh], policy, s) for s in seeds for sh in (a, b)]
     results: dict[tuple[str, int], dict] = {}
     with ProcessPoolExecutor(workers) as pool:
@@ -69,11 +71,12 @@ def compare(a: str, b: str, policy: str, seeds: list[int], faults: str = "",
                     "min_barrier_m": min(e["min_barrier_m"] for e in eps
                                          if e["min_barrier_m"] is not None),
                     "barrier_violations": sum(e["barrier_violations"] for e in eps),
+                    "misbehaviour_reports": sum(e["misbehaviour_reports"] for e in eps),
                     "counters": counters}
     diff = {k: _paired([results[(a, s)][k] for s in seeds], [results[(b, s)][k] for s in seeds])
             for k in ("mean_speed_mps", "merge_percent", "min_headway_tick_s")}
     return {"a": a, "b": b, "policy": policy, "faults": configs[a].faults.text,
             "sensing_range": sensing_range,
-            "profile": profile,
+            "profile": profile, "insider": configs[a].insider_text,
             "episodes": len(seeds), "seeds": [seeds[0], seeds[-1]], "shields": side,
             "paired_b_minus_a": diff}

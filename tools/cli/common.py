@@ -115,7 +115,8 @@ def _add_awareness_args(p: argparse.ArgumentParser) -> None:
                         "const-pos, pos-offset, random-pos, const-speed, speed-offset, "
                         "random-speed, eventual-stop, data-replay, next-speed, announce-accel, "
                         "speed-cap, gparam (what each does: python -c 'import v2x_mass.insider "
-                        "as i; help(i)'); simulate and run (the liar: the agent process hosting V, with its real keys); default none")
+                        "as i; help(i)'); simulate, run (the liar: the agent process hosting V, with its "
+                        "real keys) and compare (both shields attacked alike); default none")
 
 
 MAX_VEHICLES = 1000     # vehicle ids of one run (keys, agents, the world): 0 .. 999

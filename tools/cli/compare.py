@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from v2x_mass.tools.cli.common import _add_awareness_args, _positive
-from v2x_mass.tools.cli.options import _check_policy, _config
+from v2x_mass.tools.cli.options import _check_insiders, _check_policy, _config
 from v2x_mass.tools.cli.report import _progress
 from v2x_mass.tools.exits import CliError
 
@@ -35,20 +35,23 @@ def main(args) -> int:
             raise CliError(f"compare takes the shields none, hss and mass, got {sh!r}")
     _check_policy(args.policy)
     args.traffic, args.mixed, args.shield = "dense", False, args.a
-    config = _config(args)            # validates --faults and --sensing-range
+    config = _config(args)            # validates --faults, --sensing-range and --insider
+    _check_insiders(config, args.seed, args.episodes)
     seeds = [args.seed + k for k in range(args.episodes)]
     with _progress(2 * len(seeds), "compare", True, "episodes") as prog:
         task = prog.add_task("compare", total=2 * len(seeds))
         doc = compare(args.a, args.b, args.policy, seeds, config.faults,
                       config.sensing_range, workers=args.workers,
-                      progress=lambda: prog.advance(task), profile=config.profile)
+                      progress=lambda: prog.advance(task), profile=config.profile,
+                      insider=config.insider)
     if args.json:
         print(json.dumps(doc))
         return 0
     for sh, r in doc["shields"].items():
         print(f"{sh:>5}: speed {r['mean_speed_mps']:.2f} m/s, merging {r['merge_percent']:.1f} %, "
               f"collisions {r['collisions']}, min headway/tick {r['min_headway_tick_s']:.3f} s, "
-              f"min barrier {r['min_barrier_m']:.2f} m; counters {r['counters']}")
+              f"min barrier {r['min_barrier_m']:.2f} m, misbehaviour reports "
+              f"{r['misbehaviour_reports']}; counters {json.dumps(r['counters'])}")
     for k, d in doc["paired_b_minus_a"].items():
         se = "" if d["se"] is None else f" ± {d['se']:.3f}"
         print(f"{args.b} - {args.a} {k}: {d['mean']:+.3f}{se} (paired over {len(seeds)} seeds)")
