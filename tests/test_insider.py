@@ -138,6 +138,26 @@ def test_compare_attacks_both_shields_alike_and_counts_what_mass_saw():
     assert d["shields"]["mass"]["misbehaviour_reports"] > 0
 
 
+def test_a_fault_sweep_with_an_insider_keeps_it_in_every_cell_and_its_key(tmp_path):
+    """`faults --insider`: every cell attacked, the reports counted per cell, the promise kept;
+    the cell files are keyed by the attack (a sweep without it does not reuse them)."""
+    p = _cli("faults", "--grid", "drop=0", "--episodes", "1", "--workers", "1", "--insider",
+             "3:next-speed=100", "--out", str(tmp_path), "--json")
+    assert p.returncode == 0, p.stderr
+    doc = json.loads((tmp_path / "results.json").read_text())
+    (cell,) = doc["cells"]
+    assert doc["insider"] == cell["insider"] == "3:next-speed=100"
+    assert cell["misbehaviour_reports"] > 0 and cell["collisions"] == 0
+    assert cell["min_headway_tick_s"] >= 0.5
+    assert "insider 3:next-speed=100" in (tmp_path / "summary.md").read_text()
+    q = _cli("faults", "--grid", "drop=0", "--episodes", "1", "--workers", "1", "--out",
+             str(tmp_path), "--json")
+    assert q.returncode == 0, q.stderr
+    assert len(list((tmp_path / "cells").glob("*.json"))) == 2
+    assert _cli("faults", "--grid", "drop=0", "--insider", "99:gparam=0.5", "--out",
+                str(tmp_path / "x")).returncode == 2
+
+
 @pytest.mark.parametrize("spec,says", [("3", "expected V:ATTACK"), ("3:lie", "unknown insider"),
                                        ("99:next-speed", "no CAV"),
                                        ("3:announce-accel=2", "takes no argument")])

@@ -50,7 +50,8 @@ def parse_grid(text: str) -> list[tuple[str, list[str]]]:
     return axes
 
 
-def cells_of(axes, profile: str = "provable") -> list[dict]:
+def cells_of(axes, profile: str = "provable", insider: str = "") -> list[dict]:
+    """The grid's cells; `insider`: the attacks of every cell, as spec text."""
     from v2x_mass.paper_shield import ProfileError
     names = [a for a, _ in axes]
     cells = []
@@ -67,7 +68,8 @@ def cells_of(axes, profile: str = "provable") -> list[dict]:
             raise GridError(str(e)) from None
         cells.append({"axes": cell, "faults": spec,
                       "sensing": float(cell.get("sensing", PERCEPTION_M)),
-                      "traffic": cell.get("traffic", "dense"), "profile": prof})
+                      "traffic": cell.get("traffic", "dense"), "profile": prof,
+                      "insider": insider})
     return cells
 
 
@@ -75,6 +77,8 @@ def cell_key(cell: dict, shield: str, policy: str, episodes: int, seed: int) -> 
     key = [cell["axes"], shield, policy, episodes, seed]
     if cell.get("profile", "provable") != "provable" and "profile" not in cell["axes"]:
         key.append(cell["profile"])          # the default keeps its old key
+    if cell.get("insider"):
+        key.append(["insider", cell["insider"]])
     raw = json.dumps(key, sort_keys=True)
     return hashlib.sha256(raw.encode()).hexdigest()[:16]
 
@@ -87,7 +91,8 @@ def run_cell(job) -> dict:
 
     config = EpisodeConfig(traffic=cell["traffic"], shield=shield,
                            faults=cell["faults"], sensing_range=cell["sensing"],
-                           profile=cell.get("profile", "provable"))
+                           profile=cell.get("profile", "provable"),
+                           insider=cell.get("insider", ""))
     counts = {"calls": 0, "fallback": 0, "parents": 0, "coop": 0}
 
     def hook(ep):
@@ -106,6 +111,8 @@ def run_cell(job) -> dict:
     speed, speed_se = mean_se([m.mean_speed_mps for m in ms])
     merge, merge_se = mean_se([m.merge_percent for m in ms])
     return {**cell["axes"], "faults": cell["faults"], "profile": config.profile,
+            "insider": config.insider_text,
+            "misbehaviour_reports": int(sum(m.misbehaviour_reports for m in ms)),
             "episodes": episodes,
             "collisions": int(sum(m.collisions for m in ms)),
             "min_headway_tick_s": float(min(m.min_headway_tick_s for m in ms)),
@@ -116,7 +123,8 @@ def run_cell(job) -> dict:
 
 
 def sweep(axes, shield: str, policy: str, episodes: int, seed: int, workers: int, out: Path,
-          progress=None, profile: str = "provable", cluster: str | None = None) -> list[dict]:
+          progress=None, profile: str = "provable", cluster: str | None = None,
+          insider: str = "") -> list[dict]:
     """Every cell of the grid (kept per cell: an interrupted sweep resumes), in `workers` local
     processes or as tasks on the Ray cluster at `cluster` (`tools.cluster`; same rows)."""
     from v2x_mass.tools.cluster import executor
@@ -124,7 +132,7 @@ def sweep(axes, shield: str, policy: str, episodes: int, seed: int, workers: int
     out.mkdir(parents=True, exist_ok=True)
     cdir = out / "cells"
     cdir.mkdir(exist_ok=True)
-    cells = cells_of(axes, profile)
+    cells = cells_of(axes, profile, insider)
     results: dict[int, dict] = {}
     todo = []
     for i, cell in enumerate(cells):
@@ -151,12 +159,12 @@ def sweep(axes, shield: str, policy: str, episodes: int, seed: int, workers: int
             if progress:
                 progress(len(results), len(cells))
     rows = [results[i] for i in range(len(cells))]
-    write_outputs(axes, rows, out, shield, policy, episodes, seed, profile)
+    write_outputs(axes, rows, out, shield, policy, episodes, seed, profile, insider)
     return rows
 
 
 def write_outputs(axes, rows, out: Path, shield, policy, episodes, seed,
-                  profile: str = "provable") -> None:
+                  profile: str = "provable", insider: str = "") -> None:
     import csv
 
     cols = [a for a, _ in axes] + ["collisions", "min_headway_tick_s", "speed_mps", "speed_se",
@@ -168,11 +176,12 @@ def write_outputs(axes, rows, out: Path, shield, policy, episodes, seed,
         w.writerows(rows)
     (out / "results.json").write_text(json.dumps(
         {"shield": shield, "policy": policy, "episodes": episodes, "seed": seed,
-         "profile": profile,
+         "profile": profile, "insider": insider,
          "axes": dict(axes), "cells": rows}, indent=1))
     plot(axes, rows, out)
     lines = [f"# Fault sweep: shield {shield} ({profile} profile), policy {policy}, {episodes} "
-             f"episodes per cell (seeds {seed}..{seed + episodes - 1})", "",
+             f"episodes per cell (seeds {seed}..{seed + episodes - 1})"
+             + (f", insider {insider}" if insider else ""), "",
              "| " + " | ".join(cols[:-8] + ["collisions", "min headway s", "speed m/s",
                                             "merging %", "fallback", "cooperation"]) + " |",
              "|" + "---|" * (len(cols) - 2)]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from v2x_mass.tools.cli.common import _add_cluster_arg, _add_profile_arg, _positive
-from v2x_mass.tools.cli.options import _check_policy, _profile
+from v2x_mass.tools.cli.options import _check_insiders, _check_policy, _insider, _profile
 from v2x_mass.tools.cli.report import _progress
 from v2x_mass.tools.exits import CliError
 
@@ -26,6 +26,9 @@ def add_parser(sub, name: str) -> None:
     fl.add_argument("--out", required=True)
     _add_profile_arg(fl)
     _add_cluster_arg(fl, "one Ray task per cell")
+    fl.add_argument("--insider", default="", metavar="SPEC",
+                    help="the same insider attacks in every cell, 'V:ATTACK[=ARG]' joined by ';' "
+                         "(as simulate --insider); default none")
     fl.add_argument("--distributed", type=int, default=0, metavar="K",
                     help="also run the first K cells through real agents and check their digests")
     fl.add_argument("--json", action="store_true")
@@ -48,11 +51,18 @@ def main(args) -> int:
         shield, policy = c.shield, args.controller
     _check_policy(policy)
     profile = _profile(args)
+    attacks = _insider(args)            # validated here, one line; the cells carry its text
+    insider_text = args.insider if attacks else ""
     try:
         axes = faults.parse_grid(args.grid)
         faults.cells_of(axes, profile)
     except (faults.GridError, channel.FaultSpecError, ValueError) as e:
         raise CliError(f"bad --grid: {e}") from None
+    if attacks:
+        from v2x_mass.simulator.runner import EpisodeConfig
+        for traffic in {c["traffic"] for c in faults.cells_of(axes, profile)}:
+            _check_insiders(EpisodeConfig(traffic=traffic, insider=attacks), args.seed,
+                            args.episodes)
     out = Path(args.out)
     with _progress(1, "faults", True, "episodes") as prog:
         task = prog.add_task("faults", total=1)
@@ -61,7 +71,7 @@ def main(args) -> int:
             rows = faults.sweep(axes, shield, policy, args.episodes, args.seed, args.workers,
                                 out, lambda done, total: prog.update(task, completed=done,
                                                                      total=total),
-                                profile, args.cluster)
+                                profile, args.cluster, insider_text)
         except cluster.ClusterError as e:
             raise CliError(str(e)) from None
     checks = []
@@ -71,7 +81,7 @@ def main(args) -> int:
         config = EpisodeConfig(traffic=r.get("traffic", "dense"), shield=shield,
                                faults=r["faults"],
                                sensing_range=float(r.get("sensing", PERCEPTION_M)),
-                               profile=r.get("profile", profile))
+                               profile=r.get("profile", profile), insider=insider_text)
         seeds = [args.seed + k for k in range(args.episodes)]
         doc = rt.local_run(config, policy, seeds, processes=2, secure=False)
         same = [e["digest"] for e in doc["episodes"]] == r["digests"]

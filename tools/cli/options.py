@@ -35,7 +35,7 @@ def _profile(args) -> str:
         raise CliError(str(e)) from None
 
 
-INSIDER_COMMANDS = ("simulate", "run", "compare")     # the commands that take --insider
+INSIDER_COMMANDS = ("simulate", "run", "compare", "faults")     # the commands that take --insider
 
 
 def _insider(args) -> tuple:
