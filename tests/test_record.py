@@ -181,3 +181,17 @@ def test_headway_events_count_the_obstacle_as_the_metrics_do():
                                           (roadmap.OBSTACLE_X_M, roadmap.OBSTACLE_Y_M)), [20.0], [0.0])
     assert event["vehicle"] == 3 and event["headway_s"] == pytest.approx(0.25) == metric[0]
     assert np.isclose(metric[0], 0.25)
+
+
+def test_a_recording_onto_a_full_disk_stops_says_so_once_and_degrades_the_run():
+    """`run --record` onto a full disk (/dev/full: every write fails with ENOSPC): the recorder
+    stops at the first failed write, one line says so, the run itself finishes and exits 3
+    (degraded) with the reason in its JSON; no traceback, no hang."""
+    p = _run(["run", "--insecure", "--record", "/dev/full", "--json"], timeout=120)
+    assert p.returncode == 3, p.stderr[-2000:]
+    assert "Traceback" not in p.stderr
+    assert p.stderr.count("v2x-mass: recording stopped") == 1
+    rt = json.loads(p.stdout)["runtime"]
+    assert "No space left on device" in rt["recording_error"]
+    assert any("the recording stopped" in d for d in rt["degraded"])
+    assert json.loads(p.stdout)["episodes"][0]["ticks"] == 300

@@ -12,6 +12,7 @@ killed mid-run leaves a file readable up to its last complete chunk.
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Union
 
@@ -86,8 +87,21 @@ class Recorder:
         self.offset_s = 0.0         # virtual time of the current episode's start in the log
         self.last_s = 0.0
         self.count = 0
+        self.error: str | None = None   # why writing stopped (a full disk, ...): incomplete
 
     def on_sample(self, key: str, payload: bytes) -> None:
+        """Record one sample; at the first write error (OSError) the recording stops there,
+        says so once on stderr and keeps `error` (the run goes on, degraded)."""
+        if self.error is not None:
+            return
+        try:
+            self._write(key, payload)
+        except OSError as e:
+            self.error = f"{self.path}: {e.strerror or e} after {self.count} messages"
+            print(f"v2x-mass: recording stopped: {self.error} (the file is incomplete)",
+                  file=sys.stderr, flush=True)
+
+    def _write(self, key: str, payload: bytes) -> None:
         kind, t, _ = classify(payload)
         if kind == "episode_start":
             self.offset_s = self.last_s + 1.0   # episodes follow each other in log time
@@ -103,8 +117,19 @@ class Recorder:
         self.count += 1
 
     def close(self) -> None:
-        self.w.finish()
-        self._fh.close()
+        """Finish the file (once; again: nothing)."""
+        if self._fh.closed:
+            return
+        try:
+            if self.error is None:
+                self.w.finish()
+        except OSError as e:
+            self.error = f"{self.path}: {e.strerror or e} at its end"
+        finally:
+            try:
+                self._fh.close()
+            except OSError as e:          # the last buffered bytes did not fit either
+                self.error = self.error or f"{self.path}: {e.strerror or e} at its end"
 
 
 _JSON_TYPE = Union[m.V2VMessage, m.WorldMessage]

@@ -129,6 +129,8 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
         await asyncio.sleep(0.3 if recorder else 0.05)     # let the last samples arrive
         if recorder is not None:
             doc["runtime"]["recorded_messages"] = recorder.count
+            recorder.close()              # (again in `finally`: a no-op then)
+            doc["runtime"]["recording_error"] = recorder.error
         if procs:
             codes = _reap(procs)
             doc["runtime"]["agent_exits"] = {
@@ -434,10 +436,18 @@ async def record_main(run_id: str, connect: list[str], path: str, identity=None)
             loop.call_later(1.0, stop.set)     # what is still in flight comes in
     bus.subscribe(keyspace.everything(run_id), on_sample)
     try:
-        await stop.wait()
+        while not stop.is_set() and recorder.error is None:     # a full disk ends it too
+            try:
+                await asyncio.wait_for(stop.wait(), 0.5)
+            except asyncio.TimeoutError:
+                pass
     finally:
         bus.close()
         recorder.close()
+    if recorder.error is not None:
+        from v2x_mass.tools.record import RecordingError
+        raise RecordingError(f"the recording stopped: {recorder.error} (the file is "
+                             f"incomplete)")
     return recorder.count
 
 

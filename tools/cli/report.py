@@ -124,6 +124,8 @@ def degradations(rt: dict) -> list[str]:
     if mis:
         out.append(f"{sum(mis.values())} misbehaviour reports ("
                    + ", ".join(f"{k} {n}" for k, n in mis.items()) + ")")
+    if rt.get("recording_error"):
+        out.append(f"the recording stopped ({rt['recording_error']}; the file is incomplete)")
     for group, code in sorted(rt.get("agent_exits", {}).items()):
         out.append(f"the agent process of vehicles {group} exited with {code}")
     return out
