@@ -176,7 +176,8 @@ def test_regional_rewards_equal_the_scalar_rewards(batches):
 
 
 def test_the_braking_run_equals_the_scalar_run_pair_by_pair():
-    # every pair runs the longest pair's ticks in the kernel; the scalar run stops at its own
+    # the kernel calls braking_run_margin: its numpy path (every pair runs the longest pair's
+    # ticks) equals the scalar run of each pair (which stops at its own)
     rng = np.random.default_rng(3)
     m = 4000
     gap = rng.uniform(-5.0, 80.0, m)
@@ -185,11 +186,10 @@ def test_the_braking_run_equals_the_scalar_run_pair_by_pair():
     vf = rng.uniform(0.0, 45.0, m) * rng.integers(0, 2, m)
     share = rng.uniform(-0.2, 1.0, m)
     d0 = rng.choice([invariants.STANDSTILL_GAP_M, invariants.OBSTACLE_PASS_GAP_M], m)
-    got = om._braking_run(gap, ve, vf, share, d0)
+    got = invariants.braking_run_margin(gap, ve, vf, share, d0)
     want = [invariants._run_margin(*a) for a in zip(gap.tolist(), ve.tolist(), vf.tolist(),
                                                      share.tolist(), d0.tolist())]
     assert np.array_equal(got, np.array(want))
-    assert np.array_equal(got, invariants.braking_run_margin(gap, ve, vf, share, d0))
 
 
 def test_ties_take_the_first_pair_and_the_lower_id():

@@ -49,8 +49,8 @@ from v2x_mass.observation import (N_FEATURES, N_ROWS, OBS_SIZE, PERCEPTION_M, _R
                                   _SCALE)
 from v2x_mass.shield import OBSTACLE_PASS_GAP_M, STANDSTILL_GAP_M, TAU_S
 
-from ..invariants import (BRAKE_STEP_MPS, DT_S, LOOKAHEAD_M, RUN_TICKS, VIOLATION_TOL_M,
-                          _extent_x, _extent_y)
+from ..invariants import (BRAKE_STEP_MPS, DT_S, LOOKAHEAD_M, VIOLATION_TOL_M,
+                          _extent_x, _extent_y, braking_run_margin)
 from ..metrics import HEADWAY_CAP_M, OBSTACLE_WINDOW_M
 
 _LPZ = roadmap.LANES_PER_ZONE
@@ -158,22 +158,6 @@ class InvariantTick(NamedTuple):
     first_barrier_m: np.ndarray          # (B,) float64 its margin [m]; nan where no violation
 
 
-def _braking_run(gap, ve, vf, share, d0) -> np.ndarray:
-    """`invariants.braking_run_margin`, operation for operation, on 1-D arrays. Every pair runs
-    the same number of ticks (the longest pair's, capped at RUN_TICKS = 50, as its numpy path;
-    its Python path, up to 8 pairs, stops each pair at its own count); once both of a pair's
-    speeds are 0 a tick adds exactly 0 to its gap and repeats its last term, so the longer run
-    gives each pair its own run's minimum."""
-    worst = gap - TAU_S * ve - d0
-    top = float(np.max(np.maximum(ve, vf), initial=0.0))
-    for _ in range(min(RUN_TICKS, int(np.ceil(top / BRAKE_STEP_MPS)) + 1)):
-        gap = gap + (vf * share - ve) * DT_S
-        ve = np.maximum(ve - BRAKE_STEP_MPS, 0.0)
-        vf = np.maximum(vf - BRAKE_STEP_MPS, 0.0)
-        worst = np.minimum(worst, gap - TAU_S * ve - d0)
-    return worst
-
-
 def invariant_margins(x, y, heading, speed, steering, lane, crashed) -> InvariantTick:
     """The ground-truth barrier invariants of one tick (`invariants.pair_margins` as
     `InvariantMonitor.after_tick` uses them; no insiders excluded).
@@ -235,7 +219,7 @@ def invariant_margins(x, y, heading, speed, steering, lane, crashed) -> Invarian
     least = np.where(valid.ravel(), gapm, np.inf).reshape(valid.shape).min(axis=1)
     run = low <= np.maximum(least, 0.0)[flat // valid.shape[1]]
     margin = now.copy()
-    margin[run] = _braking_run(g[run], e[run], wv_all.ravel()[flat][run],
+    margin[run] = braking_run_margin(g[run], e[run], wv_all.ravel()[flat][run],
                                ws_all.ravel()[flat][run], d0[run])
     barrier[flat] = margin
     barrier = barrier.reshape(valid.shape)
