@@ -44,7 +44,9 @@ def _v2v_load(load: Counter, heard_max: int) -> dict:
     return {"vehicle_ticks": load.get("vehicle_ticks", 0),
             "received_per_vehicle_tick": load.get("received", 0) / vt,
             "states_heard_per_vehicle_tick": load.get("heard", 0) / vt,
-            "states_heard_max": heard_max}
+            "states_heard_max": heard_max,
+            # parents a core named that its process did not listen to (a candidate rule's miss)
+            "parents_not_listened": load.get("parents_not_listened", 0)}
 
 
 class _Gone:

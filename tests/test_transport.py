@@ -111,3 +111,58 @@ def test_a_router_linked_to_another_reaches_its_clients():
     seen, got = asyncio.run(main())
     assert len(seen) == len(worlds), seen
     assert got == [f"w{k}/control" for k in range(len(worlds))]
+
+
+_REPLIER = """
+import asyncio, sys
+from v2x_mass.transport import ZenohBus
+
+async def main():
+    bus = await ZenohBus.open(connect=[sys.argv[1]], mode="client")
+    bus.subscribe("t/state", lambda k, p: bus.publish("t/reply/" + p.decode(), p))
+    bus.liveliness("t/alive/replier")
+    await asyncio.sleep(120)
+asyncio.run(main())
+"""
+
+
+@pytest.mark.slow
+def test_a_subscription_declared_before_a_publication_gets_the_answer_to_it(tmp_path):
+    """What the bundles' routing relies on (`agent._listen_parents`, DESIGN §7): a client that
+    declares a subscriber and then publishes gets every answer that another process sends only
+    after it received that publication, through a router that (like the world) subscribes to
+    everything — even when the answer's key is new to both. 300 rounds, each on a fresh key."""
+    import subprocess
+    import sys
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+    async def main():
+        router = await ZenohBus.open(listen=[ep], mode="router")
+        router.subscribe("t/**", lambda k, p: None)
+        replier = subprocess.Popen([sys.executable, "-c", _REPLIER, ep])
+        a = await ZenohBus.open(connect=[ep], mode="client")
+        up = asyncio.Event()
+        a.watch_liveliness("t/alive/*", lambda k, alive: up.set())
+        try:
+            await asyncio.wait_for(up.wait(), 30)
+            await asyncio.sleep(0.3)          # its subscription has reached the router
+            missed = 0
+            for i in range(300):
+                got = asyncio.Event()
+                h = a.subscribe(f"t/reply/{i}", lambda k, p, got=got: got.set())
+                a.publish("t/state", str(i).encode())
+                try:
+                    await asyncio.wait_for(got.wait(), 2.0)
+                except asyncio.TimeoutError:
+                    missed += 1
+                a.unsubscribe(h)
+            return missed
+        finally:
+            replier.kill()
+            replier.wait()
+            a.close()
+            router.close()
+
+    assert asyncio.run(main()) == 0

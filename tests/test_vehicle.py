@@ -367,3 +367,49 @@ def test_a_permitted_lane_change_keeps_the_target_lanes_front_as_a_row():
     assert fronts[2].role == "target-front" and fronts[2].barrier
     rows = shield.build_rows(core.last_call[0], core.last_call[0].speed, [fronts[2]])
     assert any(r.kind == "brake" for r in rows)
+
+
+@pytest.mark.parametrize("cfg", [
+    {},                                                    # sensing on, perfect channel
+    {"sensing_range": 0.0},                                # V2V only: every CAV by its State
+    {"sensing_range": 60.0, "faults": "drop=0.3,latency=90ms"},   # old States, aged
+    {"faults": "range=120m"},                              # radios that do not reach all
+    {"profile": "paper"},
+], ids=["sensing", "v2v-only", "short-sensing-lossy", "radio-range", "paper"])
+def test_parent_candidates_cover_every_parent_prepare_names(cfg, monkeypatch):
+    """The agent listens for bundles only from its core's `parent_candidates` of the tick
+    (computed before the States arrive): every parent `prepare` then names must be among them,
+    in random-policy episodes (lane changes, cut-ins, overtakes), with and without sensing,
+    over lossy links and limited radios. And the rule is narrow: with sensing on it names
+    about two CAVs a tick, not all of them."""
+    from v2x_mass.policy import RandomPolicy
+    from v2x_mass.simulator.runner import EpisodeConfig, run_episode
+
+    seen = {"ticks": 0, "parents": 0, "candidates": 0, "missed": []}
+    sense, prepare = VehicleCore.sense, VehicleCore.prepare
+
+    def sense_then_candidates(self, tick, own, others):
+        st = sense(self, tick, own, others)
+        self._candidates = self.parent_candidates(CAVS)
+        seen["ticks"] += 1
+        seen["candidates"] += len(self._candidates)
+        return st
+
+    def prepare_checked(self):
+        parents = prepare(self)
+        seen["parents"] += len([p for p in parents if p in CAVS])
+        seen["missed"] += [(self.id, self.tick, p) for p in parents
+                           if p in CAVS and p not in self._candidates]
+        return parents
+
+    monkeypatch.setattr(VehicleCore, "sense", sense_then_candidates)
+    monkeypatch.setattr(VehicleCore, "prepare", prepare_checked)
+    config = EpisodeConfig(shield="mass", **cfg)
+    for seed in range(4):
+        from v2x_mass.simulator.runner import Episode
+        CAVS = frozenset(Episode(seed, config).world.cav_ids)
+        run_episode(seed, config, RandomPolicy())
+    assert seen["missed"] == []
+    assert seen["parents"] > 0.5 * seen["ticks"]        # the check had parents to check
+    if not cfg or "profile" in cfg:
+        assert seen["candidates"] / seen["ticks"] < 3.0

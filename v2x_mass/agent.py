@@ -104,6 +104,9 @@ class AgentProcess:
         self._radio: float | None = None          # this episode's radio range [m]
         self._at: dict[int, float] = {}           # own vehicle -> its x [m] at its last tick
         self._load: Counter = Counter()           # received, heard, vehicle_ticks, heard_max
+        self._cavs: frozenset[int] = frozenset()  # this episode's CAVs
+        self._bundles: dict[int, object] = {}     # remote CAV -> subscription to its bundles
+        self._named: dict[int, int] = {}          # remote CAV -> last tick one of ours named it
         bus.subscribe(keyspace.control(run), self.mail.on_world)
         bus.subscribe(keyspace.world(run, "sense", vehicles[0]), self.mail.on_world)
         bus.watch_liveliness(keyspace.alive(run, keyspace.ANY), self.mail.on_liveliness)
@@ -135,6 +138,9 @@ class AgentProcess:
                 self._silent = set()
                 self._outbox.clear()
                 ours = [v for v in self.vehicles if v in msg.cavs]
+                self._cavs = frozenset(msg.cavs)
+                self._named.clear()
+                self._forget_parents(-1)
                 self._radio = msg.radio_range
                 starts = dict(zip(msg.cavs, msg.start_x))
                 self._at = {v: starts[v] for v in ours if v in starts}
@@ -177,8 +183,32 @@ class AgentProcess:
         for cell in need:
             if cell not in self._cells:
                 self._cells[cell] = [self.bus.subscribe(
-                    keyspace.v2v(self.run, keyspace.ANY, kind, cell), self._on_v2v)
-                    for kind in m.WIRE_KINDS]
+                    keyspace.v2v(self.run, keyspace.ANY, "state", cell), self._on_v2v)]
+
+    # -- bundles: only from the CAVs that may be our vehicles' parents -------------------------
+    PARENT_LINGER_TICKS = 15    # keep listening this long after a CAV was last a candidate
+
+    def _listen_parents(self, candidates, tick: int) -> None:
+        """Listen for the bundles of a vehicle's parent candidates of this tick (its core's
+        `parent_candidates`) before its State goes out: a parent resolves only after it has
+        every State of the tick, so the subscription reaches the router ahead of the bundle
+        it is for (the Zenoh link is ordered; tests/test_transport.py). Co-hosted parents'
+        bundles come in memory."""
+        named, local = self._named, self.mail.local
+        for p in candidates:
+            if p in local:
+                continue
+            named[p] = tick
+            if p not in self._bundles:
+                self._bundles[p] = self.bus.subscribe(keyspace.v2v(self.run, p, m.BUNDLE),
+                                                      self._on_v2v)
+
+    def _forget_parents(self, tick: int) -> None:
+        """Stop listening for the bundles of CAVs none of ours named for a while (all: -1)."""
+        for p in [p for p in self._bundles
+                  if tick < 0 or tick - self._named.get(p, -10 ** 9) > self.PARENT_LINGER_TICKS]:
+            self.bus.unsubscribe(self._bundles.pop(p))
+            self._named.pop(p, None)
 
     def _on_v2v(self, key: str, payload: bytes) -> None:
         self._load["received"] += 1
@@ -217,6 +247,8 @@ class AgentProcess:
                                published_unix=time.time(), episode=self.mail.episode))))
             if command.tick % 30 == 0:      # housekeeping once per process, after the tick's work
                 self.mail.forget_before(command.tick)
+            if command.tick % 5 == 0:
+                self._forget_parents(command.tick)
 
     async def _realtime_usable(self, inbox, kind: str, senders, tick: int, sense) -> list:
         """Real-time mode: this tick's messages of `kind` from `senders` that the channel admits
@@ -296,6 +328,7 @@ class AgentProcess:
         """One vehicle through one tick (the core's events in order, messages in between)."""
         mail, to = self.mail, self.timeout_s
         state = core.sense(tick, sense.own, sense.seen)
+        self._listen_parents(core.parent_candidates(self._cavs), tick)
         self._publish_v2v("state", state if liar is None else liar.state(state))
         if self._radio is not None:
             old = self._at.get(vid)
@@ -336,10 +369,16 @@ class AgentProcess:
         if core.decision_due:
             core.decide(policy.act(core.observation()))
         parents = core.prepare()
+        unheard = [p for p in parents if p in live and p not in mail.local
+                   and p not in self._bundles]
+        if unheard:          # not a candidate at `sense` (a bug, or a lie): worst case for it
+            load["parents_not_listened"] += len(unheard)
+            log.error("vehicle %d, tick %d: parents %s were not candidates; taken as missing",
+                      vid, tick, unheard)
         wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
         if parents and not await mail.wait_messages(
                 [(kind, p, tick) for p in parents if p in live and p not in silent
-                 for kind in m.PARENT_KINDS], wait_s) and not realtime:
+                 and p not in unheard for kind in m.PARENT_KINDS], wait_s) and not realtime:
             self.transport_faults += 1
             missing = [p for p in parents if p in live and any(
                 (kind, p, tick) not in mail.v2v for kind in m.PARENT_KINDS)]

@@ -32,6 +32,14 @@ class Provable:
     commits_yield = True       # a CAV whose yield row bound announces a speed cap
     exact_g = True             # a parent's g must equal cos(heading + slip) of its steering
 
+    @staticmethod
+    def links(core, own: Observed, known) -> tuple[int, ...]:
+        """The vehicles among `known` that can be parents, whatever the intents: the leader
+        and the adjacent leader of Algorithm 1 (`prepare` takes its parents among these)."""
+        me = core._node(own, None)
+        links = topology.parents_of(me, [core._node(o, None) for o in known if o.id >= 0])
+        return tuple(i for i in (links.leader, links.adjacent_leader) if i is not None)
+
     def prepare(self, core, own: Observed, t: control.Targets, a: float,
                 steer: float) -> tuple[int, ...]:
         """Lane-change permission, fronts and parents (`core.plan`). Returns the parents."""
@@ -91,6 +99,13 @@ class Paper:
         self.collaborate_adj = False     # MASS: h_lona invariant at the last tick
         self.g_last = 1.0                # own g(x) after the last tick
         self.slots: tuple | None = None  # (Slots, constrain_adj) of this tick; None: unshielded
+
+    @staticmethod
+    def links(core, own: Observed, known) -> tuple[int, ...]:
+        """The vehicles among `known` that can be parents: the leader and adjacent leader
+        slots of the paper's selection (`prepare` takes its parents among these)."""
+        slots = paper_shield.select(own, known)
+        return tuple(o.id for o in (slots.leader, slots.adjacent) if o is not None and o.id >= 0)
 
     def prepare(self, core, own: Observed, t: control.Targets, a: float,
                 steer: float) -> tuple[int, ...]:

@@ -47,6 +47,7 @@ LATERAL_MARGIN_M = 0.5        # a vehicle this close laterally (beyond footprint
 AGED_LATERAL_SHARE = math.sin(math.pi / 4)   # the lane controller's heading-command limit
 INTENT_MAX_AGE_TICKS = 3             # one decision: a request is renewed at every decision
 LINK_QUIET_TICKS = 15                # cooperate with a parent 1 s after its last missing message
+BEHIND_MARGIN_M = 1.0               # `parent_candidates`: beyond any rounding of the world's step
 OBSTACLE_STOP_KEY = "obstacle-stop"   # the obstacle's second (optional) row in a front list
 
 
@@ -65,6 +66,7 @@ class Phase(enum.Enum):
 _ANY = tuple(Phase)
 TRANSITIONS = {
     "sense": ((Phase.IDLE, Phase.RESOLVED), Phase.HEARING),
+    "parent_candidates": ((Phase.HEARING,), None),
     "hear State": ((Phase.HEARING,), None),
     "states_in": ((Phase.HEARING,), Phase.DECIDING),
     "observation": ((Phase.HEARING, Phase.DECIDING), Phase.DECIDING),
@@ -202,6 +204,33 @@ class VehicleCore:
                      x=own.x, y=own.y, heading=own.heading, speed=own.speed, course=own.course,
                      lane=own.lane, hl_action=self.hl_action, target_lane=self._announced_lane(),
                      speed_cap=self.speed_cap)
+
+    def parent_candidates(self, cavs) -> frozenset[int]:
+        """After `sense`, before this tick's States: every CAV of `cavs` whose SafeInput and
+        GParam of this tick `prepare` may name (the driver listens for their bundles before it
+        sends its State, so that no parent's inputs pass it by; DESIGN §3). Parents are links
+        (`formulation.links`: leader, adjacent leader) over the vehicles known at `prepare`,
+        and always ahead of the ego: the sensed ones are exact already; one known by V2V alone
+        may take any link once its State is in, unless it is surely behind (even accelerating
+        at the maximum since its last State it cannot have reached the ego's x). Hence: the
+        links over the sensed vehicles, and every CAV not sensed and not surely behind.
+        Nearest-in-a-slot choices only move to an added vehicle, never to another sensed one,
+        so this covers every outcome of `prepare` (tests/test_vehicle.py)."""
+        self._check("parent_candidates")
+        if self.shield != "mass":
+            return frozenset()
+        sensed, own, last = self.sensed, self.own, self.last_state
+        out = {j for j in self.formulation.links(self, own, sensed.values()) if j in cavs}
+        for j in cavs:
+            if j in sensed or j == self.id:
+                continue
+            st = last.get(j)
+            if st is not None and st.tick <= self.tick:
+                age_s = (self.tick - st.tick) * DT_S
+                if st.x + (st.speed + A_MAX_MPS2 * age_s) * age_s + BEHIND_MARGIN_M < own.x:
+                    continue              # surely behind: not a parent at this tick
+            out.add(j)
+        return frozenset(out)
 
     def fail_safe(self, reason: str) -> tuple[float, float]:
         """The tick's input could not be shielded (a `ShieldInputError` from any event): the
