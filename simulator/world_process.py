@@ -39,12 +39,15 @@ from .runner import Episode, EpisodeConfig, radio_reach
 
 def _v2v_load(load: Counter, heard_max: int) -> dict:
     """Per vehicle and tick: the V2V samples its agent process received from the bus (shared
-    among the process's vehicles), the States its core heard (mean, max)."""
+    among the process's vehicles), the States its core heard (mean, max), the signatures its
+    process checked."""
     vt = max(load.get("vehicle_ticks", 0), 1)
     return {"vehicle_ticks": load.get("vehicle_ticks", 0),
             "received_per_vehicle_tick": load.get("received", 0) / vt,
             "states_heard_per_vehicle_tick": load.get("heard", 0) / vt,
             "states_heard_max": heard_max,
+            # signatures its agent process checked (V2V and the world's), per vehicle-tick
+            "verified_per_vehicle_tick": load.get("verified", 0) / vt,
             # parents a core named that its process did not listen to (a candidate rule's miss)
             "parents_not_listened": load.get("parents_not_listened", 0)}
 
@@ -405,14 +408,16 @@ class WorldServer:
         Zenoh's included, from their reports) and this process (the world and its router;
         relay routers and recorders in processes of their own are not counted); `cores_busy`:
         both over the ticks' wall time (at the machine's core count the ticks are CPU-bound);
-        `received_per_tick`: V2V samples delivered to agent processes per tick."""
+        `received_per_tick`: V2V samples delivered to agent processes per tick;
+        `verified_per_tick`: signatures they checked per tick."""
         costs = [self.tick_costs[e] for e in episodes if e in self.tick_costs]
         ticks = max(sum(c[0] for c in costs), 1)
         wall, world = sum(c[1] for c in costs), sum(c[2] for c in costs)
         return {"agents_ms_per_tick": agents_cpu_s / ticks * 1e3,
                 "world_ms_per_tick": world / ticks * 1e3,
                 "cores_busy": (agents_cpu_s + world) / wall if wall > 0 else 0.0,
-                "received_per_tick": load.get("received", 0) / ticks}
+                "received_per_tick": load.get("received", 0) / ticks,
+                "verified_per_tick": load.get("verified", 0) / ticks}
 
     def shutdown(self, reason: str = "done") -> None:
         self._control(m.Shutdown(reason=reason))

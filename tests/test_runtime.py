@@ -142,6 +142,11 @@ def test_one_process_per_cav_and_nothing_left_behind():
     assert 0 < cpu["cores_busy"] <= os.cpu_count() + 0.5, cpu
     n = dist["episodes"][0]["n_cavs"]
     assert cpu["received_per_tick"] == pytest.approx(load["received_per_vehicle_tick"] * n)
+    # bundles go only to the processes of possible children (9 States a tick, and ~2.4
+    # bundles, not 9): no parent was missed for it; every State and bundle used was verified
+    assert load["received_per_vehicle_tick"] <= 12.0, load
+    assert load["parents_not_listened"] == 0, load
+    assert load["verified_per_vehicle_tick"] >= load["states_heard_per_vehicle_tick"], load
 
 
 def _world_and_agents(run, port, vehicles, extra=()):

@@ -300,12 +300,16 @@ def cpu_bound(row: dict, probe: dict, processes: int) -> dict:
     cores = os.cpu_count() or 1
     cpu = row["cpu"]
     per_tick = cpu["agents_ms_per_tick"] + cpu["world_ms_per_tick"]
+    agent = cpu["agents_ms_per_tick"] / processes
     return {"cores": cores, "cpu_ms_per_tick": per_tick,
             "fastest_tick_ms": per_tick / cores, "tick_p50_ms": row["tick_latency_p50_ms"],
             "cores_busy": cpu["cores_busy"],
-            "agent_process_cpu_ms_per_tick": cpu["agents_ms_per_tick"] / processes,
+            "agent_process_cpu_ms_per_tick": agent,
             "relay_cpu_ms_per_round": probe["cpu_ms_per_relay_round"],
-            "received_per_tick": cpu["received_per_tick"]}
+            "agent_over_relay": agent / probe["cpu_ms_per_relay_round"],
+            "received_per_tick": cpu["received_per_tick"],
+            "received_per_agent_tick": cpu["received_per_tick"] / processes,
+            "verified_per_agent_tick": cpu["verified_per_tick"] / processes}
 
 
 def concurrent_runs(counts=(1, 2, 4, 8)) -> dict:

@@ -275,6 +275,8 @@ class AgentProcess:
     def _report(self, episode: int, cpu_s: float) -> m.Report:
         """This episode's counters (rejections since the last report included); `cpu_s`: this
         process's CPU time over the episode [s]."""
+        self._load["verified"] += self.mail.verified      # this episode's signature checks
+        self.mail.verified = 0
         r = m.Report(sender=self.vehicles[0], episode=episode, vehicles=list(self.vehicles),
                      security=self.security,
                      rejected=dict(self.mail.rejected), channel=dict(self._channel_counts),

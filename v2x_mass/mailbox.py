@@ -49,6 +49,7 @@ class Mailbox:
         self.world: dict[tuple, object] = {}
         self.dead: set[int] = set()
         self.rejected: Counter = Counter()
+        self.verified = 0        # signatures checked (V2V and world), for the load figures
         self._last_seq: dict[tuple[str, int], int] = {}
         self._logged: set[str] = set()
         self._waiters: list[tuple] = []
@@ -103,6 +104,7 @@ class Mailbox:
     def _verify(self, k: tuple, msg, env, received: float) -> bool:
         """Check a held or arriving message's certificate and signature: accepted into `v2v`
         (True) or rejected and counted (False)."""
+        self.verified += 1
         try:
             certified = self.verifier.check(env)
         except RejectedMessage as e:
@@ -196,6 +198,7 @@ class Mailbox:
         if reason is not None:
             return self.reject(reason, key)
         if env is not None:
+            self.verified += 1
             try:
                 holder = self.verifier.check(env)
             except RejectedMessage as e:
