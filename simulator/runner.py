@@ -11,6 +11,7 @@ one tick of its last decision; we simulate all three) and ends early when a CAV 
 from __future__ import annotations
 
 import copy
+from collections import deque
 import dataclasses
 
 import numpy as np
@@ -22,7 +23,7 @@ from v2x_mass import keyspace, topology
 from v2x_mass.geometry import pairs_within_x
 from v2x_mass.dynamics import DT_S, TICKS_PER_DECISION, TICKS_PER_EPISODE
 from v2x_mass.messages import BUNDLE, ParentInputs, encode
-from v2x_mass.vehicle import VehicleCore
+from v2x_mass.vehicle import DEFERRED_STATES, VehicleCore
 
 from .invariants import reported_exception
 from .metrics import EpisodeMetrics, MetricsRecorder
@@ -84,6 +85,8 @@ class Episode:
         self.done = False
         self._sensed_tick = -1   # the tick whose sensing and States the cores have
         self._caps: dict[int, float] = {}   # the yield commitments broadcast this tick
+        # receiver -> sender -> the States it did not need yet (`VehicleCore.state_needs`)
+        self._deferred: dict[int, dict[int, deque]] = {i: {} for i in self.world.cav_ids}
         self.tap = None          # optional (key tail, wire bytes) hook for every V2V message
 
     @property
@@ -150,19 +153,25 @@ class Episode:
         if self.tap is not None:
             for st in states:
                 self.tap(keyspace.v2v_rel(st.sender, "state", st.x), encode(st))
+        cavs = frozenset(w.cav_ids)
+        needs = {r: cores[r].state_needs(cavs) for r in w.cav_ids}
         if self.channel.spec.range_m is None:        # every radio hears every other
-            for r in w.cav_ids:
-                core = cores[r]
-                for st in states:
-                    if st.sender != r:
-                        core.hear(st)
-                core.states_in()
-            return
-        reach = radio_reach([st.x for st in states], self.channel.spec.range_m)
+            reach = [[k for k, st in enumerate(states) if st.sender != r] for r in w.cav_ids]
+        else:
+            reach = radio_reach([st.x for st in states], self.channel.spec.range_m)
         for r, heard in zip(w.cav_ids, reach):
-            core = cores[r]
-            for j in heard:
-                core.hear(states[j])
+            core, need, deferred = cores[r], needs[r], self._deferred[r]
+            for j in [j for j in deferred if j in need]:   # needed now: what it did not hear
+                core.hear_deferred(reversed(deferred.pop(j)))
+            for k in heard:
+                st = states[k]
+                if st.sender in need:
+                    core.hear(st)
+                else:
+                    q = deferred.get(st.sender)
+                    if q is None:
+                        q = deferred[st.sender] = deque(maxlen=DEFERRED_STATES)
+                    q.append(st)
             core.states_in()
 
     def _tick(self, actions: dict[int, int] | None) -> None:

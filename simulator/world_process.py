@@ -39,8 +39,9 @@ from .runner import Episode, EpisodeConfig, radio_reach
 
 def _v2v_load(load: Counter, heard_max: int) -> dict:
     """Per vehicle and tick: the V2V samples its agent process received from the bus (shared
-    among the process's vehicles), the States its core heard (mean, max), the signatures its
-    process checked."""
+    among the process's vehicles), the States in its radio's reach that came (mean, max; its
+    core hears only those it needs: `VehicleCore.state_needs`), the signatures its process
+    checked."""
     vt = max(load.get("vehicle_ticks", 0), 1)
     return {"vehicle_ticks": load.get("vehicle_ticks", 0),
             "received_per_vehicle_tick": load.get("received", 0) / vt,

@@ -143,10 +143,12 @@ def test_one_process_per_cav_and_nothing_left_behind():
     n = dist["episodes"][0]["n_cavs"]
     assert cpu["received_per_tick"] == pytest.approx(load["received_per_vehicle_tick"] * n)
     # bundles go only to the processes of possible children (9 States a tick, and ~2.4
-    # bundles, not 9): no parent was missed for it; every State and bundle used was verified
+    # bundles, not 9): no parent was missed for it; only what a decision may read is verified
+    # (~2 States, ~1 bundle, the sensing batch: not every State in reach)
     assert load["received_per_vehicle_tick"] <= 12.0, load
     assert load["parents_not_listened"] == 0, load
-    assert load["verified_per_vehicle_tick"] >= load["states_heard_per_vehicle_tick"], load
+    assert 1.0 < load["verified_per_vehicle_tick"] <= 6.0, load
+    assert load["states_heard_per_vehicle_tick"] == n - 1, load     # every State in reach came
 
 
 def _world_and_agents(run, port, vehicles, extra=()):

@@ -413,3 +413,23 @@ def test_parent_candidates_cover_every_parent_prepare_names(cfg, monkeypatch):
     assert seen["parents"] > 0.5 * seen["ticks"]        # the check had parents to check
     if not cfg or "profile" in cfg:
         assert seen["candidates"] / seen["ticks"] < 3.0
+
+
+@pytest.mark.parametrize("cfg", [
+    {"shield": "mass"},
+    {"shield": "mass", "sensing_range": 0.0, "faults": "drop=0.3,latency=uniform:5ms:40ms"},
+    {"shield": "mass", "sensing_range": 60.0, "faults": "drop=0.3,latency=90ms,range=120m"},
+    {"shield": "hss", "faults": "drop=0.2"},
+    {"shield": "mass", "profile": "paper", "faults": "drop=0.3"},
+], ids=["mass", "v2v-only-lossy", "short-sensing-late-short-radio", "hss", "paper"])
+def test_hearing_only_the_states_a_core_needs_changes_nothing(cfg, monkeypatch):
+    """A driver hears only the States of `state_needs` (and catches a sender up when it becomes
+    needed): random-policy episodes give the digests of cores that hear every State."""
+    from v2x_mass.policy import RandomPolicy
+    from v2x_mass.simulator.runner import EpisodeConfig, run_episode
+
+    config = EpisodeConfig(**cfg)
+    lazy = [run_episode(s, config, RandomPolicy()).digest for s in range(3)]
+    monkeypatch.setattr(VehicleCore, "state_needs",
+                        lambda self, cavs: frozenset(j for j in cavs if j != self.id))
+    assert [run_episode(s, config, RandomPolicy()).digest for s in range(3)] == lazy

@@ -28,7 +28,7 @@ import copy
 import gc
 import logging
 import time
-from collections import Counter
+from collections import Counter, deque
 
 
 import msgspec
@@ -40,7 +40,7 @@ from .dynamics import DT_S
 from .mailbox import Mailbox
 from .policy import make_policy
 from .shield import ShieldInputError
-from .vehicle import VehicleCore
+from .vehicle import DEFERRED_STATES, VehicleCore
 
 log = logging.getLogger("v2x_mass.agent")
 
@@ -107,6 +107,8 @@ class AgentProcess:
         self._cavs: frozenset[int] = frozenset()  # this episode's CAVs
         self._bundles: dict[int, object] = {}     # remote CAV -> subscription to its bundles
         self._named: dict[int, int] = {}          # remote CAV -> last tick one of ours named it
+        # own vehicle -> sender -> (tick, deadline, start) of States its core did not need yet
+        self._deferred: dict[int, dict[int, deque]] = {}
         bus.subscribe(keyspace.control(run), self.mail.on_world)
         bus.subscribe(keyspace.world(run, "sense", vehicles[0]), self.mail.on_world)
         bus.watch_liveliness(keyspace.alive(run, keyspace.ANY), self.mail.on_liveliness)
@@ -139,6 +141,7 @@ class AgentProcess:
                 self._outbox.clear()
                 ours = [v for v in self.vehicles if v in msg.cavs]
                 self._cavs = frozenset(msg.cavs)
+                self._deferred.clear()
                 self._named.clear()
                 self._forget_parents(-1)
                 self._radio = msg.radio_range
@@ -190,10 +193,10 @@ class AgentProcess:
 
     def _listen_parents(self, candidates, tick: int) -> None:
         """Listen for the bundles of a vehicle's parent candidates of this tick (its core's
-        `parent_candidates`) before its State goes out: a parent resolves only after it has
-        every State of the tick, so the subscription reaches the router ahead of the bundle
-        it is for (the Zenoh link is ordered; tests/test_transport.py). Co-hosted parents'
-        bundles come in memory."""
+        `parent_candidates`) before its State goes out: a parent resolves only after every
+        State of the tick in its reach has come (verified or not), so the subscription
+        reaches the router ahead of the bundle it is for (the Zenoh link is ordered;
+        tests/test_transport.py). Co-hosted parents' bundles come in memory."""
         named, local = self._named, self.mail.local
         for p in candidates:
             if p in local:
@@ -331,6 +334,7 @@ class AgentProcess:
         mail, to = self.mail, self.timeout_s
         state = core.sense(tick, sense.own, sense.seen)
         self._listen_parents(core.parent_candidates(self._cavs), tick)
+        needs = core.state_needs(self._cavs)
         self._publish_v2v("state", state if liar is None else liar.state(state))
         if self._radio is not None:
             old = self._at.get(vid)
@@ -345,26 +349,51 @@ class AgentProcess:
         load = self._load
         load["vehicle_ticks"] += 1
         realtime = sense.deadline_unix > 0.0
+        # the States its core needs (verified, handed over); the others' are kept, unverified
+        deferred = self._deferred.setdefault(vid, {})
+        wanted = []
+        for j in others:
+            if j in needs:
+                wanted.append(j)
+            else:
+                q = deferred.get(j)
+                if q is None:
+                    q = deferred[j] = deque(maxlen=DEFERRED_STATES)
+                q.append((tick, sense.deadline_unix, sense.tick_start_unix))
+        # every State in reach must have come (its sender's subscriptions went out before it:
+        # no bundle of ours can then pass them by), the needed ones verified
         wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
-        if not await mail.wait_messages([("state", j, tick) for j in others], wait_s) \
+        if not await mail.wait_messages([("state", j, tick) for j in others], wait_s,
+                                        verify=[("state", j, tick) for j in wanted]) \
                 and not realtime:
             self.transport_faults += 1
-            missing = [j for j in others if ("state", j, tick) not in mail.v2v
+            missing = [j for j in others if not mail.has(("state", j, tick))
                        and j not in mail.dead]
             silent.update(missing)       # (the design's rule: a sender that timed out is dead)
             log.error("vehicle %d: State of tick %d missing from %s; not waited for again "
                       "this episode", vid, tick, missing)
+        for j in [j for j in deferred if j in needs]:   # needed now: what it did not hear
+            kept = reversed(deferred.pop(j))
+            if not realtime:     # each verified only as the core takes it
+                core.hear_deferred(st for t, _, _ in kept if (st := mail.state(j, t)))
+                continue
+            for t, deadline, start in kept:
+                st = mail.state(j, t)
+                admitted = None if st is None else core.inbox.admit_realtime(
+                    st, mail.received_at[("state", j, t)], t, deadline, start)
+                if admitted is not None:
+                    core.on_message(st, admitted[1])
+                    break
         if realtime:
-            for st, arrival in await self._realtime_usable(core.inbox, "state", others, tick,
+            for st, arrival in await self._realtime_usable(core.inbox, "state", wanted, tick,
                                                            sense):
                 core.on_message(st, arrival)
         else:
-            heard = 0
-            for j in others:
+            for j in wanted:
                 st = mail.v2v.get(("state", j, tick))
                 if st is not None:
                     core.hear(st)
-                    heard += 1
+            heard = sum(1 for j in others if mail.has(("state", j, tick)))
             load["heard"] += heard
             load["heard_max"] = max(load["heard_max"], heard)
         core.states_in()

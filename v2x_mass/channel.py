@@ -407,6 +407,16 @@ class Inbox:
         if arrival is not None:
             self._states.append((arrival, msg))
 
+    def usable_by(self, msg, tick: int) -> bool:
+        """Whether a State would have arrived by `tick`'s deadline (no counter moves): where a
+        catch-up of States not heard before may stop (`VehicleCore.hear_deferred`)."""
+        d = self.distance_m(msg)
+        if not self.channel.in_range(d):
+            return False
+        lat = self.channel.decide(msg.sender, self.receiver, type(msg).__struct_config__.tag,
+                                  msg.tick, d)
+        return lat is not None and msg.send_time + lat <= self.deadline(tick) + 1e-12
+
     def states_due(self, tick: int) -> list[tuple[float, object]]:
         """State messages that have arrived by this tick's deadline, oldest first."""
         d = self.deadline(tick) + 1e-12

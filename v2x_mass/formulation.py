@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 
-from . import control, paper_shield, shield, topology
+from . import control, paper_shield, roadmap, shield, topology
 from .config import Profile
 from .dynamics import DT_S, LENGTH_M, course_cos, slip_angle
 from .messages import Observed
@@ -87,6 +87,37 @@ class Provable:
         return r.accel, p.steering, r.next_speed, p.g, coop
 
 
+    @staticmethod
+    def state_needs(core, sensed) -> set[int]:
+        """The sensed vehicles whose States `prepare` may read (MASS: intents of those ahead on
+        an adjacent lane, for the yield rows and the adjacent leader; the yield commitment of
+        the adjacent rear of every lane the ego may target this tick, for the permission).
+        HSS reads none: it has no yield rows, and nobody announces a commitment."""
+        if core.shield != "mass":
+            return set()
+        own, t = core.own, core.targets
+        me = core._node(own, None)
+        adjacent = roadmap.ADJACENT[own.lane]
+        out = {o.id for o in sensed if o.id >= 0 and o.lane in adjacent
+               and topology.ahead(core._node(o, None), me)}
+        lanes = {t.lane}
+        if core.decision_due:
+            lanes.update(c for d in (-1, 1) if (c := roadmap.side_lane(t.lane, d)) is not None)
+        lanes |= {control.follow_road(lane, own.x) for lane in lanes}
+        for target in lanes:
+            if target in roadmap.DOWNSTREAM[own.lane]:
+                continue            # no lane change: no permission
+            rear_lanes = roadmap.UPSTREAM[target] - {own.lane}
+            rear = None
+            for o in sensed:
+                if o.id >= 0 and o.lane in rear_lanes and topology.ahead(me, core._node(o, None)):
+                    if rear is None or o.x > rear.x:
+                        rear = o
+            if rear is not None:
+                out.add(rear.id)
+        return out
+
+
 class Paper:
     """The paper-time formulation, whole (`paper_shield`): for reproducing the paper's Table."""
 
@@ -106,6 +137,11 @@ class Paper:
         slots of the paper's selection (`prepare` takes its parents among these)."""
         slots = paper_shield.select(own, known)
         return tuple(o.id for o in (slots.leader, slots.adjacent) if o is not None and o.id >= 0)
+
+    def state_needs(self, core, sensed) -> set[int]:
+        """The sensed vehicles whose States `prepare` may read: the two slots (MASS reads the
+        adjacent leader's meta-action and intent)."""
+        return set(self.links(core, core.own, sensed)) if core.shield == "mass" else set()
 
     def prepare(self, core, own: Observed, t: control.Targets, a: float,
                 steer: float) -> tuple[int, ...]:

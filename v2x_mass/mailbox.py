@@ -17,12 +17,14 @@ from . import keyspace
 from . import messages as m
 from .dynamics import TICKS_PER_EPISODE
 from .security import TICK_WINDOW, WORLD, RejectedMessage
+from .vehicle import DEFERRED_STATES
 
 log = logging.getLogger("v2x_mass.mailbox")
 
 
 WORLD_GRACE_S = 5.0     # the world's liveliness token gone this long: the world is lost
 MAX_HELD = 4            # unverified messages held per (kind, sender, tick); more are verified
+STATE_KEEP_TICKS = 2 * DEFERRED_STATES   # States kept this long for a core that needs them later
 
 
 def _expire(fut: asyncio.Future) -> None:
@@ -100,6 +102,7 @@ class Mailbox:
             self._verify(k, msg, env, time.time())
             return
         self._held.setdefault(k, []).append((msg, env, time.time()))
+        self._arrived(k)           # it came (a wait that must have it verified has claimed it)
 
     def _verify(self, k: tuple, msg, env, received: float) -> bool:
         """Check a held or arriving message's certificate and signature: accepted into `v2v`
@@ -301,14 +304,18 @@ class Mailbox:
         self._waiters.append((pred, fut))
         return await self._within(fut, timeout)
 
-    async def wait_messages(self, keys, timeout: float) -> bool:
+    async def wait_messages(self, keys, timeout: float, verify=None) -> bool:
         """Until every V2V message `(kind, sender, tick)` in `keys` is in, or its sender is dead
-        (True), or `timeout` seconds passed (False)."""
+        (True), or `timeout` seconds passed (False). `verify`: the keys that must be in
+        verified (default: all); for the others a message that came and is held unverified
+        is enough (it came: the sender had sent all it sent before it, `agent._listen_parents`)."""
+        verify = set(keys if verify is None else verify)
         if self.verifier is not None:
-            for k in keys:
+            for k in verify:
                 if k not in self.v2v:
                     self._claim(k)
-        pending = {k for k in keys if k not in self.v2v and k[1] not in self.dead}
+        pending = {k for k in keys if k not in self.v2v and k[1] not in self.dead
+                   and (k in verify or k not in self._held)}
         if not pending:
             return True
         fut = asyncio.get_running_loop().create_future()
@@ -317,10 +324,40 @@ class Mailbox:
             self._by_key.setdefault(k, []).append(entry)
         return await self._within(fut, timeout)
 
+    def state(self, sender: int, tick: int):
+        """The State of `sender` at `tick`, verified (a held one is verified now), or None if
+        none came or none passed: for a core that needs a sender it had not needed before
+        (`VehicleCore.state_needs`)."""
+        k = ("state", sender, tick)
+        msg = self.v2v.get(k)
+        if msg is None and self.verifier is not None:
+            for held, env, received in self._held.pop(k, ()):
+                if self._verify(k, held, env, received):
+                    return self.v2v[k]
+        return msg
+
+    def has(self, k: tuple) -> bool:
+        """Whether a message for `k` physically came (verified or held)."""
+        return k in self.v2v or k in self._held
+
     def forget_before(self, tick: int) -> None:
-        self.v2v = {k: v for k, v in self.v2v.items() if k[2] >= tick - 1}
-        self.received_at = {k: v for k, v in self.received_at.items() if k[2] >= tick - 1}
+        """Drop what no wait can name any more: messages older than the last tick, except
+        States, kept `STATE_KEEP_TICKS` longer and the newest of each sender for good (a core
+        may need a sender later: `state`)."""
+        newest: dict[int, int] = {}
+        for store in (self.v2v, self._held):
+            for kind, sender, t in store:
+                if kind == "state" and t > newest.get(sender, -1):
+                    newest[sender] = t
+
+        def keep(k) -> bool:
+            if k[2] >= tick - 1:
+                return True
+            return k[0] == "state" and (k[2] >= tick - STATE_KEEP_TICKS
+                                        or newest.get(k[1]) == k[2])
+        self.v2v = {k: v for k, v in self.v2v.items() if keep(k)}
+        self.received_at = {k: v for k, v in self.received_at.items() if keep(k)}
         self._by_key = {k: v for k, v in self._by_key.items() if k[2] >= tick - 1}
-        self._held = {k: v for k, v in self._held.items() if k[2] >= tick - 1}
+        self._held = {k: v for k, v in self._held.items() if keep(k)}
         self._wanted = {k for k in self._wanted if k[2] >= tick - 1}
         self.world = {k: v for k, v in self.world.items() if k[0] != "sense" or k[2] >= tick}

@@ -47,6 +47,8 @@ LATERAL_MARGIN_M = 0.5        # a vehicle this close laterally (beyond footprint
 AGED_LATERAL_SHARE = math.sin(math.pi / 4)   # the lane controller's heading-command limit
 INTENT_MAX_AGE_TICKS = 3             # one decision: a request is renewed at every decision
 LINK_QUIET_TICKS = 15                # cooperate with a parent 1 s after its last missing message
+DEFERRED_STATES = 30                # a driver keeps this many States per sender a core did not
+                                    # need (`state_needs`), to hand over once it does
 BEHIND_MARGIN_M = 1.0               # `parent_candidates`: beyond any rounding of the world's step
 OBSTACLE_STOP_KEY = "obstacle-stop"   # the obstacle's second (optional) row in a front list
 
@@ -67,6 +69,7 @@ _ANY = tuple(Phase)
 TRANSITIONS = {
     "sense": ((Phase.IDLE, Phase.RESOLVED), Phase.HEARING),
     "parent_candidates": ((Phase.HEARING,), None),
+    "state_needs": ((Phase.HEARING,), None),
     "hear State": ((Phase.HEARING,), None),
     "states_in": ((Phase.HEARING,), Phase.DECIDING),
     "observation": ((Phase.HEARING, Phase.DECIDING), Phase.DECIDING),
@@ -232,6 +235,23 @@ class VehicleCore:
             out.add(j)
         return frozenset(out)
 
+    def state_needs(self, cavs) -> frozenset[int]:
+        """After `sense`, before this tick's States: the CAVs of `cavs` whose States this tick's
+        decision may read. A driver hears (and, signed, verifies) only these; the States it did
+        not hand over it keeps (the last `DEFERRED_STATES` per sender) and hands them over
+        (`hear_deferred`) at the first tick the sender is needed: the channel then decides on
+        them as it would have on their own ticks, so the newest usable State of every needed
+        sender is the same as if every State had been heard (DESIGN §7). A
+        sensed vehicle's State adds only its intent, its yield commitment and (paper) its
+        meta-action to what the sensors give exactly; so: every CAV not sensed (all it is
+        known by), and, shielded, the formulation's own (`formulation.state_needs`)."""
+        self._check("state_needs")
+        sensed = self.sensed
+        out = {j for j in cavs if j not in sensed and j != self.id}
+        if self.shield != "none":
+            out.update(j for j in self.formulation.state_needs(self, sensed.values()) if j in cavs)
+        return frozenset(out)
+
     def fail_safe(self, reason: str) -> tuple[float, float]:
         """The tick's input could not be shielded (a `ShieldInputError` from any event): the
         strongest braking, keeping the current lane (straight ahead if even that is unknown);
@@ -256,6 +276,16 @@ class VehicleCore:
             arrival = self.inbox.admit(msg, self.tick)
             if arrival is not None:
                 self.on_message(msg, arrival)
+
+    def hear_deferred(self, newest_first) -> None:
+        """The States of a sender this core needs now and did not need before
+        (`state_needs`), not heard yet, newest first (an iterable: a driver may verify each as
+        it is taken): heard down to the newest one usable by this tick; an older one could not
+        change what the core knows of the sender (the newest usable State wins)."""
+        for st in newest_first:
+            self.hear(st)
+            if self.inbox.usable_by(st, self.tick):
+                return
 
     def states_in(self) -> None:
         """Every State of this tick that will physically come is heard: the ones the channel
