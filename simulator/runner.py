@@ -155,17 +155,18 @@ class Episode:
                 self.tap(keyspace.v2v_rel(st.sender, "state", st.x), encode(st))
         cavs = frozenset(w.cav_ids)
         needs = {r: cores[r].state_needs(cavs) for r in w.cav_ids}
+        audits = {r: cores[r].audited(cavs) for r in w.cav_ids}
         if self.channel.spec.range_m is None:        # every radio hears every other
             reach = [[k for k, st in enumerate(states) if st.sender != r] for r in w.cav_ids]
         else:
             reach = radio_reach([st.x for st in states], self.channel.spec.range_m)
         for r, heard in zip(w.cav_ids, reach):
-            core, need, deferred = cores[r], needs[r], self._deferred[r]
+            core, need, deferred, audit = cores[r], needs[r], self._deferred[r], audits[r]
             for j in [j for j in deferred if j in need]:   # needed now: what it did not hear
                 core.hear_deferred(reversed(deferred.pop(j)))
             for k in heard:
                 st = states[k]
-                if st.sender in need:
+                if st.sender in need or st.sender == audit:
                     core.hear(st)
                 else:
                     q = deferred.get(st.sender)

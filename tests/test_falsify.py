@@ -13,7 +13,7 @@ from v2x_mass.tools import mutants
 pytestmark = pytest.mark.slow     # real processes or long runs: the full tier only
 
 CLI = [sys.executable, "-m", "v2x_mass.tools.cli"]
-BUDGET = ["--budget", str(MIN_BUDGET), "--ticks", "60"]
+BUDGET = ["--budget", str(MIN_BUDGET), "--ticks", "60", "--workers", "2"]   # one per core
 
 
 @pytest.fixture(scope="module")

@@ -335,6 +335,7 @@ class AgentProcess:
         state = core.sense(tick, sense.own, sense.seen)
         self._listen_parents(core.parent_candidates(self._cavs), tick)
         needs = core.state_needs(self._cavs)
+        audit = core.audited(self._cavs)
         self._publish_v2v("state", state if liar is None else liar.state(state))
         if self._radio is not None:
             old = self._at.get(vid)
@@ -353,7 +354,7 @@ class AgentProcess:
         deferred = self._deferred.setdefault(vid, {})
         wanted = []
         for j in others:
-            if j in needs:
+            if j in needs or j == audit:
                 wanted.append(j)
             else:
                 q = deferred.get(j)

@@ -70,6 +70,7 @@ TRANSITIONS = {
     "sense": ((Phase.IDLE, Phase.RESOLVED), Phase.HEARING),
     "parent_candidates": ((Phase.HEARING,), None),
     "state_needs": ((Phase.HEARING,), None),
+    "audited": ((Phase.HEARING,), None),
     "hear State": ((Phase.HEARING,), None),
     "states_in": ((Phase.HEARING,), Phase.DECIDING),
     "observation": ((Phase.HEARING, Phase.DECIDING), Phase.DECIDING),
@@ -244,13 +245,24 @@ class VehicleCore:
         sender is the same as if every State had been heard (DESIGN §7). A
         sensed vehicle's State adds only its intent, its yield commitment and (paper) its
         meta-action to what the sensors give exactly; so: every CAV not sensed (all it is
-        known by), and, shielded, the formulation's own (`formulation.state_needs`)."""
+        known by), and, shielded, the formulation's own (`formulation.state_needs`). (One more
+        State a tick is checked for misbehaviour detection alone: `audited`.)"""
         self._check("state_needs")
         sensed = self.sensed
         out = {j for j in cavs if j not in sensed and j != self.id}
         if self.shield != "none":
             out.update(j for j in self.formulation.state_needs(self, sensed.values()) if j in cavs)
         return frozenset(out)
+
+    def audited(self, cavs) -> int | None:
+        """After `sense`: one sensed CAV of `cavs` in turn whose State of this tick the driver
+        also hands over (no catch-up: nothing reads it), only to be checked against the
+        sensing: a lie is then seen within a few ticks even where it could mislead no one
+        (each receiver starts its turn at its own id, so some receiver checks every CAV each
+        tick). None: no sensed CAV."""
+        self._check("audited")
+        turn = sorted(j for j in self.sensed if j in cavs and j != self.id)
+        return turn[(self.tick + self.id) % len(turn)] if turn else None
 
     def fail_safe(self, reason: str) -> tuple[float, float]:
         """The tick's input could not be shielded (a `ShieldInputError` from any event): the
