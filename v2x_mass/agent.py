@@ -6,8 +6,11 @@ A thin driver of the vehicle core's tick protocol (`vehicle.VehicleCore`), per t
    when the vehicle entered one: `_listen`);
 2. wait until every expected CAV's State of this tick has physically arrived — the live CAVs
    within the radio's reach (`Sense.hears`), all live CAVs with unlimited radios — (or its
-   agent is dead); `core.hear` each (lockstep: the core's channel decides in virtual time) or, in
-   real-time mode, admit by the wall clock (`Inbox.admit_realtime`); `core.states_in`;
+   agent is dead), verifying only those its core needs (`core.state_needs`, `core.audited`;
+   the others are kept and caught up when needed: `core.hear_deferred`); `core.hear` each
+   (lockstep: the core's channel decides in virtual time) or, in real-time mode, admit by the
+   wall clock (`Inbox.admit_realtime`); `core.states_in`. Before its State goes out it listens
+   for the bundles of its core's parent candidates (`core.parent_candidates`);
 3. on decision ticks the policy picks a meta-action from the core's own observation;
 4. `core.prepare` -> parents; wait for each live parent's SafeInput and GParam of this tick
    and hand them over the same two ways;

@@ -4,8 +4,10 @@ The core owns the protocol of a tick (DESIGN §3), in phases (`Phase`; an event 
 raises `ProtocolError` naming the event and the phase), and tells its driver what to send and
 what it waits for:
 1. `sense` (own exact state and what the sensors see) -> the State to publish;
-2. `hear` each other CAV's State of this tick as it physically arrives, then `states_in`: the
-   receiver side of the channel (`channel.Inbox`, virtual time) decides which are usable;
+2. `parent_candidates` (whose bundles to listen for) and `state_needs` / `audited` (whose
+   States to hear), then `hear` those States of this tick as they physically arrive
+   (`hear_deferred` for a sender needed again), then `states_in`: the receiver side of the
+   channel (`channel.Inbox`, virtual time) decides which are usable;
 3. on decision ticks (`decision_due`) `observation` (the policy's input, from this core's own
    knowledge) then `decide` (meta-action -> set-points);
 4. `prepare` (nominal command, lane-change permission, barrier set, parents by Algorithm 1) ->
