@@ -109,7 +109,7 @@ def zenoh_config(listen=(), connect=(), mode: str = "peer", identity=None, acces
 class ZenohBus:
     """A Zenoh session bridged to one asyncio loop."""
 
-    def __init__(self, listen=(), connect=(), mode: str = "peer", express: bool = True,
+    def __init__(self, listen=(), connect=(), mode: str = "peer", express: bool = False,
                  connect_timeout_s: float = 30.0, identity=None, access=None):
         """`identity`, `access`: as `zenoh_config` (None: an unauthenticated session)."""
         import zenoh
@@ -127,7 +127,7 @@ class ZenohBus:
                                                          connect_timeout_s, identity)) from None
                 time.sleep(0.2)
         self._pubs: dict[str, object] = {}
-        self.express = express          # no batching: a tick's messages are latency-bound
+        self.express = express          # False: Zenoh batches (measured: less CPU a tick)
         self._entities: list = []
         self._closed = False
         self._inbox: deque = deque()     # (handler, key, payload) from Zenoh's threads
