@@ -214,7 +214,7 @@ class VehicleCore:
     def parent_candidates(self, cavs) -> frozenset[int]:
         """After `sense`, before this tick's States: every CAV of `cavs` whose SafeInput and
         GParam of this tick `prepare` may name (the driver listens for their bundles before it
-        sends its State, so that no parent's inputs pass it by; DESIGN §3). Parents are links
+        sends its State, so that no parent's inputs pass it by; DESIGN §7). Parents are links
         (`formulation.links`: leader, adjacent leader) over the vehicles known at `prepare`,
         and always ahead of the ego: the sensed ones are exact already; one known by V2V alone
         may take any link once its State is in, unless it is surely behind (even accelerating
