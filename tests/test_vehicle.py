@@ -383,7 +383,7 @@ def test_parent_candidates_cover_every_parent_prepare_names(cfg, monkeypatch):
     over lossy links and limited radios. And the rule is narrow: with sensing on it names
     about two CAVs a tick, not all of them."""
     from v2x_mass.policy import RandomPolicy
-    from v2x_mass.simulator.runner import EpisodeConfig, run_episode
+    from v2x_mass.simulator.runner import Episode, EpisodeConfig, run_episode
 
     seen = {"ticks": 0, "parents": 0, "candidates": 0, "missed": []}
     sense, prepare = VehicleCore.sense, VehicleCore.prepare
@@ -406,8 +406,7 @@ def test_parent_candidates_cover_every_parent_prepare_names(cfg, monkeypatch):
     monkeypatch.setattr(VehicleCore, "prepare", prepare_checked)
     config = EpisodeConfig(shield="mass", **cfg)
     for seed in range(4):
-        from v2x_mass.simulator.runner import Episode
-        CAVS = frozenset(Episode(seed, config).world.cav_ids)
+        CAVS = frozenset(Episode(seed, config).world.cav_ids)   # read by the wrappers above
         run_episode(seed, config, RandomPolicy())
     assert seen["missed"] == []
     assert seen["parents"] > 0.5 * seen["ticks"]        # the check had parents to check

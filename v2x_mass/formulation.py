@@ -86,7 +86,6 @@ class Provable:
                                        tuple(f.id for f in fronts if f.role == "yield"))
         return r.accel, p.steering, r.next_speed, p.g, coop
 
-
     @staticmethod
     def state_needs(core, sensed) -> set[int]:
         """The sensed vehicles whose States `prepare` may read (MASS: intents of those ahead on
@@ -107,12 +106,7 @@ class Provable:
         for target in lanes:
             if target in roadmap.DOWNSTREAM[own.lane]:
                 continue            # no lane change: no permission
-            rear_lanes = roadmap.UPSTREAM[target] - {own.lane}
-            rear = None
-            for o in sensed:
-                if o.id >= 0 and o.lane in rear_lanes and topology.ahead(me, core._node(o, None)):
-                    if rear is None or o.x > rear.x:
-                        rear = o
+            rear = core._adjacent_rear(me, roadmap.UPSTREAM[target] - {own.lane}, sensed)
             if rear is not None:
                 out.add(rear.id)
         return out

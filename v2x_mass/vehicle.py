@@ -514,6 +514,16 @@ class VehicleCore:
     def _node(o: Observed, target_lane: int | None) -> topology.Node:
         return topology.Node(o.id, o.x, o.lane, target_lane)
 
+    def _adjacent_rear(self, me: topology.Node, rear_lanes, vehicles) -> Observed | None:
+        """The nearest of `vehicles` behind `me` on `rear_lanes`: a lane change's adjacent rear
+        (the permission's, and whose yield commitment `state_needs` must hear)."""
+        rear = None
+        for o in vehicles:
+            if o.id >= 0 and o.lane in rear_lanes and topology.ahead(me, self._node(o, None)):
+                if rear is None or o.x > rear.x:
+                    rear = o
+        return rear
+
     def _lane_change_allowed(self, own: Observed, target: int,
                              steer: float) -> tuple[bool, str, int | None]:
         """(allowed, reason, adjacent front id): the permission with the adjacent front worst
@@ -522,17 +532,12 @@ class VehicleCore:
         front_lanes = roadmap.DOWNSTREAM[target]
         rear_lanes = roadmap.UPSTREAM[target] - {own.lane}
         me = self._node(own, target)
-        adj_front = adj_rear = None
+        adj_front = None
         for o in self.known.values():
-            if o.id < 0:
-                continue
-            n = self._node(o, None)
-            if o.lane in front_lanes and topology.ahead(n, me):
+            if o.id >= 0 and o.lane in front_lanes and topology.ahead(self._node(o, None), me):
                 if adj_front is None or o.x < adj_front.x:
                     adj_front = o
-            elif o.lane in rear_lanes and topology.ahead(me, n):
-                if adj_rear is None or o.x > adj_rear.x:
-                    adj_rear = o
+        adj_rear = self._adjacent_rear(me, rear_lanes, self.known.values())
         ego = shield.Ego(own.x, own.y, own.heading, own.speed, course_cos(own.heading, steer),
                          own.length, own.width)
         f = None if adj_front is None else self._front(adj_front, "adjacent", False,
