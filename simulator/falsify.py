@@ -119,19 +119,28 @@ def decode(x, shield: str, traffic: str = "dense", ticks: int = TICKS_PER_EPISOD
     return Scenario(shield, traffic, seed, pseed, ticks, faults, brakes, lanes, sensing, liar)
 
 
-def run_scenario(sc: Scenario, tap=None) -> dict:
-    """Simulate one scenario in-process; its metrics and robustness (`tap` as Episode.tap)."""
+def _ranks(sc: Scenario) -> list[int]:
+    """The scenario's CAVs from the front at the start (rank r: index r mod their number)."""
     w = Episode(sc.seed, EpisodeConfig(traffic=sc.traffic, shield="none")).world
-    # ranks count from the front at the start (rank r mod the number of CAVs)
-    by_rank = topology.topological_order((i, w.x[i]) for i in w.cav_ids)
+    return topology.topological_order((i, w.x[i]) for i in w.cav_ids)
+
+
+def scenario_config(sc: Scenario, by_rank: list[int] | None = None) -> EpisodeConfig:
+    """The run configuration of a scenario (its liar named by vehicle id)."""
+    by_rank = _ranks(sc) if by_rank is None else by_rank
     attacks = ()
     if sc.insider:
         attacks = parse_insider(
             f"{by_rank[sc.insider[0] % len(by_rank)]}:{sc.insider[1]}")
-    config = EpisodeConfig(traffic=sc.traffic, shield=sc.shield,
-                           faults=sc.faults, sensing_range=sc.sensing_range,
-                           insider=attacks)
-    ep = Episode(sc.seed, config)
+    return EpisodeConfig(traffic=sc.traffic, shield=sc.shield,
+                         faults=sc.faults, sensing_range=sc.sensing_range,
+                         insider=attacks)
+
+
+def run_scenario(sc: Scenario, tap=None) -> dict:
+    """Simulate one scenario in-process; its metrics and robustness (`tap` as Episode.tap)."""
+    by_rank = _ranks(sc)
+    ep = Episode(sc.seed, scenario_config(sc, by_rank))
     ep.tap = tap
     w = ep.world
     pols = {}

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import copy
 from collections import deque
-import dataclasses
 
+import msgspec
 import numpy as np
 
 from v2x_mass import channel as chan
@@ -65,7 +65,7 @@ class Episode:
         spec = config.faults
         radio = radio_range_m(config.traffic, spec.range_m)
         if radio != spec.range_m:
-            spec = dataclasses.replace(spec, range_m=radio)
+            spec = msgspec.structs.replace(spec, range_m=radio)
         self.channel = chan.Channel(spec, seed)
         self.cores = {i: VehicleCore(i, core_shield, compute_s=spec.compute,
                                      inbox=chan.Inbox(self.channel, i, DT_S),

@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from v2x_mass import control, insider
+from v2x_mass import control
+from v2x_mass.config import to_builtins
 from v2x_mass import keyspace
 from v2x_mass import messages as m
 from v2x_mass.dynamics import A_MIN_MPS2, DT_S
@@ -101,6 +102,7 @@ class WorldServer:
         self.bus = bus
         self.run = run
         self.config = config
+        self._start_config = to_builtins(config)     # what every EpisodeStart carries
         self.policy = policy
         self.timeout_s = timeout_s
         self.mail = Mailbox(run)
@@ -241,12 +243,9 @@ class WorldServer:
         self.broadcast.clear()
         self.caps.clear()
         self._control(m.EpisodeStart(run=self.run, episode=index, seed=seed, cavs=list(w.cav_ids),
-                                     shield=self.config.shield, faults=spec.text,
-                                     sensing_range=self.config.sensing_range, policy=self.policy,
-                                     profile=str(self.config.profile),
+                                     policy=self.policy, config=self._start_config,
                                      radio_range=ep.channel.spec.range_m,
-                                     start_x=[float(w.x[i]) for i in w.cav_ids],
-                                     insider=insider.describe(self.config.insider)))
+                                     start_x=[float(w.x[i]) for i in w.cav_ids]))
         await self.mail.wait(lambda: all((index, i) in self.ready or i in self.gone
                                          for i in w.cav_ids), self.timeout_s)
         # an agent that did not say ready (still busy with an episode it fell behind in) sits

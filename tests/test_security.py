@@ -270,8 +270,8 @@ def test_bad_world_messages_are_rejected_whoever_sends_them(tmp_path):
                                     senses=[m.Sensed(0, 0, [])])) for e in range(3)),
         ],
         "world/control": [m.encode(m.EpisodeStart(run=run, episode=1, seed=1, cavs=[0],
-                                                  shield="mass", faults="drop=banana",
-                                                  sensing_range=180.0, policy="rule"))],
+                                                  policy="rule", config={
+                                                      "faults": {"base": {"drop": 7.0}}}))],
         "world/command/0": [m.encode(m.CommandBatch(sender=0, tick=10**6, commands=[
             m.Command(sender=0, tick=10**6, accel=1.0, steering=0.0)]))],
         "world/report/0": [m.encode(m.Report(sender=0, episode=0, vehicles=[0],

@@ -12,7 +12,6 @@ import numpy as np
 
 from v2x_mass.config import parse_faults
 from v2x_mass import keyspace
-from v2x_mass.observation import PERCEPTION_M
 
 
 def bench_sim(config, policy_name: str, episodes: int, batch: int = 1) -> dict:
@@ -420,6 +419,7 @@ def bench_seek(hours: float = 1.0, seeks: int = 50, path: str = "runs/bench-seek
 def _make_seek_recording(p, episodes: int) -> None:
     import json as _json
 
+    from v2x_mass.config import to_builtins
     from v2x_mass.simulator.runner import Episode, EpisodeConfig
     from v2x_mass.tools.record import Recorder
     from v2x_mass import messages as m
@@ -430,8 +430,8 @@ def _make_seek_recording(p, episodes: int) -> None:
     for e in range(episodes):
         ep = Episode(e, EpisodeConfig(shield="mass"))
         rec.on_sample(keyspace.control("bench"), m.encode(m.EpisodeStart(
-            run="bench", episode=e, seed=e, cavs=list(ep.world.cav_ids), shield="mass",
-            faults="", sensing_range=PERCEPTION_M, policy="random")))
+            run="bench", episode=e, seed=e, cavs=list(ep.world.cav_ids), policy="random",
+            config=to_builtins(ep.config))))
         ep.tap = lambda key, data: rec.on_sample(keyspace.key("bench", key), data)
         pols = {i: RandomPolicy() for i in ep.world.cav_ids}
         for i, pol in pols.items():

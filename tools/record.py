@@ -225,6 +225,7 @@ def v2v_messages(records) -> dict[tuple[int, str, int, int], bytes]:
 
 def resimulate(meta: dict) -> dict[tuple[int, str, int, int], bytes]:
     """Re-run the recorded episodes in-process and collect the V2V messages every core emits."""
+    from v2x_mass.config import from_json
     from v2x_mass.simulator.runner import Episode, EpisodeConfig
     from v2x_mass.policy import make_policy
     import copy
@@ -247,11 +248,14 @@ def resimulate(meta: dict) -> dict[tuple[int, str, int, int], bytes]:
             raise RecordingError(f"the recording's run metadata has no {k!r}: nothing to "
                                  "re-simulate from")
     try:
-        config = EpisodeConfig(traffic=run.get("traffic", "dense"), shield=run["shield"],
-                               faults=run.get("faults", ""),
-                               sensing_range=float(run.get("sensing_range", PERCEPTION_M)),
-                               profile=run.get("profile", "provable"),
-                               insider=run.get("insider", ""))
+        if "config" in run:        # the run configuration itself (recordings since schema 10)
+            config = from_json(run["config"])
+        else:                      # an older recording: its configuration as text
+            config = EpisodeConfig(traffic=run.get("traffic", "dense"), shield=run["shield"],
+                                   faults=run.get("faults", ""),
+                                   sensing_range=float(run.get("sensing_range", PERCEPTION_M)),
+                                   profile=run.get("profile", "provable"),
+                                   insider=run.get("insider", ""))
     except ValueError as e:     # ConfigError, FaultSpecError, ProfileError, InsiderError, ...
         raise RecordingError(f"the recording's run metadata: {e}") from None
     base = make_policy(run["policy"])
@@ -417,14 +421,15 @@ def inspect(path: str | Path) -> dict:
 def record_scenario(sc, path: str | Path) -> dict:
     """Run a scenario once more, recording every V2V message to MCAP (`replay --verify` re-runs
     it from the recording's metadata)."""
-    from v2x_mass.simulator.falsify import run_scenario
+    from v2x_mass import config
+    from v2x_mass.simulator.falsify import run_scenario, scenario_config
 
     rec = Recorder(path, {"run": "falsify", "seeds": json.dumps([sc.seed]), "shield": sc.shield,
                           "policy": "random", "faults": sc.faults, "scenario": sc.to_json()})
     try:
         rec.on_sample(keyspace.control("falsify"), m.encode(m.EpisodeStart(
-            run="falsify", episode=0, seed=sc.seed, cavs=[], shield=sc.shield, faults=sc.faults,
-            sensing_range=sc.sensing_range, policy="random")))
+            run="falsify", episode=0, seed=sc.seed, cavs=[], policy="random",
+            config=config.to_builtins(scenario_config(sc)))))
         return run_scenario(sc, lambda key, data: rec.on_sample(keyspace.key("falsify", key), data))
     finally:
         rec.close()

@@ -82,13 +82,15 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
             print(f"live: Foxglove, Open connection, ws://{live[0]}:{view.port}",
                   file=sys.stderr, flush=True)
         if record:
+            from v2x_mass.config import to_json as config_json
             from v2x_mass.tools.record import Recorder
             recorder = Recorder(record, {
                 "run": run_id, "seeds": json.dumps(seeds), "shield": config.shield,
                 "faults": config.faults.text, "sensing_range": config.sensing_range,
                 "profile": config.profile, "insider": config.insider_text,
                 "traffic": config.traffic, "policy": policy,
-                "mode": "realtime" if realtime else "lockstep"})
+                "mode": "realtime" if realtime else "lockstep",
+                "config": config_json(config)})
         taps = [t.on_sample for t in (recorder, view) if t is not None]
         if taps:
             rec_bus = ZenohBus(connect=listen, mode="client", identity=None if access is None

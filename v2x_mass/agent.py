@@ -50,24 +50,22 @@ log = logging.getLogger("v2x_mass.agent")
 
 def start_problem(start: m.EpisodeStart) -> str | None:
     """What an EpisodeStart asks that the agents cannot do, in words (None: nothing)."""
-    from .paper_shield import ProfileError
     from .policy import PolicyError
     from .vehicle import SHIELDS
-    if start.shield not in SHIELDS:
-        return f"unknown shield {start.shield!r}"
     try:
-        episode_config(start)
+        cfg = episode_config(start)
         make_policy(start.policy)
-    except (chan.FaultSpecError, ProfileError, PolicyError, insider.InsiderError) as e:
+    except (ValueError, PolicyError) as e:   # ConfigDecodeError, ProfileError, PolicyError
         return str(e)
+    if cfg.shield not in SHIELDS:
+        return f"unknown shield {cfg.shield!r}"
     return None
 
 
 def episode_config(start: m.EpisodeStart) -> config.EpisodeConfig:
-    """The run configuration an EpisodeStart carries, parsed once (this process's edge)."""
-    return config.EpisodeConfig(shield=start.shield, faults=start.faults,
-                                sensing_range=start.sensing_range, profile=start.profile,
-                                insider=start.insider)
+    """The run configuration an EpisodeStart carries, checked by its schema (this process's
+    edge; nothing is parsed again)."""
+    return config.from_builtins(start.config)
 
 
 class WorldLost(ConnectionError):
@@ -298,7 +296,7 @@ class AgentProcess:
         """One vehicle through one episode."""
         cfg = episode_config(start)
         spec = cfg.faults
-        core = VehicleCore(vid, start.shield, compute_s=spec.compute,
+        core = VehicleCore(vid, cfg.shield, compute_s=spec.compute,
                            inbox=chan.Inbox(chan.Channel(spec, start.seed), vid, DT_S),
                            profile=cfg.profile)
         policy = copy.copy(make_policy(start.policy))

@@ -42,8 +42,10 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Annotated, Union
+
+import msgspec
 
 from .messages import V2V_KINDS
 from .errors import UserError
@@ -57,12 +59,36 @@ class FaultSpecError(UserError, ValueError):
     """A fault spec that does not parse."""
 
 
-@dataclass(frozen=True)
-class LinkModel:
-    drop: float = 0.0
-    ge: tuple[float, float, float, float] | None = None   # (p, r, loss_bad, loss_good)
+# the schema's bounds (a decoded spec is checked by them, not parsed again)
+MAX_DURATION_S = 3600.0      # a latency, deadline or compute time longer than this is a typo
+MAX_DISTANCE_M = 1e6         # a range longer than the Metres bound is a typo
+Probability = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+Duration = Annotated[float, msgspec.Meta(ge=0.0, le=MAX_DURATION_S)]      # [s]
+Distance = Annotated[float, msgspec.Meta(gt=0.0, le=MAX_DISTANCE_M)]      # [m]
+
+
+class LinkModel(msgspec.Struct, frozen=True, dict=True):
+    """One link's loss and latency (the parsed grammar's key=value pairs)."""
+
+    drop: Probability = 0.0
+    ge: Union[tuple[Probability, Probability, Probability, Probability], None] = None
+    # ^ Gilbert-Elliott (p good->bad, r bad->good, loss in bad, loss in good)
     latency: tuple = ("const", 0.0)                       # ("const", s) | ("uniform", a, b) | ("gamma", k, theta)
-    jitter: float = 0.0
+    jitter: Duration = 0.0
+
+    def __post_init__(self):
+        lat = tuple(self.latency)
+        nums = lat[1:]
+        ok = len(lat) >= 2 and all(isinstance(v, (int, float)) and 0.0 <= v < 1e6 for v in nums)
+        if ok:                    # the grammar's shapes and bounds (`_field`)
+            kind, durations = lat[0], nums[1:] if lat[0] == "gamma" else nums
+            ok = (all(v <= MAX_DURATION_S for v in durations)
+                  and ((kind == "const" and len(lat) == 2)
+                       or (kind == "uniform" and len(lat) == 3 and lat[1] <= lat[2])
+                       or (kind == "gamma" and len(lat) == 3 and lat[1] > 0.0)))
+        if not ok:
+            raise ValueError(f"bad latency {lat!r}")
+        msgspec.structs.force_setattr(self, "latency", (lat[0],) + tuple(float(v) for v in lat[1:]))
 
     @cached_property
     def perfect(self) -> bool:
@@ -70,28 +96,43 @@ class LinkModel:
             and self.jitter == 0
 
 
-@dataclass(frozen=True)
-class FaultSpec:
+class LinkRule(msgspec.Struct, frozen=True, array_like=True):
+    """A per-link override: the model of messages from `sender` to `receiver`."""
+
+    sender: Annotated[int, msgspec.Meta(ge=0)]
+    receiver: Annotated[int, msgspec.Meta(ge=0)]
+    model: LinkModel
+
+
+class FaultSpec(msgspec.Struct, frozen=True, dict=True):
+    """A fault spec, parsed: what `parse` returns, and what a run configuration carries and
+    encodes (msgpack or JSON); `text` is the spec it came from, for people."""
+
     text: str = ""
     base: LinkModel = LinkModel()
-    per_kind: dict = field(default_factory=dict)          # kind -> LinkModel
-    per_link: dict = field(default_factory=dict)          # (sender, receiver) -> LinkModel
-    deadline: float = 0.050
-    compute: float = 0.0005
-    crashes: dict = field(default_factory=dict)           # vehicle -> tick
-    range_m: float | None = None                          # radio range [m]; None: unlimited
-    pathloss: tuple[float, float] | None = None           # logistic (D [m], W [m])
+    per_kind: dict[str, LinkModel] = {}                   # kind -> LinkModel
+    per_link: tuple[LinkRule, ...] = ()                   # (sender, receiver) overrides
+    deadline: Duration = 0.050
+    compute: Duration = 0.0005
+    crashes: dict[int, int] = {}                          # vehicle -> tick
+    range_m: Union[Distance, None] = None                 # radio range [m]; None: unlimited
+    pathloss: Union[tuple[Distance, Distance], None] = None   # logistic (D [m], W [m])
+
+    @cached_property
+    def _links(self) -> dict[tuple[int, int], LinkModel]:
+        return {(r.sender, r.receiver): r.model for r in self.per_link}
 
     def model(self, sender: int, receiver: int, kind: str) -> LinkModel:
-        m = self.per_link.get((sender, receiver))
-        if m is not None:
-            return m
+        if self.per_link:
+            m = self._links.get((sender, receiver))
+            if m is not None:
+                return m
         return self.per_kind.get(kind, self.base)
 
     @cached_property
     def perfect(self) -> bool:
         return (self.base.perfect and all(m.perfect for m in self.per_kind.values())
-                and all(m.perfect for m in self.per_link.values()) and not self.crashes
+                and all(r.model.perfect for r in self.per_link) and not self.crashes
                 and self.pathloss is None)
 
     @property
@@ -102,7 +143,6 @@ class FaultSpec:
 
 _DUR = re.compile(r"^([0-9]*\.?[0-9]+(?:e-?[0-9]+)?)(us|ms|s)$")
 _DIST = re.compile(r"^([0-9]*\.?[0-9]+(?:e-?[0-9]+)?)(m|km)$")
-MAX_DISTANCE_M = 1e6         # a range longer than the Metres bound is a typo
 
 
 def parse_distance(text: str) -> float:
@@ -116,7 +156,6 @@ def parse_distance(text: str) -> float:
     return d
 
 
-MAX_DURATION_S = 3600.0      # a latency, deadline or compute time longer than this is a typo
 MAX_SPEC_CHARS = 4096        # a fault spec longer than this is refused (parsing stays cheap)
 
 
@@ -237,7 +276,8 @@ def parse(text: str | None) -> FaultSpec:
             fields[name] = (o if o[0] > g[0] else g)[1]
         return LinkModel(**fields)
     per_kind = {k: model(v) for k, v in scoped.items() if isinstance(k, str)}
-    per_link = {k: model(v) for k, v in scoped.items() if isinstance(k, tuple)}
+    per_link = tuple(LinkRule(k[0], k[1], model(v)) for k, v in scoped.items()
+                     if isinstance(k, tuple))
     return FaultSpec(text, model({}), per_kind, per_link, deadline, compute, crashes, range_m,
                      pathloss)
 

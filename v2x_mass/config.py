@@ -10,9 +10,12 @@ compares and travels as the text) carrying its parsed name and switches.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Annotated
+
+import msgspec
 
 from . import channel, insider, paper_shield
+from .errors import UserError
 from .observation import PERCEPTION_M
 
 
@@ -56,28 +59,77 @@ def parse_insider(text: str) -> tuple[insider.Attack, ...]:
     return insider.parse(text)
 
 
-@dataclass(frozen=True)
-class EpisodeConfig:
-    """An episode's configuration, parsed. Text given for `faults`, `profile` or `insider` is
-    parsed here, once (the edge for Python callers); parsed values pass through."""
+class EpisodeConfig(msgspec.Struct, frozen=True):
+    """An episode's configuration, parsed; its defaults are data. Text given for `faults`,
+    `profile` or `insider` is parsed here, once (the edge for Python callers); parsed values
+    pass through. `encode`/`decode` carry it whole (an EpisodeStart, a recording's metadata):
+    a decoded configuration is checked by its schema, its fault spec and attacks are not
+    parsed again (the profile travels as its short text and is read back by `Profile`)."""
 
     traffic: str = "dense"
     shield: str = "mass"          # none | hss | mass | cs (`simulator.runner.SHIELDS`)
     mixed: bool = False
     faults: channel.FaultSpec = channel.FaultSpec()
-    sensing_range: float = PERCEPTION_M   # onboard sensor range [m]; 0: V2V-only awareness
+    sensing_range: Annotated[float, msgspec.Meta(ge=0.0, le=1e6)] = PERCEPTION_M
+    # ^ onboard sensor range [m]; 0: V2V-only awareness
     profile: Profile = Profile()  # the shields: "provable" (the promise) or "paper[:switches]"
-    insider: tuple = ()           # insider attacks: CAVs that lie
+    insider: tuple[insider.Attack, ...] = ()     # insider attacks: CAVs that lie
 
     def __post_init__(self):
         if isinstance(self.faults, str):
-            object.__setattr__(self, "faults", parse_faults(self.faults))
+            msgspec.structs.force_setattr(self, "faults", parse_faults(self.faults))
         if not isinstance(self.profile, Profile):
-            object.__setattr__(self, "profile", parse_profile(self.profile))
+            msgspec.structs.force_setattr(self, "profile", parse_profile(self.profile))
         if isinstance(self.insider, str):
-            object.__setattr__(self, "insider", parse_insider(self.insider))
+            msgspec.structs.force_setattr(self, "insider", parse_insider(self.insider))
+        elif isinstance(self.insider, list):
+            msgspec.structs.force_setattr(self, "insider", tuple(self.insider))
 
     @property
     def insider_text(self) -> str:
-        """The insider attacks as their spec text (what EpisodeStart and recordings carry)."""
+        """The insider attacks as their spec text (what people read)."""
         return insider.describe(self.insider)
+
+
+def _enc_hook(obj):
+    if isinstance(obj, Profile):
+        return str(obj)
+    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+
+
+def _dec_hook(kind, obj):
+    if kind is Profile and isinstance(obj, str):
+        return Profile(obj)
+    raise NotImplementedError(f"cannot decode {kind!r}")
+
+
+class ConfigDecodeError(UserError, ValueError):
+    """An encoded configuration that does not decode (one line)."""
+
+
+def to_builtins(config: EpisodeConfig) -> dict:
+    """The configuration as plain data (dicts, lists, numbers, text): what EpisodeStart.config
+    carries, readable as it is in a recording's export or the live view."""
+    return msgspec.to_builtins(config, enc_hook=_enc_hook)
+
+
+def from_builtins(data) -> EpisodeConfig:
+    """`to_builtins`' inverse, checked by the schema (the fault spec and attacks arrive
+    parsed); raises ConfigDecodeError, or the grammar's error for a bad profile text."""
+    try:
+        return msgspec.convert(data, EpisodeConfig, dec_hook=_dec_hook, strict=False)
+    except msgspec.ValidationError as e:
+        raise ConfigDecodeError(f"run configuration: {e}") from None
+
+
+def to_json(config: EpisodeConfig) -> str:
+    """The configuration as JSON text (a recording's metadata)."""
+    return msgspec.json.encode(config, enc_hook=_enc_hook).decode()
+
+
+def from_json(text: str) -> EpisodeConfig:
+    """`to_json`'s inverse; raises ConfigDecodeError."""
+    try:
+        return from_builtins(msgspec.json.decode(text))
+    except msgspec.DecodeError as e:
+        raise ConfigDecodeError(f"run configuration: {e}") from None

@@ -31,8 +31,9 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
+from typing import Annotated
 
+import msgspec
 import numpy as np
 from msgspec.structs import replace
 
@@ -57,11 +58,20 @@ class InsiderError(UserError, ValueError):
     """A malformed `--insider` spec (one line, for exit 2)."""
 
 
-@dataclass(frozen=True, slots=True)
-class Attack:
-    vehicle: int
+class Attack(msgspec.Struct, frozen=True, array_like=True):
+    """One insider: the CAV `vehicle` lies by attack `name` (argument `arg`, None: none)."""
+
+    vehicle: Annotated[int, msgspec.Meta(ge=0)]
     name: str
     arg: float | None
+
+    def __post_init__(self):              # the grammar's rules, for a decoded attack too
+        if self.name not in ATTACKS:
+            raise ValueError(f"unknown insider attack {self.name!r}")
+        if self.arg is not None and not math.isfinite(self.arg):
+            raise ValueError(f"argument of insider attack {self.name!r} must be finite")
+        if self.arg is not None and ATTACKS[self.name][0] is None:
+            raise ValueError(f"insider attack {self.name!r} takes no argument")
 
     def __str__(self) -> str:
         return f"{self.vehicle}:{self.name}" + ("" if self.arg is None or math.isnan(self.arg)
@@ -93,7 +103,7 @@ def parse(text: str) -> tuple[Attack, ...]:
                 raise InsiderError(f"argument of insider attack {name!r} must be finite")
         if vid in out:
             raise InsiderError(f"vehicle {vid} has two insider attacks")
-        out[vid] = Attack(vid, name, value)
+        out[vid] = Attack(vid, name, None if value is None or math.isnan(value) else value)
     return tuple(out.values())
 
 
@@ -126,7 +136,7 @@ class Liar:
         if self.first_x is None:
             self.first_x = st.x
         if a == "const-pos":
-            return replace(st, x=_pos(self.first_x if math.isnan(arg) else arg))
+            return replace(st, x=_pos(self.first_x if arg is None or math.isnan(arg) else arg))
         if a == "pos-offset":
             return replace(st, x=_pos(st.x + arg))
         if a == "random-pos":

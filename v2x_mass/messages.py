@@ -13,7 +13,7 @@ decoding rejects NaN, infinities and out-of-range values, and the bounds are in 
 from __future__ import annotations
 
 import re
-from typing import Annotated, Union
+from typing import Annotated, Any, Union
 
 import msgspec
 from msgspec import Meta
@@ -21,11 +21,12 @@ from msgspec import Meta
 from . import roadmap
 from .dynamics import A_MAX_MPS2, A_MIN_MPS2, LENGTH_M, MAX_STEERING_RAD, WIDTH_M
 
-SCHEMA_VERSION = 9      # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only;
+SCHEMA_VERSION = 10     # 2: SenseBatch with one vehicle table, CommandBatch; 3: sensing only;
                         # 4: EpisodeStart.profile; 5: State.speed_cap (yield commitments);
                         # 6: SenseBatch.episode, CommandBatch.episode; 7: ParentInputs;
                         # 8: every V2V message carries its sender's position, geo keys
-                        # (road cells), EpisodeStart.radio_range; 9: MisbehaviourReport
+                        # (road cells), EpisodeStart.radio_range; 9: MisbehaviourReport;
+                        # 10: EpisodeStart.config (the run configuration, parsed)
 
 # constrained numbers (a bound also rejects NaN; a finite bound rejects inf)
 Count = Annotated[int, Meta(ge=0)]
@@ -193,22 +194,20 @@ class _World(msgspec.Struct, tag_field="kind", frozen=True, kw_only=True):
 
 
 class EpisodeStart(_World, tag="episode_start"):
+    """An episode begins: its CAVs, its policy and its run configuration, carried whole as
+    plain data (`v2x_mass.config.to_builtins`: the fault spec and insider attacks parsed, so
+    a receiver checks it by the configuration's schema and parses nothing again)."""
+
     run: str
     episode: int
     seed: int
     cavs: list[int]
-    shield: str
-    faults: str
-    sensing_range: Annotated[float, Meta(ge=0.0, le=1e6)]    # [m]
     policy: str
-    profile: str = "provable"     # the shields' formulation: "provable" or "paper"
+    config: dict[str, Any]
     # every radio's range this episode [m] (None: unlimited) and where each CAV of `cavs`
     # starts along x [m] (a vehicle knows where it is: its radio's first cells)
     radio_range: Union[Annotated[float, Meta(gt=0.0, le=1e6)], None] = None
     start_x: list[Metres] = []
-    # insider attacks (`v2x_mass.insider` grammar): the agent hosting a liar rewrites its
-    # vehicle's outgoing messages (a test feature; "" in every honest run)
-    insider: Annotated[str, Meta(max_length=1024)] = ""
 
 
 class Sensed(msgspec.Struct, array_like=True, frozen=True):

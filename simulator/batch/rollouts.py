@@ -9,8 +9,8 @@ scalar rollout does, so each job's buffer and episode info are the scalar rollou
 
 from __future__ import annotations
 
-import dataclasses
 
+import msgspec
 import numpy as np
 
 from v2x_mass.config import EpisodeConfig
@@ -38,7 +38,7 @@ def rollouts(jobs: list) -> list[tuple[dict, dict]]:
     in the shield ("hss" or "mass") and the reward."""
     configs = [episode_config(j[0]) for j in jobs]
     base = configs[0]
-    if any(dataclasses.replace(cf, shield=base.shield) != base for cf in configs):
+    if any(msgspec.structs.replace(cf, shield=base.shield) != base for cf in configs):
         raise ValueError("batched rollouts: the jobs' episodes differ in more than the shield")
     seeds = [j[3] for j in jobs]
     rngs = [np.random.default_rng(j[4]) for j in jobs]
