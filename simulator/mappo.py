@@ -574,14 +574,16 @@ def plot_run(out: Path) -> None:
     fig, ax = plt.subplots(1, 3, figsize=(12, 3.2))
     for a, key, label in zip(ax, ("speed", "merge", "entropy"),
                              ("mean speed [m/s]", "merging [%]", "policy entropy")):
-        a.plot(ep, [float(r[key]) for r in rows])
+        a.plot(ep, [float(r[key]) for r in rows], marker="o" if len(ep) < 20 else None, ms=3)
         a.set_xlabel("training episodes")
         a.set_ylabel(label)
+    fig.suptitle("each point: the rollout episodes of one update", fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "learning.png", dpi=100)
     plt.close(fig)
     fig, a = plt.subplots(figsize=(4.5, 3.2))
-    a.plot(ep, [float(r["min_headway"]) for r in rows])
+    a.plot(ep, [float(r["min_headway"]) for r in rows], marker="o" if len(ep) < 20 else None,
+           ms=3)
     a.axhline(0.5, color="r", ls="--", label="tau = 0.5 s")
     a.set_xlabel("training episodes")
     a.set_ylabel("min time headway [s]")

@@ -9,6 +9,7 @@ the banner and the legend. Colours by role (`COLOURS`).
 from __future__ import annotations
 
 import os
+import warnings
 from types import SimpleNamespace
 
 import numpy as np
@@ -52,11 +53,13 @@ def build_highway_road(np_random=None, zones: int = 1):
 COLOURS = {"main-lane CAV": (60, 120, 230), "ramp CAV": (245, 150, 40), "HDV": (150, 150, 150),
            "shield braking hard": (205, 40, 205), "yielding": (30, 200, 200),
            "crashed": (230, 40, 40), "obstacle": (200, 200, 0)}   # highway-env's obstacle
-WIDE_SCALING = 2.0            # [px/m]: 1600 px show 800 m around the CAVs
+WIDE_SCALING = 3.0            # [px/m]: 1600 px show ~530 m around the CAVs
 CLOSE_SCALING = 7.0           # [px/m]: 1600 px show ~230 m around the merge section
 CLOSE_CENTRE_M = ((roadmap.MERGE_START_M + roadmap.OBSTACLE_X_M) / 2, 5.0)  # ramp to obstacle
 BANNER_PX, LEGEND_PX = 34, 30
-WIDE_PX, CLOSE_PX = 80, 170   # rows kept of each view (around the road)
+WIDE_PX, CLOSE_PX = 90, 130   # rows kept of each view (around the road) [px]
+LABEL_DX_PX = 22              # a speed label starts this far ahead of its vehicle's centre,
+LABEL_DY_PX = 7               # ... and this far above it: inside the lane, off its lines
 
 
 def role(world, i: int, core=None) -> str:
@@ -87,13 +90,16 @@ class Renderer:
         import highway_env  # noqa: F401  (registers the envs)
 
         self.width, self.height = width, height
-        self.env = gym.make("merge-v0", render_mode="rgb_array",
-                            config={"screen_width": width, "screen_height": height,
-                                    "scaling": WIDE_SCALING, "centering_position": [0.5, 0.5]})
+        with warnings.catch_warnings():     # only its viewer is used: its version is moot
+            warnings.filterwarnings("ignore", message=".*merge-v0 is out of date")
+            self.env = gym.make("merge-v0", render_mode="rgb_array",
+                                config={"screen_width": width, "screen_height": height,
+                                        "scaling": WIDE_SCALING, "centering_position": [0.5, 0.5]})
         self.env.reset(seed=0)
         self.u = self.env.unwrapped
         self.u.road = build_highway_road()
         self._vehicles = None
+        self._legend: list[str] = []      # the roles seen so far this episode (the legend)
         from PIL import ImageFont
         self.font = ImageFont.load_default(size=13)
         self.big = ImageFont.load_default(size=17)
@@ -123,7 +129,9 @@ class Renderer:
                 self._vehicles.append(v)
             u.road.vehicles = list(self._vehicles)
             u.controlled_vehicles = [self._vehicles[i] for i in world.cav_ids]
+            self._legend = ["obstacle"]
         roles = [role(world, i, (cores or {}).get(i)) for i in range(world.n)]
+        self._legend += [r for r in dict.fromkeys(roles) if r not in self._legend]
         for i, v in enumerate(self._vehicles):
             v.position = np.array([world.x[i], world.y[i]])
             v.heading = float(world.heading[i])
@@ -140,8 +148,8 @@ class Renderer:
         for i in range(world.n):
             px, py = surface.pos2pix(float(world.x[i]), float(world.y[i]))
             if 0 <= px < self.width:
-                draw.text((px - 14, py - top_c - 24), f"{i}: {world.speed[i]:.1f}",
-                          fill=(255, 255, 255), font=self.font)
+                draw.text((px + LABEL_DX_PX, py - top_c - LABEL_DY_PX),
+                          f"{i}: {world.speed[i]:.1f}", fill=(255, 255, 255), font=self.font)
         out = Image.new("RGB", (self.width, BANNER_PX + WIDE_PX + CLOSE_PX + LEGEND_PX), "white")
         banner = ImageDraw.Draw(out)
         from .metrics import headways
@@ -155,7 +163,8 @@ class Renderer:
         out.paste(close_img, (0, BANNER_PX + WIDE_PX))
         x = 8
         y = BANNER_PX + WIDE_PX + CLOSE_PX + 7
-        for name, colour in COLOURS.items():
+        for name in sorted(self._legend, key=list(COLOURS).index):
+            colour = COLOURS[name]
             banner.rectangle((x, y, x + 22, y + 14), fill=colour)
             banner.text((x + 28, y), name, fill=(0, 0, 0), font=self.font)
             x += 40 + int(banner.textlength(name, font=self.font))

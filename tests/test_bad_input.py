@@ -171,3 +171,30 @@ def test_the_table_over_one_seed_says_it_has_no_standard_error():
     text = table.markdown(doc)
     assert "(n/a)" in text and "(0.00)" not in text
     assert table.markdown_pairs(doc).startswith("(none:")
+
+
+def test_refused_live_clients_are_said_once_with_the_subprotocol(caplog):
+    """Clients that do not speak foxglove.sdk.v1 are refused by the SDK; stderr gets one
+    line naming the subprotocol, not one line per attempt (they are counted)."""
+    import logging
+    import socket
+
+    from v2x_mass.tools.live import SUBPROTOCOL, LiveView
+    view = LiveView("127.0.0.1", 0)
+    try:
+        with caplog.at_level(logging.INFO):
+            for _ in range(4):
+                with socket.create_connection(("127.0.0.1", view.port), timeout=5) as s:
+                    s.sendall(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\n"
+                              b"Connection: Upgrade\r\nSec-WebSocket-Version: 13\r\n"
+                              b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n")
+                    assert s.recv(64).startswith(b"HTTP/1.1 400")
+            deadline = time.monotonic() + 5
+            while view.refused < 4 and time.monotonic() < deadline:
+                time.sleep(0.05)
+        assert view.refused == 4
+        said = [r.getMessage() for r in caplog.records if "refused" in r.getMessage()
+                or "handshake" in r.getMessage()]
+        assert len(said) == 1 and SUBPROTOCOL in said[0], said
+    finally:
+        view.close()

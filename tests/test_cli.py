@@ -191,3 +191,48 @@ def test_an_unreachable_router_is_one_line_without_zenoh_internals():
     text = str(e.value)
     assert "no Zenoh router reachable at tcp/127.0.0.1:1 within 0.5 s" in text
     assert ".rs" not in text and "cargo" not in text and "\n" not in text
+
+
+def test_the_promise_is_said_only_where_it_is_offered():
+    """`evaluate` of MARL-CS (no provable shield) says "not offered", as `simulate` does; a
+    provable shield with sensing on says whether it was kept (the same report for `run`)."""
+    from v2x_mass.config import EpisodeConfig, promise_offered
+    assert promise_offered("mass", "provable", 180.0) and promise_offered("hss", "provable", 1.0)
+    assert not any([promise_offered("none", "provable", 180.0),
+                    promise_offered("cs", "provable", 180.0),
+                    promise_offered("mass", "paper", 180.0),
+                    promise_offered("mass", "provable", 0.0)])
+    assert EpisodeConfig(shield="hss").promise_offered
+    assert not EpisodeConfig(shield="mass", sensing_range=0.0).promise_offered
+    p = run("evaluate", "--controller", "marl-cs", "--episodes", "1")
+    assert p.returncode == 0, p.stderr
+    assert "promise: not offered" in p.stdout and "promise kept" not in p.stdout, p.stdout
+    p = run("evaluate", "--controller", "marl-mass", "--episodes", "1", "--json")
+    assert json.loads(p.stdout)["promise_offered"] is True
+
+
+def test_human_output_has_no_python_reprs(tmp_path):
+    """What `keys inspect`, `bench`, `compare`, `inspect`, `diff` and `replay` print for
+    people: words and rounded numbers, no dicts, None or epoch floats (--json has those)."""
+    from v2x_mass.tools.cli.record import _message_at
+    from v2x_mass.tools.cli.report import in_words
+    assert in_words({"lost": 3, "late": 0, "used": 11764}) == "lost 3, late 0, used 11764"
+    assert in_words({"ticks": 116, "mean": 0.10218141085664768, "gap": None,
+                     "ok": True}) == "ticks 116, mean 0.1022, gap -, ok yes"
+    assert in_words(403.53146999999996) == "403.5" and in_words(10084.2) == "10084"
+    assert in_words(list(range(20))).endswith("... (20 in all)")
+    assert _message_at({"episode": 0, "key": "cell/0/0/parent_inputs", "tick": 0, "seq": 2,
+                        "in_a": True, "in_b": False}) == \
+        "episode 0, cell/0/0/parent_inputs, tick 0, seq 2 (only in a)"
+    assert run("keys", "create", "--out", str(tmp_path / "k"), "--run", "R", "--vehicles",
+               "0-1").returncode == 0
+    files = sorted(str(p) for p in (tmp_path / "k").iterdir())
+    p = run("keys", "inspect", *files)
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.splitlines()
+    assert len(lines) == len(files)
+    for line in lines:
+        assert "=" not in line.split(": ", 1)[1].replace("CN=", "") and "None" not in line, line
+    assert any("certificate of the world, run R, valid 20" in x for x in lines)
+    assert any("TLS certificate of CN=agent-0" in x for x in lines)
+    assert any("Zenoh identity of agent-0" in x for x in lines)

@@ -19,10 +19,11 @@ import json
 from concurrent.futures import as_completed
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
+from v2x_mass.config import EpisodeConfig, parse_insider
 from v2x_mass.simulator.metrics import standard_error
-from v2x_mass.config import parse_faults, parse_profile
 from v2x_mass.observation import PERCEPTION_M
 from v2x_mass.errors import UserError
 
@@ -51,25 +52,27 @@ def parse_grid(text: str) -> list[tuple[str, list[str]]]:
 
 
 def cells_of(axes, profile: str = "provable", insider: str = "") -> list[dict]:
-    """The grid's cells; `insider`: the attacks of every cell, as spec text."""
-    from v2x_mass.paper_shield import ProfileError
+    """The grid's cells, each with its run configuration parsed once here (`config`; the
+    shield is the sweep's, set per run); `insider`: the attacks of every cell, as spec text.
+    The text fields (`axes`, `faults`, ...) name the cell in its key and its row."""
     names = [a for a, _ in axes]
+    attacks = parse_insider(insider)
     cells = []
     for combo in itertools.product(*(v for _, v in axes)):
         cell = dict(zip(names, combo))
         spec = ",".join(f"{k}={v}" for k, v in cell.items() if k not in SPECIAL)
-        parse_faults(spec)                 # fail early on a bad value
-        if "sensing" in cell:
-            float(cell["sensing"])
         prof = cell.get("profile", profile)
         try:
-            parse_profile(prof)
-        except ProfileError as e:
+            sensing = float(cell.get("sensing", PERCEPTION_M))
+            if not 0.0 <= sensing <= 1e6:
+                raise GridError(f"sensing {cell['sensing']!r} outside [0, 1e6] m")
+            config = EpisodeConfig(traffic=cell.get("traffic", "dense"), faults=spec,
+                                   sensing_range=sensing, profile=prof, insider=attacks)
+        except ValueError as e:      # FaultSpecError, ProfileError, a sensing that is no number
             raise GridError(str(e)) from None
-        cells.append({"axes": cell, "faults": spec,
-                      "sensing": float(cell.get("sensing", PERCEPTION_M)),
-                      "traffic": cell.get("traffic", "dense"), "profile": prof,
-                      "insider": insider})
+        cells.append({"axes": cell, "faults": spec, "sensing": sensing,
+                      "traffic": config.traffic, "profile": prof, "insider": insider,
+                      "config": config})
     return cells
 
 
@@ -86,13 +89,10 @@ def cell_key(cell: dict, shield: str, policy: str, episodes: int, seed: int) -> 
 def run_cell(job) -> dict:
     """One cell in-process: metrics with standard errors, fallback and cooperation rates."""
     cell, shield, policy_name, episodes, seed = job
-    from v2x_mass.simulator.runner import EpisodeConfig, run_episode
+    from v2x_mass.simulator.runner import run_episode
     from v2x_mass.policy import make_policy
 
-    config = EpisodeConfig(traffic=cell["traffic"], shield=shield,
-                           faults=cell["faults"], sensing_range=cell["sensing"],
-                           profile=cell.get("profile", "provable"),
-                           insider=cell.get("insider", ""))
+    config = msgspec.structs.replace(cell["config"], shield=shield)
     counts = {"calls": 0, "fallback": 0, "parents": 0, "coop": 0}
 
     def hook(ep):
@@ -178,10 +178,17 @@ def write_outputs(axes, rows, out: Path, shield, policy, episodes, seed,
         {"shield": shield, "policy": policy, "episodes": episodes, "seed": seed,
          "profile": profile, "insider": insider,
          "axes": dict(axes), "cells": rows}, indent=1))
-    plot(axes, rows, out)
-    lines = [f"# Fault sweep: shield {shield} ({profile} profile), policy {policy}, {episodes} "
-             f"episodes per cell (seeds {seed}..{seed + episodes - 1})"
-             + (f", insider {insider}" if insider else ""), "",
+    title = (f"shield {shield} ({profile} profile), policy {policy}, {episodes} "
+             f"episode{'s' if episodes != 1 else ''} per cell (seeds {seed}..{seed + episodes - 1})"
+             + (f", insider {insider}" if insider else ""))
+    plot(axes, rows, out, title, episodes)
+
+    def pm(value: float, se: float, digits: int) -> str:     # no SE from one episode
+        return f"{value:.{digits}f} ± {se:.{digits}f}" if episodes > 1 else \
+            f"{value:.{digits}f} (n/a)"
+    lines = [f"# Fault sweep: {title}", "",
+             "Speed and merging: mean ± standard error over the cell's episodes (n/a: one "
+             "episode); min headway: the least over every tick of every episode.", "",
              "| " + " | ".join(cols[:-8] + ["collisions", "min headway s", "speed m/s",
                                             "merging %", "fallback", "cooperation"]) + " |",
              "|" + "---|" * (len(cols) - 2)]
@@ -189,8 +196,8 @@ def write_outputs(axes, rows, out: Path, shield, policy, episodes, seed,
         coop = "-" if r["cooperation_rate"] is None else f"{r['cooperation_rate']:.2f}"
         lines.append("| " + " | ".join(str(r[a]) for a, _ in axes) +
                      f" | {r['collisions']} | {r['min_headway_tick_s']:.3f} | "
-                     f"{r['speed_mps']:.2f} ± {r['speed_se']:.2f} | "
-                     f"{r['merge_percent']:.1f} ± {r['merge_se']:.1f} | "
+                     f"{pm(r['speed_mps'], r['speed_se'], 2)} | "
+                     f"{pm(r['merge_percent'], r['merge_se'], 1)} | "
                      f"{r['fallback_rate']:.4f} | {coop} |")
     unsafe = [r for r in rows if r["collisions"] or r["min_headway_tick_s"] < 0.5]
     what = ("Cells where the promise broke" if not profile.startswith("paper") else
@@ -225,22 +232,29 @@ def colour_limits(values, min_span: float, lo: float | None, hi: float | None):
     return a, b
 
 
-def plot(axes, rows, out: Path) -> None:
+def plot(axes, rows, out: Path, title: str = "", episodes: int = 2) -> None:
+    """heatmap.png (the first two axes; cells: mean, ± SE below where there are two episodes
+    or more) and curves.png (along the first axis, bars ± 1 SE), both titled by `title`."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     metrics = [("speed_mps", "mean speed [m/s]"), ("merge_percent", "merging [%]"),
-               ("min_headway_tick_s", "min headway [s]"), ("cooperation_rate", "cooperation")]
+               ("min_headway_tick_s", "min headway over ticks [s]"),
+               ("cooperation_rate", "cooperation (share of parents)")]
+    se_of = {"speed_mps": "speed_se", "merge_percent": "merge_se"}
     if len(axes) >= 2:
         (xa, xv), (ya, yv) = axes[0], axes[1]
         fig, axs = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.4))
         for ax, (key, label) in zip(axs, metrics):
             grid = np.full((len(yv), len(xv)), np.nan)
+            ses = np.full((len(yv), len(xv)), np.nan)
             for r in rows:
                 if all(r[a] == v[0] for a, v in axes[2:]):
                     val = r[key]
                     grid[yv.index(r[ya]), xv.index(r[xa])] = np.nan if val is None else val
+                    if key in se_of and episodes > 1:
+                        ses[yv.index(r[ya]), xv.index(r[xa])] = r[se_of[key]]
             vmin, vmax = colour_limits(grid.ravel(), *HEATMAP_SCALES[key])
             im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis", vmin=vmin,
                            vmax=vmax)
@@ -252,9 +266,12 @@ def plot(axes, rows, out: Path) -> None:
             for (yi, xi), val in np.ndenumerate(grid):
                 if not np.isnan(val):
                     dark = (val - vmin) < 0.6 * (vmax - vmin)      # viridis: dark at the bottom
-                    ax.text(xi, yi, f"{val:.2f}", ha="center", va="center",
-                            color="w" if dark else "k", fontsize=7)
+                    se = ses[yi, xi]
+                    ax.text(xi, yi, f"{val:.2f}" + ("" if np.isnan(se) else f"\n± {se:.2f}"),
+                            ha="center", va="center", color="w" if dark else "k", fontsize=7)
             fig.colorbar(im, ax=ax)
+        fig.suptitle(title + ("" if episodes > 1 else " — one episode: no standard error"),
+                     fontsize=9)
         fig.tight_layout()
         fig.savefig(out / "heatmap.png", dpi=100)
         plt.close(fig)
@@ -266,13 +283,17 @@ def plot(axes, rows, out: Path) -> None:
     for key, rs in groups.items():
         lab = ", ".join(f"{a}={v}" for (a, _), v in zip(axes[1:], key)) or "all"
         xs = [xv.index(r[xa]) for r in rs]
-        axs[0].errorbar(xs, [r["speed_mps"] for r in rs], [r["speed_se"] for r in rs], label=lab)
-        axs[1].errorbar(xs, [r["merge_percent"] for r in rs], [r["merge_se"] for r in rs], label=lab)
+        for ax, key in zip(axs, ("speed_mps", "merge_percent")):
+            ax.errorbar(xs, [r[key] for r in rs],
+                        [r[se_of[key]] for r in rs] if episodes > 1 else None,
+                        marker="o", capsize=3, label=lab)
+    bars = "bars: ± 1 standard error" if episodes > 1 else "one episode: no error bars"
     for ax, lab in zip(axs, ("mean speed [m/s]", "merging [%]")):
         ax.set_xticks(range(len(xv)), xv)
         ax.set_xlabel(xa)
         ax.set_ylabel(lab)
     axs[1].legend(fontsize=7)
+    fig.suptitle(f"{title}; {bars}", fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "curves.png", dpi=100)
     plt.close(fig)

@@ -19,6 +19,7 @@ Agents never import this module; the world imports it only with `--live`.
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 
@@ -31,6 +32,29 @@ from v2x_mass.dynamics import DT_S
 from v2x_mass.errors import UserError
 
 DEFAULT_PORT = 8765
+SUBPROTOCOL = "foxglove.sdk.v1"     # the WebSocket subprotocol the SDK's server speaks
+
+
+class _RefusedClients(logging.Filter):
+    """The SDK logs one line per refused WebSocket handshake (a client without the
+    subprotocol, a browser, a port scanner): the first becomes a line that says what a
+    client must do, the rest are counted (`LiveView.refused`)."""
+
+    def __init__(self, port: int):
+        super().__init__()
+        self.port, self.count = port, 0
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if "handshake failed" not in record.getMessage():
+            return True
+        self.count += 1
+        if self.count > 1:
+            return False
+        record.msg = (f"live view on port {self.port}: refused a client (WebSocket handshake "
+                      f"failed): connect with Foxglove's Open connection, which speaks the "
+                      f"subprotocol {SUBPROTOCOL}; further refusals are counted, not shown")
+        record.args = ()
+        return True
 CONTROL = Union[m.EpisodeStart, m.EpisodeEnd, m.Shutdown]    # what world/control carries
 COLOURS = {"main": (0.16, 0.47, 0.85), "ramp": (0.95, 0.55, 0.1), "hdv": (0.6, 0.6, 0.6),
            "obstacle": (0.1, 0.1, 0.1), "crashed": (0.85, 0.1, 0.1),
@@ -54,6 +78,8 @@ class LiveView:
         except Exception as e:      # noqa: BLE001 - the SDK's FoxgloveError: say it in a line
             raise LiveError(f"live view on {host}:{port}: {e}") from None
         self.port = self.server.port
+        self._refused = _RefusedClients(self.port)
+        logging.getLogger("foxglove.websocket.server").addFilter(self._refused)
         self.scene = SceneUpdateChannel("/scene")
         self._lock = threading.Lock()
         self._channels: dict[str, object] = {}
@@ -182,8 +208,14 @@ class LiveView:
                     head_diameter=0.8, color=_colour("arrow")))
         return self._entity("topology", ns, arrows=arrows)
 
+    @property
+    def refused(self) -> int:
+        """WebSocket clients refused so far (a failed handshake)."""
+        return self._refused.count
+
     def close(self) -> None:
         self.server.stop()
+        logging.getLogger("foxglove.websocket.server").removeFilter(self._refused)
 
 
 def _pose(x: float, y: float, heading: float, z: float):

@@ -121,7 +121,7 @@ async def world_main(config, policy: str, seeds: list[int], run_id: str, listen:
         wall = time.perf_counter() - t0
         server.shutdown()
         doc = {"episodes": [e.to_dict() for e in episodes], "summary": summarise(episodes),
-               "profile": config.profile,
+               "profile": config.profile, "promise_offered": config.promise_offered,
                "runtime": {"mode": "realtime" if realtime else "lockstep", "run": run_id, "agents": len(vehicles),
                            "processes": len(procs) if procs else None,
                            "wall_s": wall, "faults": config.faults.text,

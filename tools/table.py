@@ -192,7 +192,8 @@ def plot_over_seeds(runs: Path) -> list[Path]:
                 mean = np.convolve(y.mean(axis=0), ker, mode="valid")
                 std = np.convolve(y.std(axis=0), ker, mode="valid")
                 x = x[k // 2: k // 2 + len(mean)]
-                ax.plot(x, mean, label=controllers.get(name).paper_row)
+                ax.plot(x, mean, marker="o" if len(x) < 20 else None, ms=3,
+                        label=f"{controllers.get(name).paper_row} ({y.shape[0]} seeds)")
                 ax.fill_between(x, mean - std, mean + std, alpha=0.15)
             if key == "min_headway":
                 ax.axhline(0.5, color="k", ls="--", lw=0.8)
@@ -200,6 +201,8 @@ def plot_over_seeds(runs: Path) -> list[Path]:
             ax.set_xlabel("training episodes")
             ax.set_ylabel(label)
         axs[0][-1].legend(fontsize=7)
+        fig.suptitle("mean over training seeds of each update's rollout episodes, smoothed over "
+                     "5 updates; band: ± 1 standard deviation across seeds", fontsize=8)
         fig.tight_layout()
         fig.savefig(runs / fname, dpi=100)
         plt.close(fig)

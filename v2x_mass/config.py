@@ -86,9 +86,20 @@ class EpisodeConfig(msgspec.Struct, frozen=True):
             msgspec.structs.force_setattr(self, "insider", tuple(self.insider))
 
     @property
+    def promise_offered(self) -> bool:
+        return promise_offered(self.shield, self.profile, self.sensing_range)
+
+    @property
     def insider_text(self) -> str:
         """The insider attacks as their spec text (what people read)."""
         return insider.describe(self.insider)
+
+
+def promise_offered(shield: str, profile: str, sensing_range_m: float) -> bool:
+    """Whether a run offers the promise: a shield of the provable profile (hss, mass) with
+    onboard sensing on. Elsewhere collisions and headways are measured, not excluded."""
+    return shield in ("hss", "mass") and Profile(profile).name == "provable" \
+        and sensing_range_m > 0
 
 
 def _enc_hook(obj):

@@ -293,6 +293,25 @@ def describe(path: Path) -> dict:
         return {"file": str(p), "type": "certificate", "run": body.run, "vehicle": body.vehicle,
                 "not_before": body.not_before, "not_after": body.not_after,
                 "expired": not body.not_before <= time.time() <= body.not_after}
+    if b"BEGIN CERTIFICATE" in data:          # a TLS certificate (`keys create`: tls-*.pem)
+        from cryptography import x509
+        try:
+            c = x509.load_pem_x509_certificate(data)
+        except ValueError:
+            raise SecurityError(f"{p}: corrupt TLS certificate") from None
+        nb, na = c.not_valid_before_utc.timestamp(), c.not_valid_after_utc.timestamp()
+        return {"file": str(p), "type": "TLS certificate", "subject": c.subject.rfc4514_string(),
+                "issuer": c.issuer.rfc4514_string(), "not_before": nb, "not_after": na,
+                "expired": not nb <= time.time() <= na}
+    if p.suffix == ".json" or p.name == "zenoh-users.txt":     # the access files (`access`)
+        try:
+            doc = msgspec.json.decode(data) if p.suffix == ".json" else None
+        except msgspec.DecodeError:
+            raise SecurityError(f"{p}: corrupt JSON") from None
+        if isinstance(doc, dict) and "user" in doc:
+            return {"file": str(p), "type": "Zenoh identity", "user": str(doc["user"])}
+        return {"file": str(p), "type": "Zenoh access rules" if doc is not None
+                else "Zenoh router's user list"}
     try:
         if b"PRIVATE" in data:
             kind, key = "private key", serialization.load_pem_private_key(data, password=None)

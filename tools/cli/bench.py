@@ -7,6 +7,7 @@ import sys
 
 from v2x_mass.tools.cli.common import _Parser, _add_profile_arg, _positive, _seed_list
 from v2x_mass.tools.cli.options import _config, _profile
+from v2x_mass.tools.cli.report import print_fields
 from v2x_mass.tools.exits import EXIT_DIFFERENT, CliError
 from v2x_mass.config import parse_faults
 
@@ -181,8 +182,7 @@ def main(args) -> int:
     if args.json:
         print(json.dumps(result))
     else:
-        for k, v in result.items():      # nested values as JSON, not Python reprs
-            print(f"{k:>28}: {v if isinstance(v, (int, float, str)) else json.dumps(v)}")
+        print_fields(result)
     if args.bench == "batch" and not result["all_equal"]:
         return EXIT_DIFFERENT           # the batched simulator differs from the scalar one
     return 0

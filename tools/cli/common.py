@@ -58,7 +58,9 @@ def _add_live_arg(p: argparse.ArgumentParser) -> None:
                    help="serve the run to Foxglove as it happens (WebSocket, foxglove-sdk): "
                         "open Foxglove, connect to ws://HOST:PORT; /scene (vehicles, topology "
                         "arrows), /vehicle/<id>/shield and /messages, and every message on its "
-                        "key as `export` writes it; HOST defaults to 127.0.0.1, PORT to 8765")
+                        "key as `export` writes it; HOST defaults to 127.0.0.1, PORT to 8765; "
+                        "a client must speak the WebSocket subprotocol foxglove.sdk.v1 (Foxglove "
+                        "does); the first refused client is said once, later ones counted")
 
 
 def _add_keys_args(p: argparse.ArgumentParser, what: str) -> None:

@@ -6,7 +6,7 @@ import json
 
 from v2x_mass.tools.cli.common import _add_awareness_args, _positive
 from v2x_mass.tools.cli.options import _check_insiders, _check_policy, _config
-from v2x_mass.tools.cli.report import _progress
+from v2x_mass.tools.cli.report import _progress, in_words
 from v2x_mass.tools.exits import CliError
 
 
@@ -51,7 +51,7 @@ def main(args) -> int:
         print(f"{sh:>5}: speed {r['mean_speed_mps']:.2f} m/s, merging {r['merge_percent']:.1f} %, "
               f"collisions {r['collisions']}, min headway/tick {r['min_headway_tick_s']:.3f} s, "
               f"min barrier {r['min_barrier_m']:.2f} m, misbehaviour reports "
-              f"{r['misbehaviour_reports']}; counters {json.dumps(r['counters'])}")
+              f"{r['misbehaviour_reports']}; counters: {in_words(r['counters'])}")
     for k, d in doc["paired_b_minus_a"].items():
         se = "" if d["se"] is None else f" ± {d['se']:.3f}"
         print(f"{args.b} - {args.a} {k}: {d['mean']:+.3f}{se} (paired over {len(seeds)} seeds)")

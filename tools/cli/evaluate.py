@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+from v2x_mass.config import promise_offered
 from v2x_mass.tools.cli.common import _add_awareness_args, _add_cluster_arg, _positive, command_group
 from v2x_mass.tools.cli.options import _awareness, _profile
 from v2x_mass.tools.cli.report import _print_table
@@ -90,7 +91,8 @@ def cmd_evaluate(args) -> int:
         raise CliError(str(e)) from None
     doc = {"episodes": [m.to_dict() for m in ms], "summary": summarise(ms),
            "actions": "sampled" if args.sample else "greedy", "actor": str(path), "shield": shield,
-           "faults": faults.text, "sensing_range_m": rng, "profile": profile}
+           "faults": faults.text, "sensing_range_m": rng, "profile": profile,
+           "promise_offered": promise_offered(shield, profile, rng)}
     if args.json:
         print(json.dumps(doc))
     else:

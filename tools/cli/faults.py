@@ -40,7 +40,6 @@ def main(args) -> int:
     from v2x_mass.simulator import controllers
     from v2x_mass.tools import faults
     from v2x_mass.tools import run as rt
-    from v2x_mass import channel
 
     shield, policy = args.shield, args.policy
     if args.controller:
@@ -55,12 +54,12 @@ def main(args) -> int:
     insider_text = args.insider if attacks else ""
     try:
         axes = faults.parse_grid(args.grid)
-        faults.cells_of(axes, profile)
-    except (faults.GridError, channel.FaultSpecError, ValueError) as e:
+        cells = faults.cells_of(axes, profile)
+    except (faults.GridError, ValueError) as e:
         raise CliError(f"bad --grid: {e}") from None
     if attacks:
         from v2x_mass.simulator.runner import EpisodeConfig
-        for traffic in {c["traffic"] for c in faults.cells_of(axes, profile)}:
+        for traffic in {c["traffic"] for c in cells}:
             _check_insiders(EpisodeConfig(traffic=traffic, insider=attacks), args.seed,
                             args.episodes)
     out = Path(args.out)
@@ -75,13 +74,10 @@ def main(args) -> int:
         except cluster.ClusterError as e:
             raise CliError(str(e)) from None
     checks = []
-    for r in rows[: args.distributed]:
-        from v2x_mass.simulator.runner import EpisodeConfig
-        from v2x_mass.observation import PERCEPTION_M
-        config = EpisodeConfig(traffic=r.get("traffic", "dense"), shield=shield,
-                               faults=r["faults"],
-                               sensing_range=float(r.get("sensing", PERCEPTION_M)),
-                               profile=r.get("profile", profile), insider=insider_text)
+    cells = faults.cells_of(axes, profile, insider_text)     # the rows' cells, in order
+    for r, cell in list(zip(rows, cells))[: args.distributed]:
+        import msgspec
+        config = msgspec.structs.replace(cell["config"], shield=shield)
         seeds = [args.seed + k for k in range(args.episodes)]
         doc = rt.local_run(config, policy, seeds, processes=2, secure=False)
         same = [e["digest"] for e in doc["episodes"]] == r["digests"]

@@ -54,7 +54,26 @@ def main(args) -> int:
         return 0
     if args.keys_command == "inspect":
         docs = [security.describe(Path(f)) for f in args.files]
-        print(json.dumps(docs) if args.json else "\n".join(
-            ", ".join(f"{k}={v}" for k, v in d.items()) for d in docs))
+        print(json.dumps(docs) if args.json else "\n".join(_in_words(d) for d in docs))
         return 0
     raise CliError("v2x-mass keys: choose create or inspect")
+
+
+def _in_words(d: dict) -> str:
+    """One line per file of `keys inspect` (the --json document has every field)."""
+    import time
+
+    from v2x_mass import security
+
+    def utc(t: float) -> str:
+        return time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(t))
+    kind = d["type"]
+    if kind in ("certificate", "TLS certificate"):
+        who = (("the world" if d["vehicle"] == security.WORLD else f"vehicle {d['vehicle']}")
+               + f", run {d['run']}") if kind == "certificate" else d["subject"]
+        return (f"{d['file']}: {kind} of {who}, valid {utc(d['not_before'])} to "
+                f"{utc(d['not_after'])} ({'EXPIRED or not yet valid' if d['expired'] else 'valid now'})")
+    if "curve" in d:
+        return (f"{d['file']}: {kind}, curve {d['curve']}"
+                + ("" if d["usable"] else " (not usable: v2x-mass signs with P-256)"))
+    return f"{d['file']}: {kind}" + (f" of {d['user']}" if "user" in d else "")

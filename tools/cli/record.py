@@ -91,9 +91,11 @@ def cmd_replay(args) -> int:
         if args.json:
             print(json.dumps(result))
         else:
+            first = result["first_mismatch"]
             print(("identical" if result["identical"] else "DIFFERENT") +
                   f": {result['messages']} recorded V2V messages, {result['resimulated']} "
-                  f"re-simulated; first mismatch {result['first_mismatch']}")
+                  f"re-simulated" + ("" if first is None else
+                                     f"; first mismatch: {_message_at(first)}"))
         return 0 if result["identical"] else 1
     if not args.listen and not args.connect:
         raise CliError("replay needs --listen ENDPOINT or --connect ENDPOINT (or --verify)")
@@ -117,7 +119,8 @@ def cmd_inspect(args) -> int:
     print("per kind:    " + ", ".join(f"{k} {v}" for k, v in sorted(doc["per_kind"].items())))
     print("per vehicle: " + ", ".join(f"{k} {v}" for k, v in sorted(doc["per_vehicle"].items(),
                                                                    key=lambda kv: int(kv[0]))))
-    print(f"channel:     {doc['channel']}")
+    print("channel:     " + (", ".join(f"{k} {v}" for k, v in doc["channel"].items())
+                             or "no V2V message"))
     ev = doc["events"]
     print(f"events:      fallbacks {ev['fallback_count']}, slack active {ev['slack_count']}, "
           f"headway below 0.5 s {ev['headway_below_tau_count']}, "
@@ -130,9 +133,18 @@ def cmd_diff(args) -> int:
     doc = record.diff(args.a, args.b)
     first = doc["first_divergence"]
     print(json.dumps(doc) if args.json else
-          ("identical" if first is None else f"first divergent message: {first}") +
+          ("identical" if first is None else f"first divergent message: {_message_at(first)}") +
           f"; mean State speed delta {doc['mean_state_speed_delta_mps']:+.3f} m/s")
     return 0 if first is None else 1
+
+
+def _message_at(d: dict) -> str:
+    """Where two message sets first differ (`record.first_divergence`), in words."""
+    sides = [k for k in d if k not in ("episode", "key", "tick", "seq")]
+    there = [s[3:] if s.startswith("in_") else s for s in sides if d[s]]
+    how = ("in both, different bytes" if len(there) == 2 else
+           f"only in {there[0]}" if there else "in neither")
+    return f"episode {d['episode']}, {d['key']}, tick {d['tick']}, seq {d['seq']} ({how})"
 
 
 def cmd_export(args) -> int:

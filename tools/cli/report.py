@@ -12,7 +12,8 @@ from v2x_mass.tools.exits import EXIT_DEGRADED
 
 class _PlainProgress:
     """Progress for a stderr that is not a terminal: a plain line at every tenth of the work
-    (and nothing for work of fewer than 10 steps), with rich's add_task/advance/update calls."""
+    (work of fewer than 10 steps: a line when it starts and at every step), with rich's
+    add_task/advance/update calls."""
 
     def __init__(self, label: str):
         self.label, self.total, self.done, self.shown = label, 0, 0, 0
@@ -25,6 +26,8 @@ class _PlainProgress:
 
     def add_task(self, _description, total: int = 0):
         self.total = total or 0
+        if 0 < self.total < 10:
+            print(f"{self.label}: 0/{self.total} (started)", file=sys.stderr, flush=True)
         return 0
 
     def update(self, _task, completed: int | None = None, total: int | None = None, **_):
@@ -39,7 +42,13 @@ class _PlainProgress:
         self._say()
 
     def _say(self):
-        if self.total < 10:
+        if self.total <= 0:
+            return
+        if self.total < 10:                 # few steps: every one
+            if self.done > self.shown:
+                self.shown = self.done
+                print(f"{self.label}: {self.done}/{self.total} "
+                      f"({self.done * 100 // self.total} %)", file=sys.stderr, flush=True)
             return
         tenth = min(10, self.done * 10 // self.total)
         if tenth > self.shown:
@@ -185,3 +194,33 @@ def _emit(doc: dict, args, title: str) -> None:
               f"{rt['v2v_load']['received_per_vehicle_tick']:.1f} samples received, "
               f"{rt['v2v_load']['verified_per_vehicle_tick']:.1f} signatures checked")
         print(runtime_problems(rt))
+
+
+def in_words(value) -> str:
+    """A value of a --json document as a person reads it: numbers to 4 significant digits (whole
+    numbers from 10,000),
+    yes/no, "-" for none, mappings as "key value, ...", long lists cut after 8 items."""
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.0f}" if 1e4 <= abs(value) < 1e15 else f"{value:.4g}"
+    if isinstance(value, dict):
+        return ", ".join(f"{k} ({in_words(v)})" if isinstance(v, (dict, list)) and v
+                         else f"{k} {in_words(v)}" for k, v in value.items()) or "none"
+    if isinstance(value, (list, tuple)):
+        shown = ", ".join(in_words(v) for v in value[:8])
+        return shown + (f", ... ({len(value)} in all)" if len(value) > 8 else "") or "none"
+    return str(value)
+
+
+def print_fields(doc: dict, width: int = 28) -> None:
+    """A --json document's fields one per line (a nested mapping: its fields indented)."""
+    for k, v in doc.items():
+        if isinstance(v, dict) and v and any(isinstance(x, (dict, list)) for x in v.values()):
+            print(f"{k:>{width}}:")
+            for k2, v2 in v.items():
+                print(f"{'':>{width}}  {k2}: {in_words(v2)}")
+        else:
+            print(f"{k:>{width}}: {in_words(v)}")

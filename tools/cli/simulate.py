@@ -63,7 +63,7 @@ def main(args) -> int:
         write_video(args.video, frames)
         renderer.close()
     doc = {"episodes": [e.to_dict() for e in episodes], "summary": summarise(episodes),
-           "profile": config.profile, "promise_offered": promise_offered(config),
+           "profile": config.profile, "promise_offered": config.promise_offered,
            "files": [args.video] if args.video else []}
     if args.json:
         print(json.dumps(doc))
@@ -102,16 +102,10 @@ def _check_video(path: str | None) -> None:
         raise CliError(f"--video {path}: no folder {p.parent}")
 
 
-def promise_offered(config) -> bool:
-    """The promise holds for the provable profile's shields with sensing on."""
-    return (config.shield in ("hss", "mass") and config.profile == "provable"
-            and config.sensing_range > 0)
-
-
 def _simulate_exit(s: dict, config) -> int:
     """0; EXIT_PROMISE_BROKEN when an offered promise broke; EXIT_DEGRADED when a CAV found
     misbehaviour (an insider's lie): each said on stderr."""
-    if promise_offered(config) and s.get("episodes") and (
+    if config.promise_offered and s.get("episodes") and (
             s["collisions"] or s["min_headway_tick_s"] < 0.5 or s["unexplained_violations"]):
         print(f"v2x-mass: promise broken: {s['collisions']} collisions, min headway/tick "
               f"{s['min_headway_tick_s']:.3f} s, {s['unexplained_violations']} unexplained "
