@@ -59,7 +59,7 @@ def headway_distances(world) -> np.ndarray:
     return gaps_ahead_m(world.x, world.y, world.lane, np.arange(world.n), None)
 
 
-def _neighbours(world, i: int) -> list[int]:
+def neighbours(world, i: int) -> list[int]:
     """i and the CAVs directly ahead/behind on its own path and on its side path."""
     x, lane = world.x, world.lane
     zone, li = divmod(int(lane[i]), roadmap.LANES_PER_ZONE)
@@ -87,4 +87,4 @@ def regional_rewards(world, weights: RewardWeights) -> dict[int, float]:
     d = headway_distances(world)
     local = {i: local_reward(weights, float(world.speed[i]), float(world.x[i]), int(world.lane[i]),
                              float(d[i]), bool(world.crashed[i])) for i in world.cav_ids}
-    return {i: float(np.mean([local[j] for j in _neighbours(world, i)])) for i in world.cav_ids}
+    return {i: float(np.mean([local[j] for j in neighbours(world, i)])) for i in world.cav_ids}

@@ -53,8 +53,10 @@ class Episode:
     """One episode, advanced one decision (3 ticks) at a time."""
 
     def __init__(self, seed: int, config: EpisodeConfig, world: World | None = None,
-                 invariants: bool = True):
-        """`invariants=False` skips the per-tick barrier invariants (training rollouts)."""
+                 invariants: bool = True, cores: bool = True):
+        """`invariants=False` skips the per-tick barrier invariants (training rollouts);
+        `cores=False` builds no vehicle cores (the world process: its CAVs' cores run in the
+        agent processes; it drives the episode by `begin_tick`/`end_tick` only)."""
         if config.shield not in SHIELDS:
             raise ConfigError(f"unknown shield {config.shield!r}; choose one of {', '.join(SHIELDS)}")
         self.profile = config.profile.name
@@ -70,14 +72,16 @@ class Episode:
         self.cores = {i: VehicleCore(i, core_shield, compute_s=spec.compute,
                                      inbox=chan.Inbox(self.channel, i, DT_S),
                                      profile=config.profile)
-                      for i in self.world.cav_ids}
+                      for i in (self.world.cav_ids if cores else ())}
         self.liars = {}
         for a in config.insider:
-            if a.vehicle not in self.cores:
+            if a.vehicle not in self.world.cav_ids:
                 raise ConfigError(f"--insider: vehicle {a.vehicle} is no CAV of this episode "
                                   f"(its CAVs: {', '.join(map(str, self.world.cav_ids))})")
-            self.liars[a.vehicle] = ins.Liar(a, seed)
-        self.metrics = MetricsRecorder(self.world, invariants, exclude=self.liars)
+            if cores:
+                self.liars[a.vehicle] = ins.Liar(a, seed)
+        self.metrics = MetricsRecorder(self.world, invariants,
+                                       exclude={a.vehicle for a in config.insider})
         self.supervisor = None
         if config.shield == "cs":
             from .supervisor import PrioritySupervisor

@@ -24,10 +24,11 @@ from v2x_mass import control, roadmap
 from v2x_mass.dynamics import DT_S, LENGTH_M, WIDTH_M, bicycle_step
 from v2x_mass.geometry import rectangles_overlap
 
-from .rewards import _neighbours, headway_distances
+from v2x_mass.shield import TAU_S
+
+from .rewards import headway_distances, neighbours
 
 HORIZON_TICKS = 24
-TAU_S = 0.5
 
 
 def _rollout(x, y, h, v, targets: control.Targets, ticks: int) -> list[tuple]:
@@ -84,7 +85,7 @@ class PrioritySupervisor:
                             float(world.speed[j]), targets_of(j, action), HORIZON_TICKS)
 
         for i in sorted(world.cav_ids, key=lambda k: prio[k]):
-            neigh = [j for j in _neighbours(world, i) if j != i]
+            neigh = [j for j in neighbours(world, i) if j != i]
             for j in neigh + [i]:
                 if j not in predicted:
                     predicted[j] = predict(j)

@@ -33,6 +33,7 @@ from v2x_mass import keyspace
 from v2x_mass import messages as m
 from v2x_mass.dynamics import A_MIN_MPS2, DT_S
 from v2x_mass.mailbox import Mailbox
+from v2x_mass.world_link import DROP, WorldLinkIntake
 
 from .invariants import reported_exception
 from .runner import Episode, EpisodeConfig, radio_reach
@@ -82,6 +83,10 @@ def dead_vehicle_command(world, i: int) -> tuple[float, float]:
                                                 float(world.heading[i]), float(world.speed[i]))
 
 
+def _signed_by_its_sender(holder: int, msg) -> str | None:
+    return None if holder == msg.sender else "sender-not-certified"
+
+
 class WorldServer:
     def __init__(self, bus, run: str, config: EpisodeConfig, policy: str, timeout_s: float = 10.0,
                  realtime: bool = False, access=None, keys=None):
@@ -106,6 +111,7 @@ class WorldServer:
         self.policy = policy
         self.timeout_s = timeout_s
         self.mail = Mailbox(run)
+        self._intake = WorldLinkIntake(self.verifier, self.mail.reject)
         self.gone = _Gone(self)
         self.commands: dict[tuple[int, int], m.Command] = {}    # (tick, vehicle) -> command
         self.ready: set[tuple[int, int]] = set()
@@ -148,48 +154,12 @@ class WorldServer:
 
     def _on_world(self, key: str, payload: bytes) -> None:
         """An agent's ready, command batch or report: the cheap checks on its content first,
-        then (signed runs) its certificate and signature."""
-        env = None
-        if self.verifier is not None:
-            from v2x_mass.security import RejectedMessage
-            try:
-                env = self.verifier.envelope(payload)
-            except RejectedMessage as e:
-                return self.mail.reject(e.reason, key)
-            payload = env.payload
-        try:
-            msg = m.decode_world(payload)
-        except m.MessageError as e:
-            return self.mail.reject(e.reason, key)
+        then (signed runs) its certificate and signature (`world_link`)."""
         sender = keyspace.last_chunk(key)
-        if getattr(msg, "sender", None) is None or str(msg.sender) != sender:
-            return self.mail.reject("sender-mismatch", key)
-        hosted = None if self.access is None else self.access.hosts(msg.sender)
-        if isinstance(msg, m.CommandBatch):
-            if hosted is not None and any(c.sender not in hosted for c in msg.commands):
-                return self.mail.reject("not-hosted", key)    # speaks for another's vehicle
-            if msg.episode != self.index:      # late, of an episode that is over
-                return
-            now = self.current.world.tick if self.current is not None else 0
-            if msg.tick > now + 1:        # no agent is ahead of the world's sensing
-                return self.mail.reject("tick-ahead", key)
-            if msg.tick < now:            # late: its tick has been integrated
-                return
-        elif isinstance(msg, m.Report):
-            if hosted is not None and not set(msg.vehicles) <= set(hosted):
-                return self.mail.reject("not-hosted", key)
-            if not self.index - 1 <= msg.episode <= self.index:    # bounded: this run's last two
-                return self.mail.reject("report-episode", key)
-            if any(r.sender == msg.sender for r in self.reports.get(msg.episode, [])):
-                return self.mail.reject("duplicate-report", key)
-        if env is not None:
-            from v2x_mass.security import RejectedMessage
-            try:
-                certified = self.verifier.check(env)
-            except RejectedMessage as e:
-                return self.mail.reject(e.reason, key)
-            if certified != msg.sender:
-                return self.mail.reject("sender-not-certified", key)
+        msg = self._intake.accept(key, payload, lambda msg: self._agent_content(sender, msg),
+                                  _signed_by_its_sender)
+        if msg is None:
+            return
         if isinstance(msg, m.CommandBatch):
             for c in msg.commands:
                 self.commands[(c.tick, c.sender)] = c
@@ -200,6 +170,30 @@ class WorldServer:
         elif isinstance(msg, m.Report):
             self.reports.setdefault(msg.episode, []).append(msg)
         self.mail.notify()
+
+    def _agent_content(self, sender: str, msg) -> str | None:
+        """The cheap checks of an agent's message (`world_link.ContentCheck`)."""
+        if getattr(msg, "sender", None) is None or str(msg.sender) != sender:
+            return "sender-mismatch"
+        hosted = None if self.access is None else self.access.hosts(msg.sender)
+        if isinstance(msg, m.CommandBatch):
+            if hosted is not None and any(c.sender not in hosted for c in msg.commands):
+                return "not-hosted"            # speaks for another's vehicle
+            if msg.episode != self.index:      # late, of an episode that is over
+                return DROP
+            now = self.current.world.tick if self.current is not None else 0
+            if msg.tick > now + 1:        # no agent is ahead of the world's sensing
+                return "tick-ahead"
+            if msg.tick < now:            # late: its tick has been integrated
+                return DROP
+        elif isinstance(msg, m.Report):
+            if hosted is not None and not set(msg.vehicles) <= set(hosted):
+                return "not-hosted"
+            if not self.index - 1 <= msg.episode <= self.index:    # bounded: this run's last two
+                return "report-episode"
+            if any(r.sender == msg.sender for r in self.reports.get(msg.episode, [])):
+                return "duplicate-report"
+        return None
 
     def _on_broadcast(self, key: str, payload: bytes) -> None:
         """A CAV's State or bundle as its neighbours receive it: kept for the observer (the
@@ -233,7 +227,7 @@ class WorldServer:
         self.bus.publish(keyspace.control(self.run), self._signed(m.encode(msg)))
 
     async def episode(self, index: int, seed: int):
-        ep = self.current = Episode(seed, self.config)
+        ep = self.current = Episode(seed, self.config, cores=False)
         self.index = index
         self.gone.this_episode.clear()
         w = ep.world

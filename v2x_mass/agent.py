@@ -123,7 +123,7 @@ class AgentProcess:
         """Run episodes until the world says Shutdown (or goes quiet for long)."""
         seen = 0
         while True:
-            ok = await self.mail.wait(lambda: len(self.mail.world.get(("controls",), [])) > seen
+            ok = await self.mail.wait(lambda: len(self.mail.controls) > seen
                                       or self.mail.world_lost, timeout=max(self.timeout_s, 60.0))
             if self.mail.world_lost:
                 raise WorldLost(f"lost the world of run {self.run!r} (its process or the "
@@ -132,7 +132,7 @@ class AgentProcess:
             if not ok:
                 log.error("no word from the world for %.0f s; exiting", max(self.timeout_s, 60.0))
                 return
-            msg = self.mail.world[("controls",)][seen]
+            msg = self.mail.controls[seen]
             seen += 1
             if isinstance(msg, m.Shutdown):
                 return
@@ -308,12 +308,12 @@ class AgentProcess:
             m.Ready(sender=vid, episode=start.episode, process=self.vehicles[0]))))
         tick = 0
         while True:
-            got = await mail.wait(lambda: ("sense", vid, tick) in mail.world or mail.world_lost
+            got = await mail.wait(lambda: (vid, tick) in mail.senses or mail.world_lost
                                   or mail.episode != start.episode
-                                  or isinstance(mail.world.get(("control",)), (m.EpisodeEnd, m.Shutdown)),
+                                  or isinstance(mail.control, (m.EpisodeEnd, m.Shutdown)),
                                   timeout=to * 3)
             # a newer episode began (this process fell behind, e.g. paused): this one is over
-            sense = (mail.world.get(("sense", vid, tick)) if mail.episode == start.episode
+            sense = (mail.senses.get((vid, tick)) if mail.episode == start.episode
                      else None)
             if sense is None:
                 if not got:

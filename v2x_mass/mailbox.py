@@ -18,6 +18,7 @@ from . import messages as m
 from .dynamics import TICKS_PER_EPISODE
 from .security import TICK_WINDOW, WORLD, RejectedMessage
 from .vehicle import DEFERRED_STATES
+from .world_link import WorldLinkIntake
 
 log = logging.getLogger("v2x_mass.mailbox")
 
@@ -25,6 +26,10 @@ log = logging.getLogger("v2x_mass.mailbox")
 WORLD_GRACE_S = 5.0     # the world's liveliness token gone this long: the world is lost
 MAX_HELD = 4            # unverified messages held per (kind, sender, tick); more are verified
 STATE_KEEP_TICKS = 2 * DEFERRED_STATES   # States kept this long for a core that needs them later
+
+
+def _signed_by_the_world(holder: int, _msg) -> str | None:
+    return None if holder == WORLD else "not-the-world"
 
 
 def _expire(fut: asyncio.Future) -> None:
@@ -48,7 +53,11 @@ class Mailbox:
         self.tick = 0            # newest tick the world has sensed for us
         self.v2v: dict[tuple[str, int, int], object] = {}   # (kind, sender, tick) -> msg
         self.received_at: dict[tuple[str, int, int], float] = {}   # wall time of receipt
-        self.world: dict[tuple, object] = {}
+        # from the world: this process's vehicles' sensing by (vehicle, tick), and episode
+        # control (EpisodeStart, EpisodeEnd, Shutdown) in order of arrival, the last one first
+        self.senses: dict[tuple[int, int], m.Sensed] = {}
+        self.controls: list = []
+        self.control = None
         self.dead: set[int] = set()
         self.rejected: Counter = Counter()
         self.verified = 0        # signatures checked (V2V and world), for the load figures
@@ -63,8 +72,12 @@ class Mailbox:
         # an episode start's problem in words, or None (the agents' check: shield, faults,
         # profile, policy); a start with a problem is rejected, not obeyed
         self.start_problem = None
+        self._intake = WorldLinkIntake(verifier, self.reject, self._count_verified)
         self.world_seen = False   # the world's liveliness token was seen ...
         self._world_gone_since = None   # ... and went away then (monotonic s)
+
+    def _count_verified(self) -> None:
+        self.verified += 1
 
     def reject(self, reason: str, detail: str = "") -> None:
         self.rejected[reason] += 1
@@ -186,32 +199,13 @@ class Mailbox:
     def on_world(self, key: str, payload: bytes) -> None:
         """Sensing and episode control; in a signed run only what the world's certificate
         signed, checked after the cheap checks on the content (`_stale_world`)."""
-        env = None
-        if self.verifier is not None:
-            try:
-                env = self.verifier.envelope(payload)
-            except RejectedMessage as e:
-                return self.reject(e.reason, key)
-            payload = env.payload
-        try:
-            msg = m.decode_world(payload)
-        except m.MessageError as e:
-            return self.reject(e.reason, key)
-        reason = self._stale_world(msg)
-        if reason is not None:
-            return self.reject(reason, key)
-        if env is not None:
-            self.verified += 1
-            try:
-                holder = self.verifier.check(env)
-            except RejectedMessage as e:
-                return self.reject(e.reason, key)
-            if holder != WORLD:
-                return self.reject("not-the-world", key)
+        msg = self._intake.accept(key, payload, self._stale_world, _signed_by_the_world)
+        if msg is None:
+            return
         if isinstance(msg, m.SenseBatch):
             self.tick = msg.tick
             for sense in m.senses_of(msg, self.local):
-                self.world[("sense", sense.vehicle, sense.tick)] = sense
+                self.senses[(sense.vehicle, sense.tick)] = sense
         elif isinstance(msg, (m.EpisodeStart, m.EpisodeEnd, m.Shutdown)):
             problem = (self.start_problem(msg) if isinstance(msg, m.EpisodeStart)
                        and self.start_problem is not None else None)
@@ -225,9 +219,9 @@ class Mailbox:
                 self._by_key.clear()
                 self._held.clear()
                 self._wanted.clear()
-                self.world = {k: v for k, v in self.world.items() if k[0] != "sense"}
-            self.world[("control",)] = msg
-            self.world.setdefault(("controls",), []).append(msg)
+                self.senses.clear()
+            self.control = msg
+            self.controls.append(msg)
         self.notify()
 
     def _stale_world(self, msg) -> str | None:
@@ -360,4 +354,4 @@ class Mailbox:
         self._by_key = {k: v for k, v in self._by_key.items() if k[2] >= tick - 1}
         self._held = {k: v for k, v in self._held.items() if keep(k)}
         self._wanted = {k for k in self._wanted if k[2] >= tick - 1}
-        self.world = {k: v for k, v in self.world.items() if k[0] != "sense" or k[2] >= tick}
+        self.senses = {k: v for k, v in self.senses.items() if k[1] >= tick}
