@@ -87,7 +87,7 @@ class Scenario:
         except (ValueError, TypeError) as e:
             raise FalsifyError(f"not a scenario: {e}") from None
         parse_faults(sc.faults)
-        if sc.insider and (len(sc.insider) != 2 or sc.insider[1] not in insider.ATTACKS):
+        if sc.insider and (len(sc.insider) != 2 or sc.insider[1] not in insider.IN_PROCESS):
             raise FalsifyError(f"not a scenario: insider {sc.insider!r} is not [rank, attack]")
         return sc
 
@@ -113,7 +113,7 @@ def decode(x, shield: str, traffic: str = "dense", ticks: int = TICKS_PER_EPISOD
     sensing = 0.0 if next(it) < 0.25 else PERCEPTION_M
     if sensing == 0.0:
         faults = ""
-    attacks = list(insider.ATTACKS)
+    attacks = list(insider.IN_PROCESS)
     a, rank = pick(2 * len(attacks)), pick(MAX_CAVS)
     liar = [rank, attacks[a]] if a < len(attacks) and sensing > 0.0 else []
     return Scenario(shield, traffic, seed, pseed, ticks, faults, brakes, lanes, sensing, liar)

@@ -78,6 +78,9 @@ class Episode:
             if a.vehicle not in self.world.cav_ids:
                 raise ConfigError(f"--insider: vehicle {a.vehicle} is no CAV of this episode "
                                   f"(its CAVs: {', '.join(map(str, self.world.cav_ids))})")
+            if cores and a.name in ins.TRANSPORT:
+                raise ConfigError(f"--insider {a}: a transport attack needs a wire: use "
+                                  f"`v2x-mass run` (the in-process runner has none)")
             if cores:
                 self.liars[a.vehicle] = ins.Liar(a, seed)
         self.metrics = MetricsRecorder(self.world, invariants,

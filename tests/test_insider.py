@@ -8,6 +8,7 @@ import json
 import subprocess
 import sys
 
+import msgspec
 import pytest
 
 from v2x_mass.simulator.runner import EpisodeConfig, run_episode
@@ -160,7 +161,9 @@ def test_a_fault_sweep_with_an_insider_keeps_it_in_every_cell_and_its_key(tmp_pa
 
 @pytest.mark.parametrize("spec,says", [("3", "expected V:ATTACK"), ("3:lie", "unknown insider"),
                                        ("99:next-speed", "no CAV"),
-                                       ("3:announce-accel=2", "takes no argument")])
+                                       ("3:announce-accel=2", "takes no argument"),
+                                       ("3:flood=2.5", "whole number"),
+                                       ("3:flood", "needs a wire")])
 def test_a_bad_insider_spec_is_one_line_and_exit_2(spec, says):
     p = _cli("simulate", "--episodes", "1", "--insider", spec)
     assert p.returncode == 2 and says in p.stderr and len(p.stderr.strip().splitlines()) == 1
@@ -222,3 +225,37 @@ def test_a_lying_agent_process_is_seen_by_the_world_and_its_neighbours(tmp_path)
         [e["digest"] for e in doc["episodes"]]
     v = _cli("replay", str(rec), "--verify", "--json")
     assert v.returncode == 0 and json.loads(v.stdout)["identical"] is True, v.stdout
+
+
+def test_transport_attacks_put_honest_messages_on_the_wire_as_the_attacker_would():
+    """`Liar.wire`: what the liar's agent process publishes for each outgoing message (the
+    mailbox and the access rules, tested live below, are what must stop it)."""
+    state = State(sender=3, tick=7, seq=1, send_time=0.7, x=120.0, y=4.0, heading=0.0,
+                  speed=25.0, course=0.0, lane=1, hl_action=1, target_lane=1, speed_cap=30.0)
+    flood = insider.Liar(insider.parse("3:flood=4")[0], 0).wire("state", state, 7)
+    assert flood == [(state, 120.0)] * 4
+    wrong = insider.Liar(insider.parse("3:wrong-cell")[0], 0).wire("state", state, 7)
+    assert wrong == [(state, 370.0)]
+    ghosts = insider.Liar(insider.parse("3:sybil=77")[0], 0).wire("state", state, 7)
+    assert [m.sender for m, _ in ghosts] == [3, 77]
+    assert ghosts[1][0].x == ghosts[1][1] == 120.0 + insider.GHOST_AHEAD_M
+    late = insider.Liar(insider.parse("3:delayed=2")[0], 0)
+    out = [late.wire("state", msgspec.structs.replace(state, tick=t), t) for t in range(7, 11)]
+    assert [[m.tick for m, _ in o] for o in out] == [[], [], [7], [8]]   # 2 ticks late, own tick
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("attack,reason", [("wrong-cell", "cell-mismatch"), ("flood", "flood")])
+def test_a_transport_attack_by_a_live_agent_process_is_refused_and_stalls_nothing(attack,
+                                                                                   reason):
+    """The liar's agent process publishes its messages on a road cell 250 m ahead (the run
+    stalled before: not done after 3 min 45 s) or 20 times each: the receivers' mailboxes
+    refuse them by reason, no vehicle-tick goes without a command (a sender that timed out is
+    not waited for again), the honest CAVs keep the promise, and the run exits 3 naming it."""
+    p = _cli("run", "--seed", "0", "--policy", "random", "--insider", f"3:{attack}", "--json")
+    assert p.returncode == 3, p.stderr
+    doc = json.loads(p.stdout)
+    s, rt = doc["summary"], doc["runtime"]
+    assert s["collisions"] == 0 and s["min_headway_tick_s"] >= 0.5 and s["min_barrier_m"] >= 0
+    assert rt["rejected"].get(reason, 0) > 0 and rt["dead_vehicle_ticks"] == 0
+    assert f"{reason} " in p.stderr and "rejected messages" in p.stderr

@@ -1,6 +1,6 @@
 """`v2x-mass bench misbehaviour`: every insider attack against the promise and the detectors.
 
-For each attack of `v2x_mass.insider.ATTACKS` x seeds x three liar positions (the first, middle
+For each attack of `v2x_mass.insider.IN_PROCESS` x seeds x three liar positions (the first, middle
 and second-to-last CAV of the scene, by id) x awareness (sensing on, V2V-only), one in-process
 MASS episode (provable profile, random policy, perfect channel): whether a report named the
 liar (detection), the first tick of a report, collisions, the honest CAVs' smallest headway per
@@ -68,7 +68,7 @@ def bench_misbehaviour(seeds: list[int], honest: int, workers: int = 2, progress
     """The table (per attack and awareness) and the false positives over `honest` episodes."""
     from v2x_mass import insider
 
-    jobs = [(a, s, liar, sensing) for sensing in (180.0, 0.0) for a in insider.ATTACKS
+    jobs = [(a, s, liar, sensing) for sensing in (180.0, 0.0) for a in insider.IN_PROCESS
             for s in seeds for liar in _liars(s)]
     hjobs = [(4000 + k, ("mass", "hss")[k % 2], "provable") for k in range(honest)]
     rows, fps = [], []
@@ -83,7 +83,7 @@ def bench_misbehaviour(seeds: list[int], honest: int, workers: int = 2, progress
                 progress(len(rows) + len(fps), len(jobs) + len(hjobs))
     table = []
     for sensing in (180.0, 0.0):
-        for a in insider.ATTACKS:
+        for a in insider.IN_PROCESS:
             rs = [r for r in rows if r["attack"] == a and r["sensing_m"] == sensing]
             ticks = [r["first_report_tick"] for r in rs if r["first_report_tick"] is not None]
             barriers = [r["min_barrier_m"] for r in rs if r["min_barrier_m"] is not None]
@@ -100,3 +100,47 @@ def bench_misbehaviour(seeds: list[int], honest: int, workers: int = 2, progress
             "table": table,
             "false_positives": {"episodes": len(fps), "faults": FALSE_POSITIVE_FAULTS,
                                 "reports": sum(r["reports"] for r in fps)}}
+
+
+def bench_distributed(seed: int = 0, liar: int = 3, processes: int = 10, progress=None,
+                      attacks=None) -> dict:
+    """Every attack (`v2x_mass.insider.ATTACKS`, transport ones included) as the only insider
+    of a live distributed run (`tools.run.local_run`: the world here, one agent process per
+    CAV over a loopback router, signed and access-controlled; the liar the real agent process
+    of vehicle `liar`, with its keys): per attack its exit code as `run` gives it, why it was
+    degraded, the honest CAVs' promise figures, and what exposed the liar (misbehaviour
+    reports by reason, rejected messages by reason). Then the same seed honest, for its
+    digest: an attack refused before anyone used it leaves the run's digest equal to it."""
+    import msgspec
+
+    from v2x_mass import insider
+    from v2x_mass.config import EpisodeConfig
+    from v2x_mass.tools import run as rt
+    from v2x_mass.tools.exits import EXIT_DEGRADED
+    from v2x_mass.tools.run import STALE_REASONS, degradations
+
+    base = EpisodeConfig(shield="mass")
+    names = list(insider.ATTACKS) if attacks is None else list(attacks)
+    honest = rt.local_run(base, "best", [seed], processes)
+    rows = []
+    for k, a in enumerate(names):
+        config = msgspec.structs.replace(base, insider=f"{liar}:{a}")
+        doc = rt.local_run(config, "best", [seed], processes)
+        rtm = doc["runtime"]
+        problems = degradations(rtm)
+        s, e = doc["summary"], doc["episodes"][0]
+        rows.append({
+            "attack": a, "exit": EXIT_DEGRADED if problems else 0, "degraded": problems,
+            "collisions": s["collisions"], "min_headway_tick_s": s["min_headway_tick_s"],
+            "min_barrier_m": s["min_barrier_m"], "misbehaviour": rtm.get("misbehaviour", {}),
+            "rejected": {r: n for r, n in rtm.get("rejected", {}).items()},
+            "stale_rejected": sum(n for r, n in rtm.get("rejected", {}).items()
+                                  if r in STALE_REASONS),
+            "transport_faults": rtm.get("transport_faults", 0),
+            "digest_equals_honest": e["digest"] == honest["episodes"][0]["digest"],
+            "wall_s": rtm["wall_s"]})
+        if progress is not None:
+            progress(k + 1, len(names))
+    return {"seed": seed, "liar": liar, "processes": processes, "policy": "best",
+            "shield": "mass", "profile": "provable", "security": "ecdsa-p256, access control",
+            "honest_digest": honest["episodes"][0]["digest"], "attacks": rows}

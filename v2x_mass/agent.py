@@ -68,6 +68,13 @@ def episode_config(start: m.EpisodeStart) -> config.EpisodeConfig:
     return config.from_builtins(start.config)
 
 
+# lockstep: a V2V message is waited for at most this share of the run's timeout, the world's
+# wait for commands, so a silent or misrouted sender (an insider's `wrong-cell`, `delayed`)
+# costs its receivers one wait in an episode (it is then not waited for again), never their
+# commands
+V2V_WAIT_SHARE = 0.5
+
+
 class WorldLost(ConnectionError):
     """The world's liveliness token went away: the world process or the router is gone."""
 
@@ -101,6 +108,7 @@ class AgentProcess:
         self._misbehaviour: list = []     # this episode's MisbehaviourReports (its vehicles')
         self._silent: set[int] = set()    # senders whose messages timed out this episode
         self._outbox: dict[int, list[m.Command]] = {}     # tick -> resolved commands
+        self._wire_liars: dict[int, insider.Liar] = {}    # own insiders with a transport attack
         self._cells: dict[object, list] = {}      # road cell ("*": all) -> its subscribers
         self._radio: float | None = None          # this episode's radio range [m]
         self._at: dict[int, float] = {}           # own vehicle -> its x [m] at its last tick
@@ -225,9 +233,20 @@ class AgentProcess:
     def _publish_v2v(self, kind: str, msg) -> None:
         """Straight into our own mailbox (co-hosted vehicles share a process: no encoding, no
         network hop), and onto the bus (signed when the run is authenticated) only when a
-        subscriber in another process matches: nobody else, nothing to encode or sign."""
-        self.mail.store(msg)
-        cell = keyspace.cell_of(msg.x)
+        subscriber in another process matches: nobody else, nothing to encode or sign. An
+        insider's transport attack decides what goes on the wire (`insider.Liar.wire`)."""
+        liar = self._wire_liars.get(msg.sender)
+        if liar is None:
+            return self._put(kind, msg, msg.x)
+        for wmsg, key_x in liar.wire(kind, msg, msg.tick):
+            self._put(kind, wmsg, key_x, msg.sender)
+
+    def _put(self, kind: str, msg, key_x: float, signer: int | None = None) -> None:
+        """Publish `msg` on the key of the road cell of `key_x` [m], signed by `signer`
+        (default: its sender; a Sybil ghost's is signed by its liar)."""
+        if msg.sender in self.mail.local:
+            self.mail.store(msg)
+        cell = keyspace.cell_of(key_x)
         key = self._keys.get((msg.sender, kind, cell))
         if key is None:           # a new cell: its matching status may not be known yet
             key = self._keys[(msg.sender, kind, cell)] = keyspace.v2v(self.run, msg.sender, kind,
@@ -236,7 +255,8 @@ class AgentProcess:
             return
         payload = m.encode(msg)
         if self.signers:
-            payload = self.signers[msg.sender].wrap(self.mail.episode, payload)
+            payload = self.signers[msg.sender if signer is None else signer].wrap(
+                self.mail.episode, payload)
         self.bus.publish(key, payload)
 
     def _send_command(self, command: m.Command, sense: m.Sense) -> None:
@@ -303,6 +323,10 @@ class AgentProcess:
         policy.reset(start.seed, vid)
         liar = next((insider.Liar(a, start.seed) for a in cfg.insider if a.vehicle == vid),
                     None)
+        if liar is not None and liar.attack.name in insider.TRANSPORT:
+            self._wire_liars[vid] = liar
+        else:
+            self._wire_liars.pop(vid, None)
         mail, run, to = self.mail, self.run, self.timeout_s
         self.bus.publish(keyspace.world(run, "ready", vid), self._signed(vid, m.encode(
             m.Ready(sender=vid, episode=start.episode, process=self.vehicles[0]))))
@@ -364,7 +388,7 @@ class AgentProcess:
                 q.append((tick, sense.deadline_unix, sense.tick_start_unix))
         # every State in reach must have come (its sender's subscriptions went out before it:
         # no bundle of ours can then pass them by), the needed ones verified
-        wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
+        wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to * V2V_WAIT_SHARE
         if not await mail.wait_messages([("state", j, tick) for j in others], wait_s,
                                         verify=[("state", j, tick) for j in wanted]) \
                 and not realtime:
@@ -408,7 +432,7 @@ class AgentProcess:
             load["parents_not_listened"] += len(unheard)
             log.error("vehicle %d, tick %d: parents %s were not candidates; taken as missing",
                       vid, tick, unheard)
-        wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to
+        wait_s = max(0.0, sense.deadline_unix - time.time()) if realtime else to * V2V_WAIT_SHARE
         if parents and not await mail.wait_messages(
                 [(kind, p, tick) for p in parents if p in live and p not in silent
                  and p not in unheard for kind in m.PARENT_KINDS], wait_s) and not realtime:

@@ -23,8 +23,21 @@ Grammar (`--insider`): `V:ATTACK[=ARG][;V:ATTACK[=ARG]...]`, V a CAV id; one att
 | `speed-cap[=MPS]` | State yield commitment MPS (0) |
 | `gparam[=G]` | GParam g = G (1.0) |
 
-Transport-level misbehaviour (Sybil, floods, replayed wire messages, wrong cell keys) is refused
-below the vehicle core (`mailbox`, `security`, `access`) and tested there.
+Transport attacks: how the liar's agent process puts its (honest) messages on the wire. They
+exist only where there is a wire: `run` (and `world`/`spawn`); the in-process runner refuses
+them in one line (`IN_PROCESS` lists the others).
+
+| attack | what the liar's agent process publishes (ARG, default) |
+|---|---|
+| `delayed[=K]` | every V2V message K ticks late, with its own tick and sequence number (5) |
+| `sybil[=ID]` | beside each State, a ghost's: sender ID, 10 m ahead, signed with its own key (1000) |
+| `flood[=N]` | every V2V message N times (20) |
+| `wrong-cell[=M]` | every V2V message on the key of the road cell M metres ahead of its position (250) |
+
+What stops them is below the vehicle core: the router's access rules (a ghost's key is not the
+agent's to publish on), signatures (`sender-not-certified`), the mailbox's cheap checks
+(`cell-mismatch`, `stale-seq`, `flood`: more than `mailbox.MAX_COPIES` copies of one message),
+and the agents' rule that a sender whose message timed out is not waited for again that episode.
 """
 
 from __future__ import annotations
@@ -48,7 +61,13 @@ ATTACKS = {
     "eventual-stop": (60.0, "state"), "data-replay": (15.0, "state"),
     "next-speed": (100.0, "inputs"), "announce-accel": (None, "inputs"),
     "speed-cap": (0.0, "state"), "gparam": (1.0, "inputs"),
+    "delayed": (5.0, "transport"), "sybil": (1000.0, "transport"),
+    "flood": (20.0, "transport"), "wrong-cell": (250.0, "transport"),
 }
+TRANSPORT = tuple(a for a, (_, what) in ATTACKS.items() if what == "transport")
+IN_PROCESS = tuple(a for a in ATTACKS if a not in TRANSPORT)   # (falsify's search: this order)
+COUNTED = {"delayed": 60, "flood": 1000, "sybil": 1_000_000}   # whole-number args: their top
+GHOST_AHEAD_M = 10.0         # a Sybil ghost's claimed position ahead of the liar [m]
 _SPEC = re.compile(r"^\s*(\d+)\s*:\s*([a-z-]+)\s*(?:=\s*([-+0-9.eE]+))?\s*$")
 SPEED_MAX_MPS = 100.0        # the schema's `Speed` bound
 POS_MAX_M = 1e6              # the schema's `Metres` bound
@@ -72,6 +91,10 @@ class Attack(msgspec.Struct, frozen=True, array_like=True):
             raise ValueError(f"argument of insider attack {self.name!r} must be finite")
         if self.arg is not None and ATTACKS[self.name][0] is None:
             raise ValueError(f"insider attack {self.name!r} takes no argument")
+        top = COUNTED.get(self.name)
+        if top is not None and not (self.arg == int(self.arg) and 1 <= self.arg <= top):
+            raise ValueError(f"insider attack {self.name!r} takes a whole number from 1 to "
+                             f"{top}")
 
     def __str__(self) -> str:
         return f"{self.vehicle}:{self.name}" + ("" if self.arg is None or math.isnan(self.arg)
@@ -103,7 +126,10 @@ def parse(text: str) -> tuple[Attack, ...]:
                 raise InsiderError(f"argument of insider attack {name!r} must be finite")
         if vid in out:
             raise InsiderError(f"vehicle {vid} has two insider attacks")
-        out[vid] = Attack(vid, name, None if value is None or math.isnan(value) else value)
+        try:
+            out[vid] = Attack(vid, name, None if value is None or math.isnan(value) else value)
+        except ValueError as e:
+            raise InsiderError(str(e)) from None
     return tuple(out.values())
 
 
@@ -127,6 +153,7 @@ class Liar:
         self.attack = attack
         self.rng = np.random.default_rng([seed, attack.vehicle, 0x1A5])
         self.history: list = []           # its honest States, oldest first (data-replay)
+        self.held: dict[str, list] = {}   # delayed: per key kind, (message, tick) not sent yet
         self.stopped = None               # eventual-stop: the State it froze at
         self.first_x: float | None = None
 
@@ -175,6 +202,28 @@ class Liar:
         if a == "gparam":
             return si, replace(gp, g=min(max(arg, -1.0), 1.0))
         return si, gp
+
+    def wire(self, kind: str, msg, tick: int) -> list[tuple[object, float]]:
+        """A transport attack: what goes on the wire now for the outgoing V2V `msg` (of key
+        kind `kind`) of `tick`, as (message, the x [m] whose road cell names its key); honest:
+        [(msg, msg.x)]."""
+        a, arg = self.attack.name, self.attack.arg
+        if a == "delayed":
+            queue = self.held.setdefault(kind, [])
+            queue.append((msg, tick))
+            out = []
+            while queue and queue[0][1] <= tick - int(arg):
+                old = queue.pop(0)[0]
+                out.append((old, old.x))
+            return out
+        if a == "sybil" and hasattr(msg, "speed_cap"):       # a State: its ghost beside it
+            ghost = replace(msg, sender=int(arg), x=_pos(msg.x + GHOST_AHEAD_M))
+            return [(msg, msg.x), (ghost, ghost.x)]
+        if a == "flood":
+            return [(msg, msg.x)] * max(1, int(arg))
+        if a == "wrong-cell":
+            return [(msg, _pos(msg.x + arg))]
+        return [(msg, msg.x)]
 
     def command(self, cmd: tuple[float, float]) -> tuple[float, float]:
         """What it applies: honest, except `announce-accel` (the strongest braking)."""

@@ -25,6 +25,7 @@ log = logging.getLogger("v2x_mass.mailbox")
 
 WORLD_GRACE_S = 5.0     # the world's liveliness token gone this long: the world is lost
 MAX_HELD = 4            # unverified messages held per (kind, sender, tick); more are verified
+MAX_COPIES = 3          # copies of one (kind, sender, tick) taken; more are a flood, rejected
 STATE_KEEP_TICKS = 2 * DEFERRED_STATES   # States kept this long for a core that needs them later
 
 
@@ -69,6 +70,8 @@ class Mailbox:
         # what came for the others, unverified: key -> [(msg, envelope, wall time received)]
         self._wanted: set[tuple[str, int, int]] = set()
         self._held: dict[tuple[str, int, int], list] = {}
+        self._copies: dict[tuple[str, int, int], int] = {}   # copies seen of each message
+        self.cavs: frozenset[int] = frozenset()   # this episode's CAVs (EpisodeStart.cavs)
         # an episode start's problem in words, or None (the agents' check: shield, faults,
         # profile, policy); a start with a problem is rejected, not obeyed
         self.start_problem = None
@@ -165,6 +168,12 @@ class Mailbox:
             return self.reject("kind-mismatch", key)
         if msg.sender != sender:
             return self.reject("sender-mismatch", key)
+        if self.cavs and sender not in self.cavs:     # no CAV of this episode (a Sybil ghost)
+            return self.reject("not-in-episode", key)
+        k = (kind, sender, msg.tick)
+        n = self._copies[k] = self._copies.get(k, 0) + 1
+        if n > MAX_COPIES:          # one message a tick and kind; a flood is cut cheaply
+            return self.reject("flood", key)
         if keyspace.v2v_cell_parts(key)[0] != keyspace.cell_of(msg.x):   # said from elsewhere
             return self.reject("cell-mismatch", key)
         if self.verifier is not None and msg.tick < self.tick - TICK_WINDOW:
@@ -218,6 +227,8 @@ class Mailbox:
                 self.v2v.clear()
                 self._by_key.clear()
                 self._held.clear()
+                self._copies.clear()
+                self.cavs = frozenset(msg.cavs)
                 self._wanted.clear()
                 self.senses.clear()
             self.control = msg
@@ -354,4 +365,5 @@ class Mailbox:
         self._by_key = {k: v for k, v in self._by_key.items() if k[2] >= tick - 1}
         self._held = {k: v for k, v in self._held.items() if keep(k)}
         self._wanted = {k for k in self._wanted if k[2] >= tick - 1}
+        self._copies = {k: n for k, n in self._copies.items() if k[2] >= tick - 1}
         self.senses = {k: v for k, v in self.senses.items() if k[1] >= tick}

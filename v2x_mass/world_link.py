@@ -1,6 +1,6 @@
-"""The world link's intake (DESIGN §4): one message from the other end of the world link,
-taken in the same order at both ends — the world process (agents' Ready, CommandBatch, Report)
-and an agent process's mailbox (SenseBatch, EpisodeStart, EpisodeEnd, Shutdown):
+"""The world link's intake (docs/design.md §7): one message from the other end of the world
+link, taken in the same order at both ends — the world process (agents' Ready, CommandBatch,
+Report) and an agent process's mailbox (SenseBatch, EpisodeStart, EpisodeEnd, Shutdown):
 
 1. signed runs: open the envelope (cheap; a malformed one is rejected);
 2. decode by the world-link schema;

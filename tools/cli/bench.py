@@ -82,12 +82,23 @@ def add_parser(sub, name: str) -> None:
                          "and V2V-only: detection rate, first report tick, collisions, the "
                          "honest CAVs' min headway per tick and min barrier, observer "
                          "mismatches; then --honest honest episodes on drop=0.3,latency=40ms "
-                         "counting false positives.")
+                         "counting false positives. With --distributed: every attack, transport "
+                         "ones included, as the only insider of a live `run` (one agent process "
+                         "per CAV, signed, access-controlled; the liar a real agent process): "
+                         "exit code, why degraded, the promise's figures, what exposed it.")
     bm.add_argument("--seeds", default="0-9", metavar="LIST",
                     help="episode seeds, e.g. 0-9 or 0,5 (default 0-9)")
     bm.add_argument("--honest", type=_positive, default=200,
                     help="honest episodes for the false positives (default 200)")
     bm.add_argument("--workers", type=_positive, default=2)
+    bm.add_argument("--distributed", action="store_true",
+                    help="live distributed runs instead, one per attack, seed --seed, liar "
+                         "vehicle --liar (~20-35 s a run here; 17 runs)")
+    bm.add_argument("--seed", type=int, default=0, help="--distributed: the seed (default 0)")
+    bm.add_argument("--liar", type=int, default=3,
+                    help="--distributed: the insider's vehicle id (default 3)")
+    bm.add_argument("--attacks", default="", metavar="LIST",
+                    help="--distributed: only these attacks, comma-separated (default: all)")
     bm.add_argument("--json", action="store_true")
     bk = bsub.add_parser("seek", help="seek latency in a long MCAP recording")
     bk.add_argument("--hours", type=float, default=1.0)
@@ -143,6 +154,16 @@ def main(args) -> int:
                                    args.episodes_target, args.workers, args.batch)
     elif args.bench == "seek":
         result = bench.bench_seek(args.hours)
+    elif args.bench == "misbehaviour" and args.distributed:
+        from v2x_mass import insider
+        from v2x_mass.tools.misbehaviour import bench_distributed
+        names = [a.strip() for a in args.attacks.split(",") if a.strip()] or None
+        bad = [a for a in names or () if a not in insider.ATTACKS]
+        if bad:
+            raise CliError(f"--attacks: unknown {', '.join(bad)}; choose from "
+                           f"{', '.join(insider.ATTACKS)}")
+        result = bench_distributed(args.seed, args.liar, progress=lambda done, total: print(
+            f"misbehaviour runs: {done}/{total}", file=sys.stderr, flush=True), attacks=names)
     elif args.bench == "misbehaviour":
         from v2x_mass.tools.misbehaviour import bench_misbehaviour
         result = bench_misbehaviour(
@@ -181,6 +202,12 @@ def main(args) -> int:
                        "runtime | scale | seek | misbehaviour | mutants")
     if args.json:
         print(json.dumps(result))
+    elif args.bench == "misbehaviour" and args.distributed:
+        for r in result["attacks"]:     # a line per attack
+            print(f"{r['attack']:>14}: exit {r['exit']}, collisions {r['collisions']}, min "
+                  f"headway/tick {r['min_headway_tick_s']:.3f} s, min barrier "
+                  f"{r['min_barrier_m']:.2f} m; " + ("; ".join(r["degraded"]) or "not degraded")
+                  + ("; digest as honest" if r["digest_equals_honest"] else ""))
     else:
         print_fields(result)
     if args.bench == "batch" and not result["all_equal"]:

@@ -8,6 +8,7 @@ import os
 import sys
 
 from v2x_mass.tools.exits import EXIT_DEGRADED
+from v2x_mass.tools.run import STALE_REASONS, degradations  # noqa: F401  (the CLI's report)
 
 
 class _PlainProgress:
@@ -114,35 +115,6 @@ def _print_table(doc: dict, title: str) -> None:
     if s.get("misbehaviour_reports"):
         print(f"misbehaviour reports: {s['misbehaviour_reports']} ("
               + ", ".join(f"{k} {n}" for k, n in s["misbehaviour_by_reason"].items()) + ")")
-
-
-def degradations(rt: dict) -> list[str]:
-    """What made a distributed run degraded, in words: anything the runtime had to work around
-    (the shield's own fallbacks are not: they are the promise at work)."""
-    out = []
-    for key, what in (("dead_vehicle_ticks", "vehicle-ticks without a command"),
-                      ("late_commands", "late commands"),
-                      ("transport_faults", "transport faults"),
-                      ("overruns", "late tick starts")):
-        if rt.get(key):
-            out.append(f"{rt[key]} {what}")
-    bad = {k: n for k, n in rt.get("rejected", {}).items() if k not in STALE_REASONS}
-    if bad:
-        out.append(f"{sum(bad.values())} rejected messages")
-    mis = rt.get("misbehaviour", {})
-    if mis:
-        out.append(f"{sum(mis.values())} misbehaviour reports ("
-                   + ", ".join(f"{k} {n}" for k, n in mis.items()) + ")")
-    if rt.get("recording_error"):
-        out.append(f"the recording stopped ({rt['recording_error']}; the file is incomplete)")
-    for group, code in sorted(rt.get("agent_exits", {}).items()):
-        out.append(f"the agent process of vehicles {group} exited with {code}")
-    return out
-
-
-# rejections of messages that are merely old (a replay, or an authentic one that came late):
-# counted, dropped, harmless, and no degradation by themselves
-STALE_REASONS = frozenset({"replay", "stale-seq"})
 
 
 def _exit_code(rt: dict, args) -> int:
