@@ -74,14 +74,14 @@ class Episode:
                                      profile=config.profile)
                       for i in (self.world.cav_ids if cores else ())}
         self.liars = {}
+        self.unheard: set[int] = set()   # insiders whose V2V no receiver takes (`insider.UNHEARD`)
         for a in config.insider:
             if a.vehicle not in self.world.cav_ids:
                 raise ConfigError(f"--insider: vehicle {a.vehicle} is no CAV of this episode "
                                   f"(its CAVs: {', '.join(map(str, self.world.cav_ids))})")
-            if cores and a.name in ins.TRANSPORT:
-                raise ConfigError(f"--insider {a}: a transport attack needs a wire: use "
-                                  f"`v2x-mass run` (the in-process runner has none)")
-            if cores:
+            if cores and a.name in ins.UNHEARD:     # its effect: no receiver takes its V2V
+                self.unheard.add(a.vehicle)
+            elif cores and a.name not in ins.TRANSPORT:
                 self.liars[a.vehicle] = ins.Liar(a, seed)
         self.metrics = MetricsRecorder(self.world, invariants,
                                        exclude={a.vehicle for a in config.insider})
@@ -173,6 +173,8 @@ class Episode:
                 core.hear_deferred(reversed(deferred.pop(j)))
             for k in heard:
                 st = states[k]
+                if st.sender in self.unheard:
+                    continue
                 if st.sender in need or st.sender == audit:
                     core.hear(st)
                 else:
@@ -204,7 +206,8 @@ class Episode:
             if self.tap is not None:          # as an agent publishes them
                 self.tap(keyspace.v2v_rel(i, BUNDLE, si.x),
                          encode(ParentInputs(safe_input=si, gparam=gp)))
-            published[i] = (si, gp)
+            if i not in self.unheard:
+                published[i] = (si, gp)
             commands[i] = cmd
             announced[i] = si.next_speed
         explained = {i for i, c in cores.items()

@@ -162,8 +162,7 @@ def test_a_fault_sweep_with_an_insider_keeps_it_in_every_cell_and_its_key(tmp_pa
 @pytest.mark.parametrize("spec,says", [("3", "expected V:ATTACK"), ("3:lie", "unknown insider"),
                                        ("99:next-speed", "no CAV"),
                                        ("3:announce-accel=2", "takes no argument"),
-                                       ("3:flood=2.5", "whole number"),
-                                       ("3:flood", "needs a wire")])
+                                       ("3:flood=2.5", "whole number")])
 def test_a_bad_insider_spec_is_one_line_and_exit_2(spec, says):
     p = _cli("simulate", "--episodes", "1", "--insider", spec)
     assert p.returncode == 2 and says in p.stderr and len(p.stderr.strip().splitlines()) == 1
@@ -251,7 +250,9 @@ def test_a_transport_attack_by_a_live_agent_process_is_refused_and_stalls_nothin
     """The liar's agent process publishes its messages on a road cell 250 m ahead (the run
     stalled before: not done after 3 min 45 s) or 20 times each: the receivers' mailboxes
     refuse them by reason, no vehicle-tick goes without a command (a sender that timed out is
-    not waited for again), the honest CAVs keep the promise, and the run exits 3 naming it."""
+    not waited for again), the honest CAVs keep the promise, and the run exits 3 naming it.
+    `simulate` takes the attack's effect (`insider.UNHEARD`: the liar's V2V taken by nobody; a
+    flood: nothing) and gives the same digest."""
     p = _cli("run", "--seed", "0", "--policy", "random", "--insider", f"3:{attack}", "--json")
     assert p.returncode == 3, p.stderr
     doc = json.loads(p.stdout)
@@ -259,3 +260,11 @@ def test_a_transport_attack_by_a_live_agent_process_is_refused_and_stalls_nothin
     assert s["collisions"] == 0 and s["min_headway_tick_s"] >= 0.5 and s["min_barrier_m"] >= 0
     assert rt["rejected"].get(reason, 0) > 0 and rt["dead_vehicle_ticks"] == 0
     assert f"{reason} " in p.stderr and "rejected messages" in p.stderr
+    digests = {}
+    for spec in (f"3:{attack}", None):
+        q = _cli("simulate", "--seed", "0", "--policy", "random", "--json",
+                 *(("--insider", spec) if spec else ()))
+        assert q.returncode == 0, q.stderr
+        digests[spec] = json.loads(q.stdout)["episodes"][0]["digest"]
+    assert doc["episodes"][0]["digest"] == digests[f"3:{attack}"]
+    assert (digests[f"3:{attack}"] == digests[None]) == (attack not in insider.UNHEARD)

@@ -109,12 +109,15 @@ def bench_distributed(seed: int = 0, liar: int = 3, processes: int = 10, progres
     CAV over a loopback router, signed and access-controlled; the liar the real agent process
     of vehicle `liar`, with its keys): per attack its exit code as `run` gives it, why it was
     degraded, the honest CAVs' promise figures, and what exposed the liar (misbehaviour
-    reports by reason, rejected messages by reason). Then the same seed honest, for its
-    digest: an attack refused before anyone used it leaves the run's digest equal to it."""
+    reports by reason, rejected messages by reason), and whether its digest equals the
+    in-process runner's with the same attack (`simulate`; transport attacks as their effect)
+    and the honest run's (an attack refused before anyone used it leaves it equal)."""
     import msgspec
 
     from v2x_mass import insider
     from v2x_mass.config import EpisodeConfig
+    from v2x_mass.policy import make_policy
+    from v2x_mass.simulator.runner import run_episode
     from v2x_mass.tools import run as rt
     from v2x_mass.tools.exits import EXIT_DEGRADED
     from v2x_mass.tools.run import STALE_REASONS, degradations
@@ -138,6 +141,8 @@ def bench_distributed(seed: int = 0, liar: int = 3, processes: int = 10, progres
                                   if r in STALE_REASONS),
             "transport_faults": rtm.get("transport_faults", 0),
             "digest_equals_honest": e["digest"] == honest["episodes"][0]["digest"],
+            "digest_equals_simulate":
+                e["digest"] == run_episode(seed, config, make_policy("best")).digest,
             "wall_s": rtm["wall_s"]})
         if progress is not None:
             progress(k + 1, len(names))

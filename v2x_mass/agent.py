@@ -237,15 +237,16 @@ class AgentProcess:
         insider's transport attack decides what goes on the wire (`insider.Liar.wire`)."""
         liar = self._wire_liars.get(msg.sender)
         if liar is None:
+            self.mail.store(msg)
             return self._put(kind, msg, msg.x)
+        if liar.attack.name not in insider.UNHEARD:     # its co-hosted vehicles take it once
+            self.mail.store(msg)
         for wmsg, key_x in liar.wire(kind, msg, msg.tick):
             self._put(kind, wmsg, key_x, msg.sender)
 
     def _put(self, kind: str, msg, key_x: float, signer: int | None = None) -> None:
         """Publish `msg` on the key of the road cell of `key_x` [m], signed by `signer`
         (default: its sender; a Sybil ghost's is signed by its liar)."""
-        if msg.sender in self.mail.local:
-            self.mail.store(msg)
         cell = keyspace.cell_of(key_x)
         key = self._keys.get((msg.sender, kind, cell))
         if key is None:           # a new cell: its matching status may not be known yet
@@ -396,6 +397,8 @@ class AgentProcess:
             missing = [j for j in others if not mail.has(("state", j, tick))
                        and j not in mail.dead]
             silent.update(missing)       # (the design's rule: a sender that timed out is dead)
+            for j in missing:            # nor are its older States caught up
+                deferred.pop(j, None)
             log.error("vehicle %d: State of tick %d missing from %s; not waited for again "
                       "this episode", vid, tick, missing)
         for j in [j for j in deferred if j in needs]:   # needed now: what it did not hear
@@ -440,6 +443,8 @@ class AgentProcess:
             missing = [p for p in parents if p in live and any(
                 (kind, p, tick) not in mail.v2v for kind in m.PARENT_KINDS)]
             silent.update(missing)
+            for p in missing:
+                deferred.pop(p, None)
             log.error("vehicle %d: parent inputs of tick %d missing from %s; not waited for "
                       "again this episode", vid, tick, missing)
         for kind in m.PARENT_KINDS:

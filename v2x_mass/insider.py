@@ -23,9 +23,13 @@ Grammar (`--insider`): `V:ATTACK[=ARG][;V:ATTACK[=ARG]...]`, V a CAV id; one att
 | `speed-cap[=MPS]` | State yield commitment MPS (0) |
 | `gparam[=G]` | GParam g = G (1.0) |
 
-Transport attacks: how the liar's agent process puts its (honest) messages on the wire. They
-exist only where there is a wire: `run` (and `world`/`spawn`); the in-process runner refuses
-them in one line (`IN_PROCESS` lists the others).
+Transport attacks: how the liar's agent process puts its (honest) messages on the wire (`run`,
+`world`/`spawn`). The in-process runners have no wire and take their effect on the receivers
+instead, which is what a live run's receivers are left with: `delayed` and `wrong-cell` (in
+`UNHEARD`): no receiver takes any V2V message of the liar (too old, or on a key nobody with it
+in reach listens to); `flood` and `sybil`: nothing (refused below the vehicle core). The digests
+of `simulate` and `run` are then equal (`tests/test_insider.py`). `IN_PROCESS` lists the attacks
+of the in-process benchmarks and the falsifier's search.
 
 | attack | what the liar's agent process publishes (ARG, default) |
 |---|---|
@@ -65,6 +69,7 @@ ATTACKS = {
     "flood": (20.0, "transport"), "wrong-cell": (250.0, "transport"),
 }
 TRANSPORT = tuple(a for a, (_, what) in ATTACKS.items() if what == "transport")
+UNHEARD = ("delayed", "wrong-cell")      # transport attacks whose V2V no receiver takes
 IN_PROCESS = tuple(a for a in ATTACKS if a not in TRANSPORT)   # (falsify's search: this order)
 COUNTED = {"delayed": 60, "flood": 1000, "sybil": 1_000_000}   # whole-number args: their top
 GHOST_AHEAD_M = 10.0         # a Sybil ghost's claimed position ahead of the liar [m]

@@ -85,7 +85,8 @@ def add_parser(sub, name: str) -> None:
                          "counting false positives. With --distributed: every attack, transport "
                          "ones included, as the only insider of a live `run` (one agent process "
                          "per CAV, signed, access-controlled; the liar a real agent process): "
-                         "exit code, why degraded, the promise's figures, what exposed it.")
+                         "exit code, why degraded, the promise's figures, what exposed it, and "
+                         "whether its digest is simulate's (exit 1 if not).")
     bm.add_argument("--seeds", default="0-9", metavar="LIST",
                     help="episode seeds, e.g. 0-9 or 0,5 (default 0-9)")
     bm.add_argument("--honest", type=_positive, default=200,
@@ -207,11 +208,16 @@ def main(args) -> int:
             print(f"{r['attack']:>14}: exit {r['exit']}, collisions {r['collisions']}, min "
                   f"headway/tick {r['min_headway_tick_s']:.3f} s, min barrier "
                   f"{r['min_barrier_m']:.2f} m; " + ("; ".join(r["degraded"]) or "not degraded")
+                  + ("; digest as simulate" if r["digest_equals_simulate"]
+                     else "; DIGEST DIFFERS FROM SIMULATE")
                   + ("; digest as honest" if r["digest_equals_honest"] else ""))
     else:
         print_fields(result)
     if args.bench == "batch" and not result["all_equal"]:
         return EXIT_DIFFERENT           # the batched simulator differs from the scalar one
+    if args.bench == "misbehaviour" and args.distributed and not all(
+            r["digest_equals_simulate"] for r in result["attacks"]):
+        return EXIT_DIFFERENT           # a live run differs from the in-process one
     return 0
 
 

@@ -108,15 +108,10 @@ def _check_policy(spec: str) -> None:
     make_policy(spec)          # raises PolicyError with a clear line
 
 
-def _check_insiders(config, seed: int, episodes: int, wire: bool = False) -> None:
-    """Every --insider vehicle is a CAV of every episode to run, and a transport attack has a
-    wire to attack (`wire`: agents in processes of their own); one line, exit 2, else."""
-    from v2x_mass import insider
+def _check_insiders(config, seed: int, episodes: int) -> None:
+    """Every --insider vehicle is a CAV of every episode to run (one line, exit 2, else)."""
     from v2x_mass.simulator.scenario import generate
     for a in config.insider:
-        if a.name in insider.TRANSPORT and not wire:
-            raise CliError(f"--insider {a}: a transport attack needs a wire: use `v2x-mass run` "
-                           f"(the in-process runner has none)")
         for s in range(seed, seed + episodes):
             if not any(sp.is_cav and sp.id == a.vehicle
                        for sp in generate(config.traffic, s, config.mixed)):

@@ -108,7 +108,7 @@ def cmd_run(args) -> int:
     from v2x_mass.dynamics import TICKS_PER_EPISODE
 
     seeds = [args.seed + k for k in range(args.episodes)]
-    _check_insiders(config, args.seed, args.episodes, wire=True)
+    _check_insiders(config, args.seed, args.episodes)
     total = len(seeds) * TICKS_PER_EPISODE
     episodes_done = [0]
 
