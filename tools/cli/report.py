@@ -11,25 +11,40 @@ from v2x_mass.tools.exits import EXIT_DEGRADED
 from v2x_mass.tools.run import STALE_REASONS, degradations  # noqa: F401  (the CLI's report)
 
 
+STARTED_AFTER_S = 2.0   # work of few steps says it started when its first step takes this long
+
+
 class _PlainProgress:
     """Progress for a stderr that is not a terminal: a plain line at every tenth of the work
-    (work of fewer than 10 steps: a line when it starts and at every step), with rich's
-    add_task/advance/update calls."""
+    (work of fewer than 10 steps: a line at every step, and one saying it started when the
+    first step takes more than STARTED_AFTER_S; an error before then stays the only line),
+    with rich's add_task/advance/update calls."""
 
     def __init__(self, label: str):
         self.label, self.total, self.done, self.shown = label, 0, 0, 0
+        self._started = None          # the timer of the "started" line
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
+        self._quiet()
         return False
 
     def add_task(self, _description, total: int = 0):
         self.total = total or 0
-        if 0 < self.total < 10:
-            print(f"{self.label}: 0/{self.total} (started)", file=sys.stderr, flush=True)
+        if 0 < self.total < 10 and self._started is None:
+            import threading
+            self._started = threading.Timer(STARTED_AFTER_S, lambda: print(
+                f"{self.label}: {self.done}/{self.total} (started)", file=sys.stderr,
+                flush=True))
+            self._started.daemon = True
+            self._started.start()
         return 0
+
+    def _quiet(self):
+        if self._started is not None:
+            self._started.cancel()
 
     def update(self, _task, completed: int | None = None, total: int | None = None, **_):
         if total is not None:
@@ -47,6 +62,7 @@ class _PlainProgress:
             return
         if self.total < 10:                 # few steps: every one
             if self.done > self.shown:
+                self._quiet()
                 self.shown = self.done
                 print(f"{self.label}: {self.done}/{self.total} "
                       f"({self.done * 100 // self.total} %)", file=sys.stderr, flush=True)
