@@ -492,13 +492,7 @@ async def replay_main(records, listen: list[str], connect: list[str], rate: floa
 def degradations(rt: dict) -> list[str]:
     """What made a distributed run degraded, in words: anything the runtime had to work around
     (the shield's own fallbacks are not: they are the promise at work)."""
-    out = []
-    for key, what in (("dead_vehicle_ticks", "vehicle-ticks without a command"),
-                      ("late_commands", "late commands"),
-                      ("transport_faults", "transport faults"),
-                      ("overruns", "late tick starts")):
-        if rt.get(key):
-            out.append(f"{rt[key]} {what}")
+    out = [f"{rt[key]} {what}" for key, (what, _) in RUNTIME_COUNTERS.items() if rt.get(key)]
     bad = {k: n for k, n in rt.get("rejected", {}).items() if k not in STALE_REASONS}
     if bad:
         out.append(f"{sum(bad.values())} rejected messages ("
@@ -513,6 +507,16 @@ def degradations(rt: dict) -> list[str]:
         out.append(f"the agent process of vehicles {group} exited with {code}")
     return out
 
+
+# the runtime's counters of what it had to work around: (in a degraded-run line, in the run
+# problems' line)
+RUNTIME_COUNTERS = {
+    "dead_vehicle_ticks": ("vehicle-ticks without a command",
+                           "vehicle-ticks without a command (braked in lane)"),
+    "late_commands": ("late commands", "commands past the tick deadline (the vehicle braked)"),
+    "transport_faults": ("transport faults", "waits past their timeout (a message never came)"),
+    "overruns": ("late tick starts", "real-time ticks that started late"),
+}
 
 # rejections of messages that are merely old (a replay, or an authentic one that came late):
 # counted, dropped, harmless, and no degradation by themselves

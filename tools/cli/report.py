@@ -8,7 +8,8 @@ import os
 import sys
 
 from v2x_mass.tools.exits import EXIT_DEGRADED
-from v2x_mass.tools.run import STALE_REASONS, degradations  # noqa: F401  (the CLI's report)
+from v2x_mass.tools.run import (RUNTIME_COUNTERS, STALE_REASONS,  # noqa: F401  (the report)
+                                 degradations)
 
 
 STARTED_AFTER_S = 2.0   # work of few steps says it started when its first step takes this long
@@ -152,12 +153,7 @@ def runtime_problems(rt: dict) -> str:
     if fb:
         parts.append("strongest braking because no input met every row: " + ", ".join(
             f"{n} ticks ({labels.get(k, k)})" for k, n in sorted(fb.items())))
-    for key, what in (("late_commands", "commands past the tick deadline (the vehicle braked)"),
-                      ("dead_vehicle_ticks", "vehicle-ticks without a command (braked in lane)"),
-                      ("transport_faults", "ticks the world waited past --timeout"),
-                      ("overruns", "real-time ticks that started late")):
-        if rt.get(key):
-            parts.append(f"{rt[key]} {what}")
+    parts += [f"{rt[key]} {what}" for key, (_, what) in RUNTIME_COUNTERS.items() if rt.get(key)]
     if rt.get("rejected"):
         parts.append("rejected messages " + ", ".join(f"{k} {n}" for k, n in
                                                       sorted(rt["rejected"].items())))
