@@ -195,8 +195,8 @@ def run_in_copy(name: str, argv: list[str], timeout_s: float = 600.0) -> subproc
 
 
 def run_one(m: Mutant, tests=None, timeout_s: float = 900.0) -> dict:
-    """Apply one mutant to a copy of the tree and run the tests there (`tests`, else the
-    mutant's own, else FAST_TESTS)."""
+    """Apply one mutant to a copy of the tree and run the fast tier of the tests there
+    (`tests`, else the mutant's own, else FAST_TESTS), up to the first failure."""
     tests = tests or m.tests or FAST_TESTS
     with tempfile.TemporaryDirectory(prefix="v2x-mutant-") as tmp:
         tmp = Path(tmp)
@@ -207,8 +207,8 @@ def run_one(m: Mutant, tests=None, timeout_s: float = 900.0) -> dict:
         try:
             present = [t for t in tests if (tmp / t).exists()]
             p = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider",
-                                *present], cwd=tmp, env=env, capture_output=True, text=True,
-                               timeout=timeout_s)
+                                "-m", "not slow", *present], cwd=tmp, env=env,
+                               capture_output=True, text=True, timeout=timeout_s)
             rc, tail = p.returncode, p.stdout.strip().splitlines()[-1:] or [""]
         except subprocess.TimeoutExpired:
             rc, tail = -1, ["timeout"]
