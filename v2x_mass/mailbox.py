@@ -25,7 +25,9 @@ log = logging.getLogger("v2x_mass.mailbox")
 
 WORLD_GRACE_S = 5.0     # the world's liveliness token gone this long: the world is lost
 MAX_HELD = 4            # unverified messages held per (kind, sender, tick); more are verified
-MAX_COPIES = 3          # copies of one (kind, sender, tick) taken; more are a flood, rejected
+# copies of one (kind, sender, tick) that was taken; more are a flood, rejected (copies before
+# one is taken are not counted: forged ones must not crowd out the real one, `MAX_HELD`)
+MAX_COPIES = 3
 STATE_KEEP_TICKS = 2 * DEFERRED_STATES   # States kept this long for a core that needs them later
 
 
@@ -171,9 +173,11 @@ class Mailbox:
         if self.cavs and sender not in self.cavs:     # no CAV of this episode (a Sybil ghost)
             return self.reject("not-in-episode", key)
         k = (kind, sender, msg.tick)
-        n = self._copies[k] = self._copies.get(k, 0) + 1
-        if n > MAX_COPIES:          # one message a tick and kind; a flood is cut cheaply
-            return self.reject("flood", key)
+        if (m.PARENT_KINDS[0] if kind == m.BUNDLE else kind, sender, msg.tick) in self.v2v:
+            # a copy of one taken: retransmissions are few, a flood is cut
+            n = self._copies[k] = self._copies.get(k, 1) + 1        # (the taken one counts)
+            if n > MAX_COPIES:
+                return self.reject("flood", key)
         if keyspace.v2v_cell_parts(key)[0] != keyspace.cell_of(msg.x):   # said from elsewhere
             return self.reject("cell-mismatch", key)
         if self.verifier is not None and msg.tick < self.tick - TICK_WINDOW:
