@@ -40,7 +40,7 @@ of the in-process benchmarks and the falsifier's search.
 
 What stops them is below the vehicle core: the router's access rules (a ghost's key is not the
 agent's to publish on), signatures (`sender-not-certified`), the mailbox's cheap checks
-(`cell-mismatch`, `stale-seq`, `flood`: more than `mailbox.MAX_COPIES` copies of one message),
+(`cell-mismatch`, `stale-seq`, `flood`: more than `mailbox.MAX_COPIES` copies of one taken),
 and the agents' rule that a sender whose message timed out is not waited for again that episode.
 """
 
