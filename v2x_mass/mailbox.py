@@ -72,7 +72,7 @@ class Mailbox:
         # what came for the others, unverified: key -> [(msg, envelope, wall time received)]
         self._wanted: set[tuple[str, int, int]] = set()
         self._held: dict[tuple[str, int, int], list] = {}
-        self._copies: dict[tuple[str, int, int], int] = {}   # copies seen of each message
+        self._copies: dict[tuple[str, int, int], int] = {}   # copies of each taken message
         self.cavs: frozenset[int] = frozenset()   # this episode's CAVs (EpisodeStart.cavs)
         # an episode start's problem in words, or None (the agents' check: shield, faults,
         # profile, policy); a start with a problem is rejected, not obeyed
