@@ -160,7 +160,7 @@ class Episode:
         if self.tap is not None:
             for st in states:
                 self.tap(keyspace.v2v_rel(st.sender, "state", st.x), encode(st))
-        cavs = frozenset(w.cav_ids)
+        cavs, unheard = frozenset(w.cav_ids), self.unheard
         needs = {r: cores[r].state_needs(cavs) for r in w.cav_ids}
         audits = {r: cores[r].audited(cavs) for r in w.cav_ids}
         if self.channel.spec.range_m is None:        # every radio hears every other
@@ -173,7 +173,7 @@ class Episode:
                 core.hear_deferred(reversed(deferred.pop(j)))
             for k in heard:
                 st = states[k]
-                if st.sender in self.unheard:
+                if st.sender in unheard:
                     continue
                 if st.sender in need or st.sender == audit:
                     core.hear(st)

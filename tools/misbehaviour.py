@@ -132,13 +132,13 @@ def bench_distributed(seed: int = 0, liar: int = 3, processes: int = 10, progres
         rtm = doc["runtime"]
         problems = degradations(rtm)
         s, e = doc["summary"], doc["episodes"][0]
+        rejected = rtm.get("rejected", {})
         rows.append({
             "attack": a, "exit": EXIT_DEGRADED if problems else 0, "degraded": problems,
             "collisions": s["collisions"], "min_headway_tick_s": s["min_headway_tick_s"],
             "min_barrier_m": s["min_barrier_m"], "misbehaviour": rtm.get("misbehaviour", {}),
-            "rejected": {r: n for r, n in rtm.get("rejected", {}).items()},
-            "stale_rejected": sum(n for r, n in rtm.get("rejected", {}).items()
-                                  if r in STALE_REASONS),
+            "rejected": rejected,
+            "stale_rejected": sum(n for r, n in rejected.items() if r in STALE_REASONS),
             "transport_faults": rtm.get("transport_faults", 0),
             "digest_equals_honest": e["digest"] == honest["episodes"][0]["digest"],
             "digest_equals_simulate":

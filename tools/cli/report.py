@@ -8,8 +8,7 @@ import os
 import sys
 
 from v2x_mass.tools.exits import EXIT_DEGRADED
-from v2x_mass.tools.run import (RUNTIME_COUNTERS, STALE_REASONS,  # noqa: F401  (the report)
-                                 degradations)
+from v2x_mass.tools.run import RUNTIME_COUNTERS, degradations  # noqa: F401  (the CLI's report)
 
 
 STARTED_AFTER_S = 2.0   # work of few steps says it started when its first step takes this long
