@@ -16,6 +16,7 @@ from v2x_mass.simulator.rewards import REWARDS
 from v2x_mass.simulator.runner import EpisodeConfig, run_episode
 
 CASES = [(shield, policy) for shield in ("none", "hss", "mass") for policy in ("random", "rule")]
+PAPER_CASES = [(shield, policy) for shield in ("hss", "mass") for policy in ("random", "rule")]
 
 
 def _scalar(seeds, config, policy, reward=None):
@@ -41,6 +42,23 @@ def test_batched_equals_scalar(shield, policy):
     _assert_same(_scalar(seeds, config, policy), _batched(seeds, config, policy, 4))
 
 
+@pytest.mark.parametrize("shield,policy", PAPER_CASES)
+def test_batched_paper_profile_equals_scalar(shield, policy):
+    """The paper-time shields (`simulator.batch.paper`): slots, constrain_adj and its
+    hysteresis, the parents' applied inputs and g after the step, the permission's abort."""
+    seeds = list(range(3))
+    config = EpisodeConfig(shield=shield, profile="paper")
+    _assert_same(_scalar(seeds, config, policy), _batched(seeds, config, policy, 4))
+
+
+def test_batched_paper_profile_switches_and_trained_policy():
+    """The switches (no standstill trap, every tick shielded) and the bundled trained actor."""
+    config = EpisodeConfig(shield="mass", profile="paper:standstill-trap=off,unshielded-ticks=0")
+    _assert_same(_scalar([11, 12], config, "random"), _batched([11, 12], config, "random", 2))
+    config = EpisodeConfig(shield="mass", profile="paper")
+    _assert_same(_scalar([13, 14], config, "best"), _batched([13, 14], config, "best", 2))
+
+
 def test_batched_team_reward_and_v2v_only_sensing():
     """The reward an evaluation counts, and sensing off (V2V-only awareness: the same
     knowledge on a perfect channel)."""
@@ -57,7 +75,8 @@ def test_batched_trained_policy():
     _assert_same(_scalar(seeds, config, "best"), _batched(seeds, config, "best", 4))
 
 
-def test_batched_rollouts_equal_the_scalar_rollouts():
+@pytest.mark.parametrize("profile", ["provable", "paper"])
+def test_batched_rollouts_equal_the_scalar_rollouts(profile):
     """One update's training rollouts: every buffer array and the episode info."""
     import numpy as np
     import torch
@@ -65,7 +84,7 @@ def test_batched_rollouts_equal_the_scalar_rollouts():
     from v2x_mass.simulator.batch.rollouts import rollouts
     from v2x_mass.simulator.mappo import TrainConfig, _layers, build_nets, rollout
 
-    c = TrainConfig(controller="marl-mass", seed=3, episodes=4)
+    c = TrainConfig(controller="marl-mass", seed=3, episodes=4, profile=profile)
     torch.manual_seed(3)
     actor, critic = build_nets(c.hidden)
     jobs = [(c, _layers(actor), _layers(critic), 3_000_009 + k, [3, 0, k, 0xA11])
@@ -81,7 +100,8 @@ def test_batched_rollouts_equal_the_scalar_rollouts():
 def test_unsupported_configurations_say_why():
     assert batch.unsupported(EpisodeConfig()) is None
     assert "faults" in batch.unsupported(EpisodeConfig(faults="drop=0.1"))
-    assert "profile" in batch.unsupported(EpisodeConfig(profile="paper"))
+    assert batch.unsupported(EpisodeConfig(profile="paper")) is None
+    assert "sensing range" in batch.unsupported(EpisodeConfig(profile="paper", sensing_range=100.0))
     assert "shield" in batch.unsupported(EpisodeConfig(shield="cs"))
     assert "mixed" in batch.unsupported(EpisodeConfig(mixed=True))
     with pytest.raises(ValueError, match="cannot run batched"):
@@ -100,11 +120,12 @@ def test_unsupported_configurations_say_why():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("shield,policy", CASES)
-def test_batched_equals_scalar_16_seeds(shield, policy):
+@pytest.mark.parametrize("profile,shield,policy", [("provable", *c) for c in CASES]
+                         + [("paper", *c) for c in PAPER_CASES])
+def test_batched_equals_scalar_16_seeds(profile, shield, policy):
     """(The issue's 200 seeds per case: `v2x-mass bench batch`, docs/results/batch.md.)"""
     seeds = list(range(1000, 1016))
-    config = EpisodeConfig(shield=shield)
+    config = EpisodeConfig(shield=shield, profile=profile)
     _assert_same(_scalar(seeds, config, policy), _batched(seeds, config, policy, 32))
 
 
@@ -155,7 +176,8 @@ def test_action_sampling_draws_what_generator_choice_draws():
         assert sample(p, b_rng).tolist() == want
 
 
-def test_the_vector_env_steps_each_environment_as_the_parallel_env():
+@pytest.mark.parametrize("profile", ["provable", "paper"])
+def test_the_vector_env_steps_each_environment_as_the_parallel_env(profile):
     """`MergeVectorEnv`: environment k's observations, rewards and end flags equal
     `MergeParallelEnv`'s for the same seeds and actions, through an episode's end and the
     same-step reset into its next one."""
@@ -165,10 +187,10 @@ def test_the_vector_env_steps_each_environment_as_the_parallel_env():
     from v2x_mass.simulator.env import MergeParallelEnv
 
     n_env, seed = 3, 40
-    vec = MergeVectorEnv(n_env, shield="mass", reward="custom", seed=seed)
+    vec = MergeVectorEnv(n_env, shield="mass", reward="custom", seed=seed, profile=profile)
     obs, info = vec.reset()
     envs = [MergeParallelEnv(shield="mass", reward="custom", seed=seed + k,
-                             invariants=False) for k in range(n_env)]
+                             invariants=False, profile=profile) for k in range(n_env)]
     par = [e.reset()[0] for e in envs]
     rng = np.random.default_rng(0)
     restarted = 0

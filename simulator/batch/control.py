@@ -217,13 +217,20 @@ def apply_meta_action(target_lane, target_speed, action, x, y,
     idx = _clip(speed_to_index(speed) + step, 0, _N_SPEEDS - 1)
     new_speed = np.where((act == FASTER) | (act == SLOWER), TARGET_SPEEDS_MPS[idx], ts)
     # LANE_LEFT / LANE_RIGHT
+    return requested_lane(tl, act, x, y), new_speed
+
+
+def requested_lane(lane, action, x, y) -> np.ndarray:
+    """The lane a lane-change meta-action moves `lane` to where that lane is reachable from
+    (x, y), else `lane` (int64): `control.apply_meta_action`'s lane and
+    `paper_shield.requested_lane`."""
     t = lane_tables()
-    cand = np.where(act == LANE_LEFT, t.side_left[tl],
-                    np.where(act == LANE_RIGHT, t.side_right[tl], -1))
+    lane = _lane_ids(lane)
+    cand = np.where(action == LANE_LEFT, t.side_left[lane],
+                    np.where(action == LANE_RIGHT, t.side_right[lane], -1))
     has = cand >= 0
     ok = has & is_reachable_from(np.where(has, cand, 0), x, y)
-    new_lane = np.where(ok, cand, tl)
-    return new_lane.astype(np.int64, copy=False), new_speed
+    return np.where(ok, cand, lane).astype(np.int64, copy=False)
 
 
 def follow_road(target_lane, x) -> np.ndarray:

@@ -22,12 +22,17 @@ runner's bit for bit (`tests/test_batch.py` checks it):
    on the few close pairs, in the scalar order), the per-tick digest; then the metrics and the
    ground-truth invariants. An episode that ended leaves the batch.
 
+Under the paper profile steps 3 and 4 are the paper-time shields instead (`paper`: slots, QP,
+permission at the safe input, g after the step; MASS level by level too).
+
 Episodes of different sizes share a batch: absent vehicles fill the last columns (`present`).
-Supported: light / moderate / dense pure CAV traffic, shields none, hss and mass of the
-provable profile, any sensing range, the perfect channel, no insider; `unsupported(config)`
-says why a configuration is not (the caller then runs the scalar path). Plausibility checks
-are not run: on a perfect channel with honest CAVs none fails (the equivalence test would see a
-report the batch missed, as a different digest or report count).
+Supported: light / moderate / dense pure CAV traffic, shields none, hss and mass of both
+profiles (the provable one with any sensing range, the paper one with at least its 180 m),
+the perfect channel, no insider; `unsupported(config)` says why a configuration is not (the
+caller then runs the scalar path). The provable profile's plausibility checks are not run: on a
+perfect channel with honest CAVs none fails (the equivalence test would see a report the batch
+missed, as a different digest or report count); the paper profile's are (`paper`: its announced
+next speed may lie beyond one tick's reach).
 """
 
 from __future__ import annotations
@@ -38,7 +43,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from v2x_mass import roadmap, shield as sh
+from v2x_mass import paper_shield as ps, roadmap, shield as sh
 from v2x_mass.control import LANE_LEFT, LANE_RIGHT
 from v2x_mass.dynamics import (A_MAX_MPS2, A_MIN_MPS2, DT_S, LENGTH_M, MAX_STEERING_RAD,
                                TICKS_PER_DECISION, TICKS_PER_EPISODE, WIDTH_M, bicycle_step)
@@ -51,6 +56,7 @@ from ..scenario import TRAFFIC, corridor_cavs
 from ..world import World
 from . import control as bc
 from . import observe_metrics as om
+from . import paper as bp
 from . import shield_math as bs
 
 SHIELDS = ("none", "hss", "mass")
@@ -68,8 +74,9 @@ def unsupported(config) -> str | None:
         return "mixed traffic (HDVs)"
     if config.shield not in SHIELDS:
         return f"shield {config.shield!r} (batched: {', '.join(SHIELDS)})"
-    if config.profile.name != "provable":
-        return f"profile {config.profile!r} (batched: provable)"
+    if config.profile.name == "paper" and config.sensing_range < ps.PERCEPTION_M:
+        return (f"the paper profile with a sensing range of {config.sensing_range:g} m (batched: "
+                f"at least its {ps.PERCEPTION_M:g} m)")
     spec = config.faults
     if not spec.perfect or spec.range_m is not None:
         return f"faults {spec.text!r} (batched: the perfect channel, unlimited radio range)"
@@ -150,6 +157,9 @@ class Group:
         self.team = np.zeros(b)
         self.done = np.zeros(b, dtype=bool)
         self.report_team = False         # the metrics carry the team reward (`run`)
+        # the paper profile's per-CAV state (`paper.PaperState`); None: the provable profile
+        self.paper = (bp.PaperState(b, n, config.profile.switches, config.sensing_range)
+                      if config.profile.name == "paper" and self.shield != "none" else None)
         self._sense()                      # the first tick's States
 
     # -- the tick's parts ----------------------------------------------------------------------
@@ -160,6 +170,9 @@ class Group:
         req[arrived] = -1
         self.announced_lane = np.where(req >= 0, req, self.target_lane)
         self.cap = np.where(self.yielding, self.speed, np.nan)
+        if self.paper is not None:
+            self.paper.sense(self.x, self.y, self.speed, self.hl_action, self.present,
+                             self.tick - self.t0)
 
     def observations(self) -> np.ndarray:
         return om.observations(self.x, self.y, self.heading, self.speed, self.lane)
@@ -184,6 +197,13 @@ class Group:
         if self.shield == "none":
             self.target_lane = t_lane
             self._step(a_nom, steer, None, None, None)
+            return
+        if self.paper is not None:
+            ob_x = obstacle_x(lane)
+            accel, steer, self.target_lane, announced = self.paper.tick(
+                x, y, h, v, lane, self.hl_action, self.present, self.mass, self.tick - self.t0,
+                a_nom, steer, t_lane, ob_x)
+            self._step(accel, steer, announced, None, self.cap)
             return
         changing = bc.is_changing_lane(lane, t_lane)
         if changing.any():
@@ -321,8 +341,7 @@ class Group:
         rhs_brake = ub - E(v_nom)
         brake = front & ~yld
         # the obstacle, its stop row, the virtual edge: (b, n, 3)
-        # the obstacle of the zone of each ego's lane, as sensed (`World.obstacle_observed`)
-        ob_x = roadmap.OBSTACLE_X_M + (lane // roadmap.LANES_PER_ZONE) * roadmap.ZONE_LENGTH_M
+        ob_x = obstacle_x(lane)
         hy_e = bc_half_extent_y(h)
         loc = bc.local_lane(lane)
         ob_front = (ob_x > x) & (((loc == 4) | (loc == 5))
@@ -559,6 +578,8 @@ class Group:
             a[k] = 0
         self.team[k] = 0.0
         self.done[k] = self.emitted[k] = False
+        if self.paper is not None:
+            self.paper.reset(k)
         self._sense()
 
     def run(self, reward=None, on_tick: Callable | None = None) -> list[EpisodeMetrics]:
@@ -585,7 +606,8 @@ class Group:
         inv = (dict(min_barrier_m=fin(self.min_barrier[k]), min_gap_margin_m=fin(self.min_gap[k]),
                     barrier_violations=int(self.barrier_violations[k]),
                     gap_violations=int(self.gap_violations[k]),
-                    unexplained_violations=int(self.unexplained[k]) if shielded else None,
+                    unexplained_violations=(int(self.unexplained[k])
+                                            if shielded and self.paper is None else None),
                     announce_mismatches=int(self.mismatches[k]) if shielded else None)
                if self.invariants else
                dict.fromkeys(InvariantMonitor.SUMMARY_KEYS))
@@ -601,6 +623,10 @@ class Group:
             **inv)
         if reward is not None and self.report_team:
             m.team_reward = float(self.team[k])
+        if self.paper is not None:
+            found = self.paper.reports[k]
+            m.misbehaviour_reports = sum(found.values())
+            m.misbehaviour_by_reason = dict(sorted(found.items()))
         return m
 
     def _keep(self, keep: np.ndarray) -> None:
@@ -611,9 +637,16 @@ class Group:
                      "min_decision", "min_barrier", "min_gap", "barrier_violations",
                      "gap_violations", "unexplained", "mismatches", "team", "done"):
             setattr(self, name, getattr(self, name)[keep])
+        if self.paper is not None:
+            self.paper.keep(keep)
         idx = np.nonzero(keep)[0].tolist()
         self.digests = [self.digests[k] for k in idx]
         self.speeds = [self.speeds[k] for k in idx]
+
+
+def obstacle_x(lane) -> np.ndarray:
+    """The x of the obstacle of the zone of each lane [m], as sensed (`World.obstacle_observed`)."""
+    return roadmap.OBSTACLE_X_M + (lane // roadmap.LANES_PER_ZONE) * roadmap.ZONE_LENGTH_M
 
 
 def bc_half_extent_y(heading) -> np.ndarray:

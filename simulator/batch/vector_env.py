@@ -37,14 +37,14 @@ class MergeVectorEnv:
 
     def __init__(self, num_envs: int = 8, traffic: str = "dense", shield: str = "mass",
                  reward: str = "default", seed: int = 0, sensing_range: float = PERCEPTION_M,
-                 invariants: bool = False):
+                 invariants: bool = False, profile: str = "provable"):
         if num_envs < 1:
             raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
         if reward not in rewards.REWARDS:
             raise ConfigError(f"unknown reward {reward!r}; choose one of "
                               f"{', '.join(rewards.REWARDS)}")
         self.config = EpisodeConfig(traffic=traffic, shield=shield,
-                                    sensing_range=float(sensing_range))
+                                    sensing_range=float(sensing_range), profile=profile)
         why = unsupported(self.config)
         if why is not None:
             raise ConfigError(f"the vector environment does not run {why}")
