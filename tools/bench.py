@@ -45,32 +45,33 @@ def bench_sim(config, policy_name: str, episodes: int, batch: int = 1) -> dict:
 
 
 def bench_batch(seeds: int = 200, batch: int = 32, shields=("none", "hss", "mass"),
-                policies=("random", "rule"), first_seed: int = 1000, progress=None) -> dict:
+                policies=("random", "rule"), first_seed: int = 1000, progress=None,
+                profiles=("provable",)) -> dict:
     """The batched simulator against the scalar runner on the same episodes: for every
-    (shield, policy) the episodes whose every metric (digest included) is equal, the fields
-    that differ where one is not, and both wall times and their ratio (same run)."""
+    (profile, shield, policy) the episodes whose every metric (digest included) is equal, the
+    fields that differ where one is not, and both wall times and their ratio (same run)."""
     from v2x_mass.config import EpisodeConfig
     from v2x_mass.policy import make_policy
     from v2x_mass.simulator.batch import episodes as batched
     from v2x_mass.simulator.runner import run_episode
 
     rows = []
-    for shield in shields:
-        for name in policies:
-            config = EpisodeConfig(shield=shield)
-            ids = list(range(first_seed, first_seed + seeds))
-            t0 = time.perf_counter()
-            scalar = [run_episode(s, config, make_policy(name)).to_dict() for s in ids]
-            t1 = time.perf_counter()
-            fast = [m.to_dict() for m in batched.run(ids, config, make_policy(name), batch)]
-            t2 = time.perf_counter()
-            differ = sorted({k for a, b in zip(scalar, fast) for k in a if a[k] != b[k]})
-            equal = sum(a == b for a, b in zip(scalar, fast))
-            rows.append({"shield": shield, "policy": name, "episodes": seeds, "equal": equal,
-                         "differing_fields": differ, "scalar_s": t1 - t0, "batched_s": t2 - t1,
-                         "batched_over_scalar": (t1 - t0) / (t2 - t1)})
-            if progress is not None:
-                progress(rows[-1])
+    for profile, shield, name in ((p, s, n) for p in profiles for s in shields
+                                  for n in policies):
+        config = EpisodeConfig(shield=shield, profile=profile)
+        ids = list(range(first_seed, first_seed + seeds))
+        t0 = time.perf_counter()
+        scalar = [run_episode(s, config, make_policy(name)).to_dict() for s in ids]
+        t1 = time.perf_counter()
+        fast = [m.to_dict() for m in batched.run(ids, config, make_policy(name), batch)]
+        t2 = time.perf_counter()
+        differ = sorted({k for a, b in zip(scalar, fast) for k in a if a[k] != b[k]})
+        equal = sum(a == b for a, b in zip(scalar, fast))
+        rows.append({"profile": profile, "shield": shield, "policy": name, "episodes": seeds,
+                     "equal": equal, "differing_fields": differ, "scalar_s": t1 - t0,
+                     "batched_s": t2 - t1, "batched_over_scalar": (t1 - t0) / (t2 - t1)})
+        if progress is not None:
+            progress(rows[-1])
     return {"batch": batch, "first_seed": first_seed, "cases": rows,
             "all_equal": all(r["equal"] == r["episodes"] for r in rows)}
 

@@ -23,6 +23,7 @@ def add_parser(sub, name: str) -> None:
     bs.add_argument("--batch", type=_positive, default=1, metavar="B",
                     help="also run the same episodes batched, B at a time, and report both and "
                          "their ratio (default 1: the scalar runner only)")
+    _add_profile_arg(bs)
     bs.add_argument("--json", action="store_true")
     bt = bsub.add_parser("train", help="training throughput and the projected 20,000-episode time",
                          description="A throwaway MAPPO run (a temporary folder): decision steps "
@@ -107,15 +108,21 @@ def add_parser(sub, name: str) -> None:
     bb = bsub.add_parser("batch", help="the batched simulator against the scalar runner: equal "
                          "episodes and the speed ratio",
                          description="Runs the same dense episodes with the scalar runner and "
-                         "batched, for every shield (none, hss, mass) and policy (random, rule), "
-                         "and reports how many are equal in every metric (digest included), the "
-                         "fields that differ, and both wall times. Exit 1 if any differs.")
+                         "batched, for every profile, shield (none, hss, mass) and policy "
+                         "(random, rule), and reports how many are equal in every metric (digest "
+                         "included), the fields that differ, and both wall times. Exit 1 if any "
+                         "differs.")
     bb.add_argument("--seeds", type=_positive, default=200,
                     help="episodes per (shield, policy), seeds 1000.. (default 200)")
     bb.add_argument("--batch", type=_positive, default=32, metavar="B",
                     help="episodes at a time (default 32)")
     bb.add_argument("--policies", default="random,rule",
                     help="comma-separated policies (default random,rule; e.g. best)")
+    bb.add_argument("--shields", default="none,hss,mass", metavar="LIST",
+                    help="comma-separated shields (default none,hss,mass)")
+    bb.add_argument("--profiles", default="provable", metavar="LIST",
+                    help="comma-separated shield profiles (default provable; e.g. "
+                    "provable,paper)")
     bb.add_argument("--json", action="store_true")
     bh = bsub.add_parser("shield", help="latency of one shield call (constraints + solve)")
     bh.add_argument("--calls", type=_positive, default=100_000)
@@ -130,6 +137,16 @@ def add_parser(sub, name: str) -> None:
     bm.add_argument("--json", action="store_true", help="one JSON document on stdout")
 
 
+def _profiles(text: str) -> tuple:
+    """`--profiles`: each parsed (one line and exit 2 for a bad one)."""
+    from v2x_mass.config import Profile
+    from v2x_mass.paper_shield import ProfileError
+    try:
+        return tuple(Profile(p) for p in text.split(",") if p) or (Profile(),)
+    except ProfileError as e:
+        raise CliError(f"--profiles: {e}") from None
+
+
 def main(args) -> int:
     from v2x_mass.tools import bench
 
@@ -137,10 +154,17 @@ def main(args) -> int:
         args.traffic, args.mixed = "dense", False
         result = bench.bench_sim(_config(args), args.policy, args.episodes, args.batch)
     elif args.bench == "batch":
-        result = bench.bench_batch(args.seeds, args.batch,
+        from v2x_mass.simulator.batch.episodes import SHIELDS
+        shields = tuple(s for s in args.shields.split(",") if s)
+        bad = [s for s in shields if s not in SHIELDS]
+        if bad or not shields:
+            raise CliError(f"--shields: {','.join(bad) or '(none given)'} (choose from "
+                           f"{', '.join(SHIELDS)})")
+        result = bench.bench_batch(args.seeds, args.batch, shields=shields,
                                    policies=tuple(p for p in args.policies.split(",") if p),
+                                   profiles=_profiles(args.profiles),
                                    progress=lambda r: print(
-                                       f"{r['shield']}/{r['policy']}: {r['equal']}/"
+                                       f"{r['profile']}/{r['shield']}/{r['policy']}: {r['equal']}/"
                                        f"{r['episodes']} equal, x{r['batched_over_scalar']:.1f}",
                                        file=sys.stderr, flush=True))
     elif args.bench == "shield":
