@@ -403,7 +403,8 @@ class WorldServer:
         relay routers and recorders in processes of their own are not counted); `cores_busy`:
         both over the ticks' wall time (at the machine's core count the ticks are CPU-bound);
         `received_per_tick`: V2V samples delivered to agent processes per tick;
-        `verified_per_tick`: signatures they checked per tick."""
+        `verified_per_tick`: signatures they checked per tick; `agents_ms_per_vehicle_tick`:
+        the agents' CPU per CAV and tick (comparable across traffic sizes and layouts)."""
         costs = [self.tick_costs[e] for e in episodes if e in self.tick_costs]
         ticks = max(sum(c[0] for c in costs), 1)
         wall, world = sum(c[1] for c in costs), sum(c[2] for c in costs)
@@ -411,7 +412,9 @@ class WorldServer:
                 "world_ms_per_tick": world / ticks * 1e3,
                 "cores_busy": (agents_cpu_s + world) / wall if wall > 0 else 0.0,
                 "received_per_tick": load.get("received", 0) / ticks,
-                "verified_per_tick": load.get("verified", 0) / ticks}
+                "verified_per_tick": load.get("verified", 0) / ticks,
+                "agents_ms_per_vehicle_tick": agents_cpu_s / max(load.get("vehicle_ticks", 0), 1)
+                * 1e3}
 
     def shutdown(self, reason: str = "done") -> None:
         self._control(m.Shutdown(reason=reason))

@@ -142,6 +142,7 @@ def test_one_process_per_cav_and_nothing_left_behind():
     assert 0 < cpu["cores_busy"] <= os.cpu_count() + 0.5, cpu
     n = dist["episodes"][0]["n_cavs"]
     assert cpu["received_per_tick"] == pytest.approx(load["received_per_vehicle_tick"] * n)
+    assert cpu["agents_ms_per_vehicle_tick"] * n == pytest.approx(cpu["agents_ms_per_tick"])
     # bundles go only to the processes of possible children (9 States a tick, and ~2.4
     # bundles, not 9): no parent was missed for it; only what a decision may read is verified
     # (~2 States, ~1 bundle, the sensing batch: not every State in reach)

@@ -377,7 +377,9 @@ async def agents_main(run_id: str, vehicles: list[int], listen: list[str], conne
     profiler = None
     if profile_dir:
         import cProfile
-        profiler = cProfile.Profile()
+        # the loop thread's own CPU time: on a machine with more processes than cores, wall
+        # time would count the waits for a core as work
+        profiler = cProfile.Profile(time.thread_time)
         profiler.enable()
     bus = await ZenohBus.open(listen=listen, connect=connect, mode="client", identity=identity)
     try:

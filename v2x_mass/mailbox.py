@@ -113,7 +113,7 @@ class Mailbox:
             return
         kind, msg = checked
         k = (kind, msg.sender, msg.tick)
-        if (m.PARENT_KINDS[0] if kind == m.BUNDLE else kind, msg.sender, msg.tick) in self.v2v:
+        if self._taken(kind, msg.sender, msg.tick):
             return self.reject("duplicate", key)
         held = self._held.get(k, ())
         if k in self._wanted or len(held) >= MAX_HELD:     # used, or suspicious: verify now
@@ -155,6 +155,10 @@ class Mailbox:
         if checked is not None:
             self._accept(*checked)
 
+    def _taken(self, kind: str, sender: int, tick: int) -> bool:
+        """Whether a message of `kind` (a bundle: its SafeInput) from `sender` at `tick` is in."""
+        return (m.PARENT_KINDS[0] if kind == m.BUNDLE else kind, sender, tick) in self.v2v
+
     def _checked(self, key: str, payload: bytes):
         """(kind, message) if the message passes the cheap checks, else None (rejected)."""
         v2v = keyspace.v2v_parts(key)
@@ -173,7 +177,7 @@ class Mailbox:
         if self.cavs and sender not in self.cavs:     # no CAV of this episode (a Sybil ghost)
             return self.reject("not-in-episode", key)
         k = (kind, sender, msg.tick)
-        if (m.PARENT_KINDS[0] if kind == m.BUNDLE else kind, sender, msg.tick) in self.v2v:
+        if self._taken(kind, sender, msg.tick):
             # a copy of one taken: retransmissions are few, a flood is cut
             n = self._copies[k] = self._copies.get(k, 1) + 1        # (the taken one counts)
             if n > MAX_COPIES:

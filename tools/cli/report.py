@@ -174,6 +174,7 @@ def _emit(doc: dict, args, title: str) -> None:
         print(f"CPU per tick: agents {cpu['agents_ms_per_tick']:.1f} ms, world and its "
               f"router {cpu['world_ms_per_tick']:.1f} ms; {cpu['cores_busy']:.2f} of "
               f"{os.cpu_count()} cores busy over the ticks; per vehicle-tick "
+              f"{cpu['agents_ms_per_vehicle_tick']:.2f} ms of agent CPU, "
               f"{rt['v2v_load']['received_per_vehicle_tick']:.1f} samples received, "
               f"{rt['v2v_load']['verified_per_vehicle_tick']:.1f} signatures checked")
         print(runtime_problems(rt))
