@@ -2,6 +2,8 @@ import os
 
 import pytest
 
+import v2x_mass  # noqa: F401  first, before numpy: it keeps numpy's AVX-512 loops off (simd.py)
+
 from hypothesis import settings
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")

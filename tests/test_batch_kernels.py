@@ -219,3 +219,21 @@ def test_one_vehicle_and_no_pairs():
     inv = om.invariant_margins(one, zero, zero, zero + 20.0, zero, lane, zero.astype(bool))
     assert inv.n_pairs[0] == 0 and inv.min_barrier_m[0] == np.inf
     assert inv.first_ego[0] == -1
+
+
+def test_numpy_rounds_as_libm_in_this_process():
+    """v2x_mass switches numpy's AVX-512 loops off before numpy loads (`v2x_mass/simd.py`), so
+    numpy's float64 transcendentals round as libm (Python's math) on every machine; on an
+    AVX-512 machine numpy's own loops differ in the last bit and every batched digest with
+    them (found on an AMD EPYC, 2026-12-24)."""
+    import math
+
+    from v2x_mass import simd
+
+    assert simd.avx512_dispatched() == []
+    x = np.linspace(-50.0, 50.0, 20001)
+    pos = np.abs(x) + 0.01
+    for f, g, a in ((np.exp, math.exp, x / 10.0), (np.log, math.log, pos), (np.sin, math.sin, x),
+                    (np.cos, math.cos, x), (np.tan, math.tan, x), (np.arctan, math.atan, x),
+                    (np.arcsin, math.asin, x / 50.0)):
+        assert f(a).tolist() == [g(v) for v in a.tolist()], f.__name__
