@@ -14,6 +14,19 @@ from v2x_mass.config import parse_faults
 from v2x_mass import keyspace
 
 
+def reference_loop_ms(repeats: int = 3) -> float:
+    """The machine's speed in the same run: the median wall time (ms) of a pure-Python loop of
+    3,000,000 `s += i * i` (0.21 s on 2026-12-24's EPYC; 0.76 s on 2026-12-22's slow afternoon).
+    Figures from two windows compare only through it."""
+    times = []
+    for _ in range(repeats):
+        t0, s = time.perf_counter(), 0
+        for i in range(3_000_000):
+            s += i * i
+        times.append(time.perf_counter() - t0)
+    return 1000.0 * float(np.median(times))
+
+
 def bench_sim(config, policy_name: str, episodes: int, batch: int = 1) -> dict:
     """Decision steps per second of the in-process runner (dense, one process); with `batch`
     > 1 also of the batched simulator on the same episodes, and their ratio (same run)."""
@@ -32,7 +45,8 @@ def bench_sim(config, policy_name: str, episodes: int, batch: int = 1) -> dict:
         t_total += dt
     out = {"decision_steps_per_s": steps_total / t_total,
            "median_episode_steps_per_s": float(np.median(rates)),
-           "episodes": episodes, "shield": config.shield, "policy": policy_name}
+           "episodes": episodes, "shield": config.shield, "policy": policy_name,
+           "reference_loop_ms": reference_loop_ms()}
     if batch > 1:
         from v2x_mass.simulator.batch import episodes as batched
         t0 = time.perf_counter()
@@ -124,7 +138,9 @@ def bench_shield(n_calls: int) -> dict:
     return {"p50_us": float(np.median(closed)), "p99_us": float(np.percentile(closed, 99)),
             "clarabel_p50_us": float(np.median(clar)),
             "clarabel_p99_us": float(np.percentile(clar, 99)),
-            "calls": n_calls, "recorded_instances": len(calls), "joint_gap": gap}
+            "clarabel_over_closed_p50": float(np.median(clar) / np.median(closed)),
+            "calls": n_calls, "recorded_instances": len(calls), "joint_gap": gap,
+            "reference_loop_ms": reference_loop_ms()}
 
 
 def mean_joint_gap(n_episodes: int = 2, seed: int = 700) -> dict:
@@ -480,7 +496,7 @@ def bench_train(controller: str = "marl-mass", updates: int = 3, profile: str = 
     second, the ratio `batched_over_scalar`, and the projections; plus the batched simulator's
     memory at B = 256."""
     scalar = _train_throughput(controller, updates, profile, target_episodes, workers, 1)
-    out = {"scalar": scalar}
+    out = {"scalar": scalar, "reference_loop_ms": reference_loop_ms()}
     if batch > 1:
         batched = _train_throughput(controller, updates, profile, target_episodes, workers,
                                     batch)
