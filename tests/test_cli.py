@@ -133,7 +133,9 @@ def test_table_of_a_short_training_run(tmp_path):
                       eval_episodes=1, epochs=1), tmp_path / "marl-mass-s0")
     p = run("table", "--runs", str(tmp_path), "--episodes", "1", "--workers", "1")
     assert p.returncode == 0, p.stderr
-    assert (tmp_path / "learning-over-seeds.png").is_file()
+    for png in ("learning-over-seeds.png", "headway-over-seeds.png",
+                "evaluation-over-seeds.png"):
+        assert (tmp_path / png).stat().st_size > 1000, png
     p = run("table", "--runs", str(tmp_path), "--episodes", "1", "--workers", "1", "--sample",
             "--checkpoint", "best-reward", "--json")
     assert p.returncode == 0, p.stderr

@@ -156,20 +156,16 @@ def markdown(doc: dict) -> str:
     return "\n".join(lines)
 
 
-def plot_over_seeds(runs: Path) -> list[Path]:
-    """learning-over-seeds.png (mean speed and merging, mean ± std over seeds, per controller)
-    and headway-over-seeds.png (min headway per update) in `runs` (the paper's Fig. 6/7 kinds)."""
+def _read_curves(runs: Path, csv_name: str) -> dict:
+    """{controller: {column: (seeds, rows) array}} from each run's `csv_name`, cut to the
+    shortest run's rows."""
     import csv
-
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     curves = {}
     for name in controllers.CONTROLLERS:
         per_seed = []
         for d in sorted(runs.glob(f"{name}-s*")):
-            f = d / "metrics.csv"
+            f = d / csv_name
             if f.is_file() and d.name[len(name) + 2:].isdigit():
                 rows = list(csv.DictReader(f.open()))
                 if rows:
@@ -177,17 +173,42 @@ def plot_over_seeds(runs: Path) -> list[Path]:
         if per_seed:
             n = min(len(r) for r in per_seed)
             curves[name] = {k: np.array([[float(r[i][k]) for i in range(n)] for r in per_seed])
-                            for k in ("episodes", "speed", "merge", "min_headway")}
-    out = []
-    for fname, keys in (("learning-over-seeds.png", (("speed", "mean speed [m/s]"),
-                                                     ("merge", "merging [%]"))),
-                        ("headway-over-seeds.png", (("min_headway", "min time headway [s]"),))):
-        fig, axs = plt.subplots(1, len(keys), figsize=(6 * len(keys), 3.6), squeeze=False)
+                            for k in ("episodes", "reward", "speed", "merge", "min_headway")}
+    return curves
+
+
+def plot_over_seeds(runs: Path) -> list[Path]:
+    """In `runs` (the paper's Fig. 6/7 kinds), mean ± std over seeds per controller:
+    learning-over-seeds.png (each update's rollout episodes: reward, mean speed, merging,
+    smoothed over 5 updates, or over 1 % of the run where that is more: 50 updates = 200
+    episodes at 20,000), headway-over-seeds.png (min headway per update) and, where the runs
+    have intermediate evaluations, evaluation-over-seeds.png (every `eval.csv` row: reward,
+    speed, merging, min headway of the greedy evaluation episodes, unsmoothed)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figures = (
+        ("learning-over-seeds.png", "metrics.csv", True,
+         (("reward", "episode reward"), ("speed", "mean speed [m/s]"), ("merge", "merging [%]"))),
+        ("headway-over-seeds.png", "metrics.csv", True,
+         (("min_headway", "min time headway [s]"),)),
+        ("evaluation-over-seeds.png", "eval.csv", False,
+         (("reward", "episode reward"), ("speed", "mean speed [m/s]"), ("merge", "merging [%]"),
+          ("min_headway", "min time headway [s]"))))
+    out, read = [], {}
+    for fname, csv_name, smooth, keys in figures:
+        curves = read.setdefault(csv_name, _read_curves(runs, csv_name))
+        if not curves:
+            continue
+        fig, axs = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.6), squeeze=False)
+        windows = set()
         for ax, (key, label) in zip(axs[0], keys):
             for name, c in curves.items():
                 x = c["episodes"][0]
                 y = c[key]
-                k = max(1, min(5, y.shape[1]))         # smooth over 5 updates (fewer: fewer)
+                k = max(1, min(max(5, y.shape[1] // 100), y.shape[1])) if smooth else 1
+                windows.add(k)
                 ker = np.ones(k) / k
                 mean = np.convolve(y.mean(axis=0), ker, mode="valid")
                 std = np.convolve(y.std(axis=0), ker, mode="valid")
@@ -201,8 +222,11 @@ def plot_over_seeds(runs: Path) -> list[Path]:
             ax.set_xlabel("training episodes")
             ax.set_ylabel(label)
         axs[0][-1].legend(fontsize=7)
-        fig.suptitle("mean over training seeds of each update's rollout episodes, smoothed over "
-                     "5 updates; band: ± 1 standard deviation across seeds", fontsize=8)
+        what = ("each update's rollout episodes, smoothed over "
+                f"{'/'.join(str(w) for w in sorted(windows))} updates" if smooth
+                else "each intermediate evaluation's greedy episodes")
+        fig.suptitle(f"mean over training seeds of {what}; band: ± 1 standard deviation across "
+                     "seeds", fontsize=8)
         fig.tight_layout()
         fig.savefig(runs / fname, dpi=100)
         plt.close(fig)
