@@ -141,6 +141,8 @@ def test_table_of_a_short_training_run(tmp_path):
     assert p.returncode == 0, p.stderr
     doc = json.loads(p.stdout)
     assert doc["actions"] == "sampled" and doc["rows"][0]["controller"] == "marl-mass"
+    row = doc["rows"][0]              # the promise's figures, on ground truth at every tick
+    assert row["min_headway_tick_s"] >= 0.5 and row["min_barrier_m"] >= 0.0
     p = run("table", "--runs", str(tmp_path), "--checkpoint", "newest")
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
 

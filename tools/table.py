@@ -28,7 +28,9 @@ def _evaluate(job):
     digest = h.hexdigest()[:16]
     cache = Path(path).with_name(f"{Path(path).stem}.eval-{episodes}-{digest}.json")
     if cache.is_file():
-        return name, seed, json.loads(cache.read_text())
+        cached = json.loads(cache.read_text())
+        if "min_barrier_m" in cached:         # older caches lack the promise's figures
+            return name, seed, cached
     ms = evaluate_actor(Path(path), controllers.get(name).shield, episodes, seed=0, greedy=greedy,
                         faults=faults, sensing_range=sensing_range, profile=profile)
     result = {
@@ -36,6 +38,10 @@ def _evaluate(job):
         "mean_speed_mps": float(np.mean([m.mean_speed_mps for m in ms])),
         "merge_percent": float(np.mean([m.merge_percent for m in ms])),
         "collisions": int(sum(m.collisions for m in ms)),
+        # the promise, on ground truth at every tick (None: no barrier observed, no shield)
+        "min_headway_tick_s": min(m.min_headway_tick_s for m in ms),
+        "min_barrier_m": min((m.min_barrier_m for m in ms if m.min_barrier_m is not None),
+                             default=None),
     }
     try:
         cache.write_text(json.dumps(result))
@@ -81,6 +87,9 @@ def build_table(actors, episodes: int = 100, workers: int = 2, faults: str = "",
             row[k] = float(v.mean())
             row[k + "_se"] = standard_error(v)
         row["collisions"] = int(sum(r["collisions"] for r in per_seed.values()))
+        for k in ("min_headway_tick_s", "min_barrier_m"):     # minima over seeds and episodes
+            row[k] = min((r[k] for r in per_seed.values() if r.get(k) is not None),
+                         default=None)
         rows[name] = row
     doc_rows = list(rows.values())
     doc = {"rows": doc_rows}
@@ -142,9 +151,14 @@ def markdown_pairs(doc: dict) -> str:
     return "\n".join(lines)
 
 
+def _opt(v) -> str:
+    return "—" if v is None else f"{v:.3f}"
+
+
 def markdown(doc: dict) -> str:
     lines = ["| controller | seeds | min headway s | speed m/s | merging % | collisions | "
-             "paper: headway / speed / merging |", "|---|---|---|---|---|---|---|"]
+             "min headway/tick s, min barrier m | paper: headway / speed / merging |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in doc["rows"]:
         p, n = r["paper"], len(r["seeds"])
         lines.append(
@@ -152,6 +166,7 @@ def markdown(doc: dict) -> str:
             f"({_se(r['min_headway_s_se'], n)}) | {r['mean_speed_mps']:.2f} "
             f"({_se(r['mean_speed_mps_se'], n)}) | {r['merge_percent']:.2f} "
             f"({_se(r['merge_percent_se'], n)}) | {r['collisions']} | "
+            f"{_opt(r.get('min_headway_tick_s'))}, {_opt(r.get('min_barrier_m'))} | "
             f"{p['min_headway_s']:.2f} / {p['mean_speed_mps']:.2f} / {p['merge_percent']:.2f} |")
     return "\n".join(lines)
 
