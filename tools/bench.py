@@ -16,8 +16,9 @@ from v2x_mass import keyspace
 
 def reference_loop_ms(repeats: int = 3) -> float:
     """The machine's speed in the same run: the median wall time (ms) of a pure-Python loop of
-    3,000,000 `s += i * i` (0.21 s on 2026-12-24's EPYC; 0.76 s on 2026-12-22's slow afternoon).
-    Figures from two windows compare only through it."""
+    3,000,000 `s += i * i` (116-211 ms on 2026-12-24's EPYC; ~760 ms on 2026-12-22's slow
+    afternoon). A coarse gauge: cache- and memory-bound work moves differently, so figures from
+    two windows still compare best as ratios measured within each."""
     times = []
     for _ in range(repeats):
         t0, s = time.perf_counter(), 0
