@@ -213,7 +213,9 @@ def plot_over_seeds(runs: Path) -> list[Path]:
           ("min_headway", "min time headway [s]"))))
     out, read = [], {}
     for fname, csv_name, smooth, keys in figures:
-        curves = read.setdefault(csv_name, _read_curves(runs, csv_name))
+        if csv_name not in read:                    # metrics.csv feeds two figures: read once
+            read[csv_name] = _read_curves(runs, csv_name)
+        curves = read[csv_name]
         if not curves:
             continue
         fig, axs = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.6), squeeze=False)
