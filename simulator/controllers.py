@@ -38,6 +38,12 @@ CONTROLLERS = {name: Controller(name, shield, reward, row, dict(zip(_PAPER_KEYS,
                for name, shield, reward, row, paper in _TABLE}
 
 
+def evaluation_score(speed_mps: float, merge_percent: float, collisions: int) -> float:
+    """The score that ranks evaluations (the `best` actor of a run, the bundled seed of a
+    controller): mean speed / 30 m/s + merging / 100 % - 10 per collision."""
+    return speed_mps / 30.0 + merge_percent / 100.0 - 10.0 * collisions
+
+
 # the actor files of a trained run folder, by the rule that chose them (simulator.mappo.train)
 CHECKPOINTS = {"best": "actor-best.npz",                # the best evaluation score
                "best-reward": "actor-best-reward.npz",  # the best mean evaluation reward

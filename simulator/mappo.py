@@ -517,7 +517,7 @@ class _Run:
               "merge": float(np.mean([m.merge_percent for m in ms])),
               "collisions": sum(m.collisions for m in ms),
               "min_headway": min(m.min_headway_s for m in ms)}
-        score = ev["speed"] / 30.0 + ev["merge"] / 100.0 - 10.0 * ev["collisions"]
+        score = controllers.evaluation_score(ev["speed"], ev["merge"], ev["collisions"])
         _append(self.evals, ev)
         if score > tr.state.best_eval_reward:
             tr.state.best_eval_reward = score

@@ -47,6 +47,8 @@ def test_help_explains_itself():
     (["simulate", "--traffic", "jam"], "unknown traffic"),
     (["simulate", "--shield", "magic"], "unknown shield"),
     (["simulate", "--policy", "smart"], "unknown policy"),
+    (["simulate", "--policy", "marl-mass@fast"], "unknown policy"),
+    (["table", "--bundle", "/tmp/x"], "give --runs"),
     (["simulate", "--profile", "fast"], "unknown profile"),
     (["compare", "--profile", "paper:trap=1"], "bad paper switch"),
     (["faults", "--grid", "drop=0", "--out", "/tmp/x", "--profile", "paper2"], "unknown profile"),
@@ -145,6 +147,18 @@ def test_table_of_a_short_training_run(tmp_path):
     assert row["min_headway_tick_s"] >= 0.5 and row["min_barrier_m"] >= 0.0
     p = run("table", "--runs", str(tmp_path), "--checkpoint", "newest")
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+    # --bundle: the best seed's actor, copied whole, with where it came from
+    out = tmp_path / "bundle"
+    p = run("table", "--runs", str(tmp_path), "--episodes", "1", "--workers", "1",
+            "--bundle", str(out), "--json")
+    assert p.returncode == 0, p.stderr
+    assert str(out / "marl-mass.npz") in json.loads(p.stdout)["files"]
+    actor = tmp_path / "marl-mass-s0" / "actor-best.npz"
+    assert (out / "marl-mass.npz").read_bytes() == actor.read_bytes()
+    about = json.loads((out / "marl-mass.json").read_text())
+    assert about["seed"] == 0 and about["source"] == str(actor)
+    assert about["episodes_trained"] == 2 and about["evaluation"]["episodes"] == 1
+    assert sorted(out.iterdir()) == [out / "marl-mass.json", out / "marl-mass.npz"]  # no .tmp
 
 
 def test_record_without_a_router_stops_on_ctrl_c_and_writes_nothing(tmp_path):

@@ -99,6 +99,46 @@ def build_table(actors, episodes: int = 100, workers: int = 2, faults: str = "",
             "rows": doc_rows, "paired": pairs}
 
 
+def bundle(doc: dict, actors, out: Path) -> list[Path]:
+    """For every row of the Table `doc` (of `actors`: (controller, seed, actor path)): the seed
+    whose evaluation scores best (`controllers.evaluation_score` over the Table's episodes),
+    its actor copied to out/<controller>.npz and out/<controller>.json saying which run, seed,
+    checkpoint and evaluation chose it. Each file is written whole (a temporary, then a
+    rename). Returns the files written."""
+    import json
+    import os
+    import shutil
+
+    paths = {(n, s): Path(p) for n, s, p in actors}
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for row in doc["rows"]:
+        name = row["controller"]
+        scores = {s: controllers.evaluation_score(r["mean_speed_mps"], r["merge_percent"],
+                                                  r["collisions"])
+                  for s, r in row["per_seed"].items()}
+        seed = max(scores, key=lambda s: (scores[s], -int(s)))    # ties: the lower seed
+        src = paths[(name, int(seed))]
+        trained = {}
+        config = src.parent / "config.json"
+        if config.is_file():
+            trained = json.loads(config.read_text())
+        about = {"controller": name, "seed": int(seed), "source": str(src),
+                 "episodes_trained": trained.get("episodes"), "profile": doc["profile"],
+                 "evaluation": {"episodes": doc["episodes_per_seed"], "actions": doc["actions"],
+                                "faults": doc["faults"], "sensing_range_m": doc["sensing_range_m"],
+                                "score": scores[seed], **row["per_seed"][seed]},
+                 "scores_by_seed": {str(s): v for s, v in sorted(scores.items())}}
+        for dst, write in ((out / f"{name}.npz", lambda t: shutil.copyfile(src, t)),
+                           (out / f"{name}.json",
+                            lambda t: t.write_text(json.dumps(about, indent=1) + "\n"))):
+            tmp = dst.with_name(dst.name + ".tmp")
+            write(tmp)
+            os.replace(tmp, dst)
+            written.append(dst)
+    return written
+
+
 # the paper's claims on speed and merging: each pair (better, worse)
 ORDER = (("marl-mass", "marl-mass-wdr"), ("marl-mass", "marl-hss-wcr"),
          ("marl-mass-wdr", "marl-hss"), ("marl-hss-wcr", "marl-hss"), ("marl-mass", "marl-hss"))

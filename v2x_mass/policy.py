@@ -136,22 +136,42 @@ def load_actor(path: str | Path, greedy: bool = True) -> ActorPolicy:
 BUILTIN = {"idle": IdlePolicy, "random": RandomPolicy, "rule": RulePolicy}
 BUNDLED_DIR = Path(__file__).parent / "policies"
 CONTROLLER_NAMES = ("marl-mass", "marl-mass-wdr", "marl-hss-wcr", "marl-hss", "marl-cs", "unsafe")
+# the paper's budget: the best seed's actor of a 20,000-episode run, one per controller and
+# shield profile (`v2x-mass table --runs ... --bundle DIR` chooses and writes them)
+BUDGET_EPISODES = 20_000
+BUDGET_DIR = BUNDLED_DIR / f"{BUDGET_EPISODES}"
+BUDGET_PROFILES = ("provable", "paper")
 
 
 def bundled_path(controller: str, seed: int = 0) -> Path:
-    """The bundled trained actor of a controller (seed 0 by default)."""
+    """The bundled 1,000-episode actor of a controller (seed 0 by default): the Table's set."""
     return BUNDLED_DIR / f"{controller}-s{seed}.npz"
 
 
-def best_bundled() -> str:
-    """The default policy: the bundled MARL-MASS actor, or the rule until one is shipped."""
+def budget_path(controller: str, profile: str) -> Path:
+    """The bundled best 20,000-episode actor of a controller under a shield profile
+    (`profile` is the profile's name: provable or paper)."""
+    return BUDGET_DIR / profile / f"{controller}.npz"
+
+
+def best_bundled(profile: str = "provable") -> str:
+    """The default policy of a profile (its name): MARL-MASS at the paper's budget for that
+    profile where shipped, else the 1,000-episode MARL-MASS actor, else the rule."""
+    if budget_path("marl-mass", profile).is_file():
+        return f"marl-mass@{profile}"
     return "marl-mass" if bundled_path("marl-mass").is_file() else "rule"
 
 
-def make_policy(spec: str):
-    """A policy by name (idle, random, rule, best, a controller) or by actor file path."""
-    if spec == "best":
-        spec = best_bundled()
+def resolve(spec: str, profile: str = "provable") -> str:
+    """`spec` with "best" made concrete for the shield profile named `profile`: what a run
+    records and hands to its agents, so that every process runs the same actor."""
+    return best_bundled(profile) if spec == "best" else spec
+
+
+def make_policy(spec: str, profile: str = "provable"):
+    """A policy by name (idle, random, rule, best, a controller, CONTROLLER@PROFILE) or by actor
+    file path; "best" is the best bundled policy of the shield profile named `profile`."""
+    spec = resolve(spec, profile)
     if spec in BUILTIN:
         return BUILTIN[spec]()
     if spec in CONTROLLER_NAMES:
@@ -159,7 +179,16 @@ def make_policy(spec: str):
         if not path.is_file():
             raise PolicyError(f"no bundled policy for {spec!r} yet ({path.name} is not shipped)")
         return load_actor(path)
+    controller, at, budget_profile = spec.partition("@")
+    if at and controller in CONTROLLER_NAMES and budget_profile in BUDGET_PROFILES:
+        path = budget_path(controller, budget_profile)
+        if not path.is_file():
+            raise PolicyError(f"no bundled {BUDGET_EPISODES:,}-episode policy for {spec!r} yet "
+                              f"({path.relative_to(BUNDLED_DIR)} is not shipped)")
+        return load_actor(path)
     if spec.endswith(".npz") or Path(spec).exists():
         return load_actor(spec)
     raise PolicyError(f"unknown policy {spec!r}; use idle, random, rule, best, a controller name "
-                      f"({', '.join(CONTROLLER_NAMES)}) or a path to an actor .npz")
+                      f"({', '.join(CONTROLLER_NAMES)}), CONTROLLER@PROFILE (its best "
+                      f"{BUDGET_EPISODES:,}-episode actor; PROFILE: "
+                      f"{' or '.join(BUDGET_PROFILES)}) or a path to an actor .npz")

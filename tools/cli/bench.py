@@ -6,7 +6,7 @@ import json
 import sys
 
 from v2x_mass.tools.cli.common import _Parser, _add_profile_arg, _positive, _seed_list
-from v2x_mass.tools.cli.options import _config, _profile
+from v2x_mass.tools.cli.options import _config, _profile, _resolve_policy
 from v2x_mass.tools.cli.report import print_fields
 from v2x_mass.tools.exits import EXIT_DIFFERENT, CliError
 from v2x_mass.config import parse_faults
@@ -152,7 +152,9 @@ def main(args) -> int:
 
     if args.bench == "sim":
         args.traffic, args.mixed = "dense", False
-        result = bench.bench_sim(_config(args), args.policy, args.episodes, args.batch)
+        config = _config(args)
+        args.policy = _resolve_policy(args.policy, config)
+        result = bench.bench_sim(config, args.policy, args.episodes, args.batch)
     elif args.bench == "batch":
         from v2x_mass.simulator.batch.episodes import SHIELDS
         shields = tuple(s for s in args.shields.split(",") if s)

@@ -47,8 +47,11 @@ def _add_world_args(p: argparse.ArgumentParser, policy: str = "random") -> None:
                         "default dense")
     p.add_argument("--shield", default="mass", help="none | hss | mass | cs; default mass")
     p.add_argument("--policy", default=policy,
-                   help="idle | random | rule | best (the best bundled) | a controller name "
-                        f"(marl-mass, ...) | PATH.npz (a trained actor); default {policy}")
+                   help="idle | random | rule | best (the best bundled for --profile: "
+                        "marl-mass@PROFILE where shipped) | a controller name (marl-mass, ...: "
+                        "its 1,000-episode bundled actor, seed 0) | CONTROLLER@PROFILE (its "
+                        "best bundled 20,000-episode actor: marl-mass or marl-hss, provable or "
+                        f"paper) | PATH.npz (a trained actor); default {policy}")
     p.add_argument("--mixed", action="store_true", help="keep HDVs (IDM) instead of all-CAV traffic")
     _add_awareness_args(p)
 
@@ -184,7 +187,7 @@ _COMMON_HELP = {
     "t_from": "replay from this tick of each episode",
     "t_to": "replay up to this tick of each episode",
     "shield": "none | hss | mass | cs",
-    "policy": "idle | random | rule | best | a controller name | PATH.npz",
+    "policy": "idle | random | rule | best | a controller name | CONTROLLER@PROFILE | PATH.npz",
     "vehicles": "vehicle ids, e.g. 0,1,2 or 0-5",
 }
 

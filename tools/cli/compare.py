@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from v2x_mass.tools.cli.common import _add_awareness_args, _positive
-from v2x_mass.tools.cli.options import _check_insiders, _check_policy, _config
+from v2x_mass.tools.cli.options import _check_insiders, _config, _resolve_policy
 from v2x_mass.tools.cli.report import _progress, in_words
 from v2x_mass.tools.exits import CliError
 
@@ -33,9 +33,9 @@ def main(args) -> int:
     for sh in (args.a, args.b):
         if sh not in ("none", "hss", "mass"):
             raise CliError(f"compare takes the shields none, hss and mass, got {sh!r}")
-    _check_policy(args.policy)
     args.traffic, args.mixed, args.shield = "dense", False, args.a
     config = _config(args)            # validates --faults, --sensing-range and --insider
+    args.policy = _resolve_policy(args.policy, config)
     _check_insiders(config, args.seed, args.episodes)
     seeds = [args.seed + k for k in range(args.episodes)]
     with _progress(2 * len(seeds), "compare", True, "episodes") as prog:

@@ -48,6 +48,12 @@ def _add_table(sub) -> None:
                          "merge/100 - 10 collisions; default), best-reward (the best mean "
                          "evaluation reward, the reference's choice) or last")
     tb.add_argument("--workers", type=_positive, default=2)
+    tb.add_argument("--bundle", metavar="DIR", default=None,
+                    help="with --runs: copy each controller's best seed's actor (the highest "
+                         "evaluation score in this Table) to DIR/<controller>.npz, with "
+                         "DIR/<controller>.json naming its run and evaluation (the bundled "
+                         "20,000-episode policies are made so: v2x_mass/policies/20000/"
+                         "<profile>); default: none")
     _add_awareness_args(tb)
     _add_cluster_arg(tb, "one Ray task per trained actor")
     tb.add_argument("--json", action="store_true")
@@ -108,6 +114,8 @@ def cmd_table(args) -> int:
     from v2x_mass.policy import BUNDLED_DIR
 
     plots = []
+    if args.bundle and not args.runs:
+        raise CliError("--bundle takes the best seeds of --runs RUNS; give --runs")
     if args.runs:
         actors = table.find_actors(Path(args.runs), args.checkpoint)
         if actors:
@@ -127,6 +135,12 @@ def cmd_table(args) -> int:
                                 _profile(args), args.cluster, greedy=not args.sample)
     except cluster.ClusterError as e:
         raise CliError(str(e)) from None
+    if args.bundle:
+        try:
+            plots += table.bundle(doc, actors, Path(args.bundle))
+        except OSError as e:
+            raise CliError(f"--bundle {args.bundle}: cannot write there "
+                           f"({e.strerror or e})") from None
     doc["files"] = [str(p) for p in plots]
     print(json.dumps(doc) if args.json else
           table.markdown(doc) + "\n\npaired by training seed (better - worse, SE):\n"

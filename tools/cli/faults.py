@@ -48,8 +48,10 @@ def main(args) -> int:
         except ValueError as e:
             raise CliError(str(e)) from None
         shield, policy = c.shield, args.controller
-    _check_policy(policy)
     profile = _profile(args)
+    from v2x_mass.policy import resolve
+    policy = resolve(policy, profile.name)
+    _check_policy(policy)
     attacks = _insider(args)            # validated here, one line; the cells carry its text
     insider_text = args.insider if attacks else ""
     try:

@@ -108,6 +108,15 @@ def _check_policy(spec: str) -> None:
     make_policy(spec)          # raises PolicyError with a clear line
 
 
+def _resolve_policy(spec: str, config) -> str:
+    """`spec`, checked, with "best" made the best bundled policy of the run's shield profile:
+    the name a run records and its agents load."""
+    from v2x_mass.policy import resolve
+    spec = resolve(spec, config.profile.name)
+    _check_policy(spec)
+    return spec
+
+
 def _check_insiders(config, seed: int, episodes: int) -> None:
     """Every --insider vehicle is a CAV of every episode to run (one line, exit 2, else)."""
     from v2x_mass.simulator.scenario import generate

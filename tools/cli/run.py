@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from v2x_mass.tools.cli.common import (command_group, _add_degraded_arg, _add_keys_args, _add_live_arg, _add_world_args,
                               _positive, _seconds, _vehicles)
-from v2x_mass.tools.cli.options import _access, _check_insiders, _check_policy, _config, _live, _what
+from v2x_mass.tools.cli.options import _access, _check_insiders, _config, _live, _resolve_policy, _what
 from v2x_mass.tools.cli.report import _emit, _exit_code, _progress, degradations
 from v2x_mass.tools.exits import CliError
 
@@ -101,10 +101,7 @@ def cmd_run(args) -> int:
         raise CliError(f"--routers {args.routers}: from 0 to 16 relay routers")
     if args.router_topology not in rt.ROUTER_TOPOLOGIES:
         raise CliError(f"unknown --router-topology {args.router_topology!r}; choose star or line")
-    _check_policy(args.policy)
-    if args.policy == "best":
-        from v2x_mass.policy import best_bundled
-        args.policy = best_bundled()
+    args.policy = _resolve_policy(args.policy, config)
     from v2x_mass.dynamics import TICKS_PER_EPISODE
 
     seeds = [args.seed + k for k in range(args.episodes)]
@@ -139,7 +136,7 @@ def cmd_world(args) -> int:
     from v2x_mass.tools import run as rt
 
     config = _config(args)
-    _check_policy(args.policy)
+    args.policy = _resolve_policy(args.policy, config)
     seeds = [args.seed + k for k in range(args.episodes)]
     access = _access(args)
     doc = asyncio.run(rt.world_main(config, args.policy, seeds, args.run, args.listen,

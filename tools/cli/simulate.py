@@ -6,7 +6,7 @@ import json
 import sys
 
 from v2x_mass.tools.cli.common import _add_world_args, _positive
-from v2x_mass.tools.cli.options import _check_insiders, _config, _what
+from v2x_mass.tools.cli.options import _check_insiders, _config, _resolve_policy, _what
 from v2x_mass.tools.cli.report import _print_table, _progress
 from v2x_mass.tools.exits import EXIT_DEGRADED, EXIT_PROMISE_BROKEN, CliError
 
@@ -38,6 +38,7 @@ def main(args) -> int:
     _check_insiders(config, args.seed, args.episodes)
     _check_video(args.video)
     _check_batch(args, config)
+    args.policy = _resolve_policy(args.policy, config)
     policy = make_policy(args.policy)
     episodes = []
     frames: list = []
@@ -63,7 +64,7 @@ def main(args) -> int:
         write_video(args.video, frames)
         renderer.close()
     doc = {"episodes": [e.to_dict() for e in episodes], "summary": summarise(episodes),
-           "profile": config.profile, "promise_offered": config.promise_offered,
+           "policy": args.policy, "profile": config.profile, "promise_offered": config.promise_offered,
            "files": [args.video] if args.video else []}
     if args.json:
         print(json.dumps(doc))
