@@ -66,7 +66,7 @@ def bench_batch(seeds: int = 200, batch: int = 32, shields=("none", "hss", "mass
     (profile, shield, policy) the episodes whose every metric (digest included) is equal, the
     fields that differ where one is not, and both wall times and their ratio (same run)."""
     from v2x_mass.config import EpisodeConfig
-    from v2x_mass.policy import make_policy
+    from v2x_mass.policy import make_policy, resolve
     from v2x_mass.simulator.batch import episodes as batched
     from v2x_mass.simulator.runner import run_episode
 
@@ -76,13 +76,14 @@ def bench_batch(seeds: int = 200, batch: int = 32, shields=("none", "hss", "mass
         config = EpisodeConfig(shield=shield, profile=profile)
         ids = list(range(first_seed, first_seed + seeds))
         t0 = time.perf_counter()
-        scalar = [run_episode(s, config, make_policy(name)).to_dict() for s in ids]
+        name_here = resolve(name, config.profile.name)      # best: the profile's bundle
+        scalar = [run_episode(s, config, make_policy(name_here)).to_dict() for s in ids]
         t1 = time.perf_counter()
-        fast = [m.to_dict() for m in batched.run(ids, config, make_policy(name), batch)]
+        fast = [m.to_dict() for m in batched.run(ids, config, make_policy(name_here), batch)]
         t2 = time.perf_counter()
         differ = sorted({k for a, b in zip(scalar, fast) for k in a if a[k] != b[k]})
         equal = sum(a == b for a, b in zip(scalar, fast))
-        rows.append({"profile": profile, "shield": shield, "policy": name, "episodes": seeds,
+        rows.append({"profile": profile, "shield": shield, "policy": name_here, "episodes": seeds,
                      "equal": equal, "differing_fields": differ, "scalar_s": t1 - t0,
                      "batched_s": t2 - t1, "batched_over_scalar": (t1 - t0) / (t2 - t1)})
         if progress is not None:
