@@ -7,9 +7,11 @@ paper profile (`v2x_mass.paper_shield`). Not part of the package; see README.md 
 POLICY: rule (LANE_LEFT on the merge lane, else FASTER: `v2x_mass.policy.RulePolicy`) or
 random (uniform over the 5 meta-actions, numpy Generator seeded with FIRST_SEED). SHIELD:
 cbf-cav (paper-time MASS) or cbf-avs_cint (paper-time HSS). `compare` prints one line per
-episode (mean speed m/s, merge %, min time headway s, crash); `dump` prints the inputs and
-outputs of shield calls (every EVERY-th call, plus every call with the adjacent row on or with
-the lane change refused), in `v2x_mass.paper_shield.Scene` terms.
+episode (mean speed m/s, merge %, min time headway s, crash, and the initial scene: each
+vehicle's lane, x, y [m], speed [m/s] and whether it is controlled, for `on_their_scenes.py`);
+`dump` prints the inputs and outputs of shield calls (every EVERY-th call, plus every call
+with the adjacent row on or with the lane change refused), in `v2x_mass.paper_shield.Scene`
+terms.
 """
 
 import json
@@ -60,6 +62,9 @@ def compare(policy: str, shield: str, first: int, n: int) -> None:
     env, rng = make_env(shield), np.random.default_rng(first)
     for seed in range(first, first + n):
         env.reset(is_training=False, testing_seeds=seed)
+        controlled = {id(v) for v in env.controlled_vehicles}
+        scene = [["-".join(map(str, v.lane_index)), float(v.position[0]), float(v.position[1]),
+                  float(v.speed), id(v) in controlled] for v in env.road.vehicles]
         done, steps, speed, min_headway = False, 0, 0.0, float("inf")
         while not done:
             _, _, done, info = env.step(actions(env, policy, rng))
@@ -69,7 +74,7 @@ def compare(policy: str, shield: str, first: int, n: int) -> None:
         print(json.dumps({"seed": seed, "shield": shield, "policy": policy,
                           "speed": speed / steps, "merge": info.get("merge_percent"),
                           "min_headway": min_headway, "crashed": bool(env.is_crashed()),
-                          "cavs": len(env.controlled_vehicles)}), flush=True)
+                          "cavs": len(env.controlled_vehicles), "scene": scene}), flush=True)
 
 
 def dump(policy: str, shield: str, first: int, n: int, every: int) -> None:
