@@ -64,7 +64,8 @@ def main(args) -> int:
         write_video(args.video, frames)
         renderer.close()
     doc = {"episodes": [e.to_dict() for e in episodes], "summary": summarise(episodes),
-           "policy": args.policy, "profile": config.profile, "promise_offered": config.promise_offered,
+           "policy": args.policy, "profile": config.profile,
+           "promise_offered": config.promise_offered,
            "files": [args.video] if args.video else []}
     if args.json:
         print(json.dumps(doc))
