@@ -220,11 +220,12 @@ class Episode:
 
 
 def run_episode(seed: int, config: EpisodeConfig, policy, on_tick=None,
-                reward=None) -> EpisodeMetrics:
+                reward=None, world: World | None = None) -> EpisodeMetrics:
     """Run one episode with `policy` (a policy object; each CAV gets its own copy). With
     `reward` (`simulator.rewards.RewardWeights`) the metrics carry the episode's team reward: the
-    sum over decisions of the CAVs' mean regional reward, as training counts it."""
-    ep = Episode(seed, config)
+    sum over decisions of the CAVs' mean regional reward, as training counts it. `world`: a
+    constructed scene (`World(spawns=...)`) instead of the seed's generated one."""
+    ep = Episode(seed, config, world)
     team = 0.0
     policies = {}
     for i in ep.world.cav_ids:

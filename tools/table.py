@@ -124,7 +124,8 @@ def bundle(doc: dict, actors, out: Path) -> list[Path]:
         if config.is_file():
             trained = json.loads(config.read_text())
         about = {"controller": name, "seed": int(seed), "source": str(src),
-                 "checkpoint": src.name, "episodes_trained": trained.get("episodes"), "profile": doc["profile"],
+                 "checkpoint": src.name, "episodes_trained": trained.get("episodes"),
+                 "profile": doc["profile"],
                  "evaluation": {"episodes": doc["episodes_per_seed"], "actions": doc["actions"],
                                 "faults": doc["faults"], "sensing_range_m": doc["sensing_range_m"],
                                 "score": scores[seed], **row["per_seed"][seed]},

@@ -15,6 +15,7 @@ import numpy as np
 
 from .control import FASTER, IDLE, LANE_LEFT, N_ACTIONS
 from .observation import OBS_SIZE, ego_position_m
+from .paper_shield import PROFILES
 from .roadmap import LANE_WIDTH_M, MERGE_END_M, MERGE_START_M
 from .errors import UserError
 
@@ -140,7 +141,7 @@ CONTROLLER_NAMES = ("marl-mass", "marl-mass-wdr", "marl-hss-wcr", "marl-hss", "m
 # shield profile (`v2x-mass table --runs ... --bundle DIR` chooses and writes them)
 BUDGET_EPISODES = 20_000
 BUDGET_DIR = BUNDLED_DIR / f"{BUDGET_EPISODES}"
-BUDGET_PROFILES = ("provable", "paper")
+BUDGET_PROFILES = PROFILES            # one bundle folder per shield profile
 
 
 def bundled_path(controller: str, seed: int = 0) -> Path:

@@ -17,7 +17,6 @@ between the envs), so the pairing means most with `--policy rule`.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import sys
 
@@ -27,7 +26,7 @@ import numpy as np
 from v2x_mass import roadmap
 from v2x_mass.policy import make_policy
 from v2x_mass.simulator.metrics import standard_error
-from v2x_mass.simulator.runner import Episode, EpisodeConfig
+from v2x_mass.simulator.runner import EpisodeConfig, run_episode
 from v2x_mass.simulator.scenario import Spawn
 from v2x_mass.simulator.world import World
 
@@ -46,17 +45,8 @@ def spawns_of(scene: list) -> list[Spawn]:
 
 def ours(scene: list, seed: int, shield: str, policy_name: str) -> dict:
     """Our paper-profile episode from their scene: mean speed [m/s] and merging [%]."""
-    config = EpisodeConfig(shield=shield, profile="paper")
-    ep = Episode(seed, config, world=World(spawns=spawns_of(scene)))
-    policy = make_policy(policy_name)
-    policies = {}
-    for i in ep.world.cav_ids:
-        policies[i] = copy.copy(policy)
-        policies[i].reset(seed, i)
-    while not ep.done:
-        obs = ep.observations()
-        ep.step_decision({i: policies[i].act(obs[k]) for k, i in enumerate(ep.world.cav_ids)})
-    m = ep.finish()
+    m = run_episode(seed, EpisodeConfig(shield=shield, profile="paper"), make_policy(policy_name),
+                    world=World(spawns=spawns_of(scene)))
     return {"speed": m.mean_speed_mps, "merge": m.merge_percent, "collisions": m.collisions}
 
 
