@@ -91,6 +91,12 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
             def near(payload: bytes) -> int:
                 """Two ticks after the captured State's: verified when the receivers use it."""
                 return m.decode(security._dec_signed.decode(payload).payload).tick + 2
+            # vehicle 3's State from far ahead: every receiver listens to State keys (a bundle
+            # reaches only the processes whose vehicles have vehicle 3 as a parent candidate
+            # at that moment, so it cannot be what shows the check)
+            far_state = m.encode(m.State(sender=3, tick=10**6, seq=10**9, send_time=1.0, x=1.0,
+                                         y=0.0, heading=0.0, speed=20.0, course=0.0, lane=1,
+                                         hl_action=1, target_lane=1))
             far = m.encode(m.ParentInputs(   # a parent's inputs from far ahead
                 safe_input=m.SafeInput(x=0.0, y=0.0, sender=3, tick=10**6, seq=10**9, send_time=1.0,
                                        accel=6.0, next_speed=40.0, steering=0.0),
@@ -125,6 +131,7 @@ def test_attacks_are_refused_or_rejected_and_change_nothing(tmp_path):
                 for key, payload in (
                         (v2v_key(run, 3, "state", 0), insider.wrap(env.episode, ahead)),
                         (v2v_key(run, 3, m.BUNDLE, 0), insider.wrap(env.episode, far)),
+                        (v2v_key(run, 3, "state", 0), insider.wrap(env.episode, far_state)),
                         (v2v_key(run, 3, "state", _cell(captured[0])), captured[0]),  # replay
                         (v2v_key(run, 3, "state", 0), tampered),
                         (v2v_key(run, 3, "state", 0), outsider.wrap(env.episode, ahead)),
