@@ -53,8 +53,10 @@ def rear_on(lanes: frozenset[int], x: float, others) -> tuple[float | None, floa
 
 
 def hdv_command(targets: control.Targets, x: float, y: float, heading: float, speed: float,
-                lane: int, target_speed: float, others) -> tuple[control.Targets, float, float]:
-    """(targets, acceleration, steering) of one HDV this tick; `others` as in `front_on`."""
+                lane: int, target_speed: float, others,
+                paper_steering: bool = False) -> tuple[control.Targets, float, float]:
+    """(targets, acceleration, steering) of one HDV this tick; `others` as in `front_on`;
+    `paper_steering`: `control.steering_control`'s."""
     main = roadmap.main_merge_lane_of(lane)
     if roadmap.is_merge_lane(lane) and targets.lane == lane:
         gap_r, v_r = rear_on(roadmap.DOWNSTREAM[main], x, others)
@@ -71,5 +73,5 @@ def hdv_command(targets: control.Targets, x: float, y: float, heading: float, sp
         if gap_o > 0 and (gap is None or gap_o < gap):
             gap, v_front = gap_o, 0.0
     a = idm_acceleration(speed, target_speed, gap, v_front)
-    steer = control.steering_control(targets.lane, x, y, heading, speed)
+    steer = control.steering_control(targets.lane, x, y, heading, speed, paper_steering)
     return targets, a, steer

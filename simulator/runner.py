@@ -63,6 +63,7 @@ class Episode:
         self.config = config
         self.seed = seed
         self.world = world if world is not None else World(config.traffic, seed, config.mixed)
+        self.world.paper_steering = config.profile.switches.paper_steering
         core_shield = "none" if config.shield == "cs" else config.shield
         spec = config.faults
         radio = radio_range_m(config.traffic, spec.range_m)

@@ -76,6 +76,7 @@ class World:
         self.hdv_targets = {s.id: control.initial_targets(s.lane, s.speed)
                             for s in spawns if not s.is_cav}
         self.hdv_speed = {s.id: s.speed for s in spawns if not s.is_cav}
+        self.paper_steering = False  # the HDVs' lane keeping (the paper profile's switch)
         self._digest = hashlib.sha256()
         self._hash_state()
 
@@ -106,7 +107,8 @@ class World:
         for i, targets in self.hdv_targets.items():
             others_i = others[:i] + others[i + 1:]
             t, a, d = hdv.hdv_command(targets, self.x[i], self.y[i], self.heading[i],
-                                      self.speed[i], int(self.lane[i]), self.hdv_speed[i], others_i)
+                                      self.speed[i], int(self.lane[i]), self.hdv_speed[i], others_i,
+                                      self.paper_steering)
             self.hdv_targets[i] = t
             self.accel[i], self.steering[i] = a, d
 

@@ -80,7 +80,8 @@ def dead_vehicle_command(world, i: int) -> tuple[float, float]:
     """Fail-safe of a vehicle whose agent is gone: full braking, keep the current lane."""
     lane = int(world.lane[i])
     return A_MIN_MPS2, control.steering_control(lane, float(world.x[i]), float(world.y[i]),
-                                                float(world.heading[i]), float(world.speed[i]))
+                                                float(world.heading[i]), float(world.speed[i]),
+                                                world.paper_steering)
 
 
 def _signed_by_its_sender(holder: int, msg) -> str | None:

@@ -224,3 +224,55 @@ def test_the_port_gives_the_reference_calls_outputs():
             assert out.collaborate_adj == r["collaborate_adj"], where
         binding += s.constrain_adj and "lona" in out.active
     assert binding >= 20            # the fixture exercises the permission's tolerance
+
+
+def test_the_env_switches_parse_and_the_batch_leaves_them_to_the_scalar_path():
+    from v2x_mass.config import EpisodeConfig, Profile
+    from v2x_mass.simulator.batch.episodes import unsupported
+    sw = Profile("paper:steering=paper-time,stepped-ahead=on").switches
+    assert sw.paper_steering and sw.stepped_ahead and sw.standstill_trap
+    assert Profile("paper").switches.is_default()
+    with pytest.raises(ps.ProfileError, match="steering=paper-time"):
+        Profile("paper:steering=2020")
+    assert "scalar only" in unsupported(EpisodeConfig(shield="mass",
+                                                      profile="paper:stepped-ahead=on"))
+    assert unsupported(EpisodeConfig(shield="mass", profile="paper")) is None
+
+
+def test_the_paper_steering_is_the_commanded_slip_angle():
+    """Off the lane's centre the two forms differ: 1.12 steers atan(2 tan(beta)), the paper-time
+    controller beta itself (so its realised slip atan(tan(beta) / 2) is about half)."""
+    lane, x, y, speed = 4, 256.9, 10.5, 25.0        # the sine lane, 2 m off its centre
+    v112 = control.steering_control(lane, x, y, 0.0, speed)
+    paper_time = control.steering_control(lane, x, y, 0.0, speed, paper_steering=True)
+    assert paper_time < 0 and v112 < 0
+    assert math.isclose(v112, math.atan(2.0 * math.tan(paper_time)), rel_tol=1e-12)
+
+
+REFERENCE_TRACES = Path(__file__).parent / "data"
+AS_THEIR_ENV = "paper:steering=paper-time,stepped-ahead=on"
+
+
+@pytest.mark.parametrize("name", ["hss-9101", "mass-9143"])
+def test_with_the_env_switches_our_episode_follows_theirs(name):
+    """Two episodes traced in the authors' env (`reference_runs.py trace rule SHIELD SEED`: every
+    vehicle after each of 100 decision steps, the rule policy): ours from the same scene with
+    both env switches follows theirs to 1e-2 m and m/s (1.4e-3 m/s at the first step: cvxopt
+    stops inside a bound); with the defaults, or either switch alone, it parts from theirs by
+    more than 0.4 m (HSS 9101: a CAV spawned 2 m off the sine lane's centre steers twice as
+    hard; MASS 9143: a main-lane CAV crossing into c-d at x = 420 m is, for one tick, the
+    leader of the merge-lane CAV behind it). Their last decision step is two ticks short."""
+    import importlib.util
+    path = Path(__file__).parents[1] / "tools" / "reference_env" / "on_their_scenes.py"
+    spec = importlib.util.spec_from_file_location("on_their_scenes", path)
+    ots = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ots)
+    trace = REFERENCE_TRACES / f"reference-trace-{name}.jsonl"
+
+    def parted(profile):
+        rows = ots.trace(str(trace), profile)["per_step"][:-1]
+        assert len(rows) == 100
+        return max(max(r["max_dx"], r["max_dy"], r["max_dspeed"]) for r in rows)
+    assert parted(AS_THEIR_ENV) < 1e-2
+    for profile in ("paper", "paper:steering=paper-time", "paper:stepped-ahead=on"):
+        assert parted(profile) > 0.4, profile

@@ -88,8 +88,11 @@ def speed_control(speed: float, target_speed: float) -> float:
     return a
 
 
-def steering_control(lane: int, x: float, y: float, heading: float, speed: float) -> float:
-    """Steering angle [rad] that tracks the centre line of `lane`."""
+def steering_control(lane: int, x: float, y: float, heading: float, speed: float,
+                     paper_steering: bool = False) -> float:
+    """Steering angle [rad] that tracks the centre line of `lane`. `paper_steering` (the paper
+    profile's `steering=paper-time` switch): the commanded slip angle itself, as the authors'
+    paper-time controller returns it (the realised slip is then atan(tan(beta_cmd) / 2))."""
     s, r = roadmap.local_coordinates(lane, x, y)
     future_heading = roadmap.heading_at(lane, s + speed * TAU_PURSUIT_S)
     v_lat = -KP_LATERAL * r
@@ -97,11 +100,12 @@ def steering_control(lane: int, x: float, y: float, heading: float, speed: float
     heading_ref = future_heading + min(max(heading_cmd, -MAX_HEADING_CMD_RAD), MAX_HEADING_CMD_RAD)
     rate_cmd = KP_HEADING * _wrap_to_pi(heading_ref - heading)
     slip = math.asin(min(max(LENGTH_M / 2.0 / _not_zero(speed) * rate_cmd, -1.0), 1.0))
-    steer = math.atan(2.0 * math.tan(slip))
+    steer = slip if paper_steering else math.atan(2.0 * math.tan(slip))
     return min(max(steer, -MAX_STEERING_RAD), MAX_STEERING_RAD)
 
 
 def nominal_command(targets: Targets, x: float, y: float, heading: float,
-                    speed: float) -> tuple[float, float]:
+                    speed: float, paper_steering: bool = False) -> tuple[float, float]:
     """(acceleration [m/s^2], steering [rad]) the controller wants this tick."""
-    return speed_control(speed, targets.speed), steering_control(targets.lane, x, y, heading, speed)
+    return speed_control(speed, targets.speed), steering_control(targets.lane, x, y, heading,
+                                                                 speed, paper_steering)

@@ -31,6 +31,7 @@ class Provable:
     name = "provable"
     commits_yield = True       # a CAV whose yield row bound announces a speed cap
     exact_g = True             # a parent's g must equal cos(heading + slip) of its steering
+    paper_steering = False     # `control.steering_control`'s highway-env 1.12 form
 
     @staticmethod
     def links(core, own: Observed, known) -> tuple[int, ...]:
@@ -121,15 +122,15 @@ class Paper:
 
     def __init__(self, switches: paper_shield.Switches):
         self.switches = switches
+        self.paper_steering = switches.paper_steering
         self.collaborate_adj = False     # MASS: h_lona invariant at the last tick
         self.g_last = 1.0                # own g(x) after the last tick
         self.slots: tuple | None = None  # (Slots, constrain_adj) of this tick; None: unshielded
 
-    @staticmethod
-    def links(core, own: Observed, known) -> tuple[int, ...]:
+    def links(self, core, own: Observed, known) -> tuple[int, ...]:
         """The vehicles among `known` that can be parents: the leader and adjacent leader
         slots of the paper's selection (`prepare` takes its parents among these)."""
-        slots = paper_shield.select(own, known)
+        slots = paper_shield.select(own, known, self.switches.stepped_ahead)
         return tuple(o.id for o in (slots.leader, slots.adjacent) if o is not None and o.id >= 0)
 
     def state_needs(self, core, sensed) -> set[int]:
@@ -147,7 +148,8 @@ class Paper:
         if core.shield == "none" or core.tick < self.switches.unshielded_ticks:
             core.plan = Plan(a, steer, g, [], (), None)
             return ()
-        slots = paper_shield.select(own, core._aged(core.known.values()))
+        slots = paper_shield.select(own, core._aged(core.known.values()),
+                                    self.switches.stepped_ahead)
         mass = core.shield == "mass"
         oa = slots.adjacent
         oa_hl = None
@@ -204,7 +206,8 @@ class Paper:
         changing = topology.is_changing_lane(core._node(own, t.lane))
         if not r.lane_change_ok and changing:     # abort (the reference resets any target)
             t = core.targets = control.Targets(control.follow_road(own.lane, own.x), t.speed)
-            steer = control.steering_control(t.lane, own.x, own.y, own.heading, own.speed)
+            steer = control.steering_control(t.lane, own.x, own.y, own.heading, own.speed,
+                                             self.paper_steering)
         self.collaborate_adj = r.collaborate_adj
         ids = {"lon": slots.leader, "lona": slots.adjacent}
         active = [(VIRTUAL_ID if ids.get(k) is None else ids[k].id, k) for k in r.active

@@ -39,6 +39,13 @@ Per CAV and tick (`select`, `constrain_adjacent`, `solve`):
   `paper:standstill-trap=off,unshielded-ticks=0`): `standstill_trap` (the nominal input and
   MASS's derived acceleration use vx clamped at 1 m/s, so a MASS CAV below 0.6 m/s cannot
   restart) and `unshielded_ticks` (the first two ticks of an episode are not shielded).
+  Two more make the world behave as the authors' env (found on their own scenes,
+  `tools/reference_env/on_their_scenes.py --trace`; off by default, as the 20,000-episode runs
+  were trained): `steering=paper-time` (their lane keeping returns the commanded slip angle
+  as the steering angle, `control.steering_control`; ours by default highway-env 1.12's
+  atan(2 tan beta)) and `stepped-ahead=on` (their env steps its vehicles front to back, so a
+  CAV's slot tests see the vehicles ahead of it already moved: `stepped`, `select`). With both
+  on, our episodes from their scenes follow theirs to ~1e-3 m (docs/results/paper-profile.md).
 
 Kept from the paper-time code on purpose: the cosine applied twice in MASS (vx_o then g_o), HSS's
 acceleration derived from the speed while the QP is in x-speeds, the obstacle treated as a 5 m
@@ -47,8 +54,11 @@ vehicle, the 181 m virtual vehicles.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, replace
 from typing import Iterable
+
+import msgspec
 
 from . import roadmap
 from .dynamics import A_MAX_MPS2, A_MIN_MPS2, DT_S, LENGTH_M
@@ -81,10 +91,16 @@ OBSTACLE_ID = -1
 
 @dataclass(frozen=True, slots=True)
 class Switches:
-    """The paper-time behaviours that can be switched off (module docstring)."""
+    """The paper-time behaviours that can be switched off, and two of the authors' env that
+    can be switched on (module docstring)."""
 
     standstill_trap: bool = True
     unshielded_ticks: int = UNSHIELDED_TICKS
+    paper_steering: bool = False     # steering=paper-time: the steering angle is the slip command
+    stepped_ahead: bool = False      # stepped-ahead=on: slot tests see vehicles ahead stepped
+
+    def is_default(self) -> bool:
+        return self == Switches()
 
 
 class ProfileError(UserError, ValueError):
@@ -102,12 +118,17 @@ def parse_profile(text: str) -> tuple[str, Switches]:
     for item in filter(None, rest.split(",")):
         key, _, value = item.partition("=")
         if key == "standstill-trap" and value in ("on", "off"):
-            sw = Switches(value == "on", sw.unshielded_ticks)
+            sw = replace(sw, standstill_trap=value == "on")
         elif key == "unshielded-ticks" and value.isdigit():
-            sw = Switches(sw.standstill_trap, int(value))
+            sw = replace(sw, unshielded_ticks=int(value))
+        elif key == "steering" and value in ("paper-time", "1.12"):
+            sw = replace(sw, paper_steering=value == "paper-time")
+        elif key == "stepped-ahead" and value in ("on", "off"):
+            sw = replace(sw, stepped_ahead=value == "on")
         else:
             raise ProfileError(f"bad paper switch {item!r}; the switches are "
-                               "standstill-trap=on|off and unshielded-ticks=N")
+                               "standstill-trap=on|off, unshielded-ticks=N, "
+                               "steering=paper-time|1.12 and stepped-ahead=on|off")
     return name, sw
 
 
@@ -153,25 +174,38 @@ class Slots:
     adjacent_rear: Observed | None = None    # oar
 
 
-def select(own: Observed, known: Iterable[Observed]) -> Slots:
-    """Reference `multi_agent_state`: the slots from what the CAV knows (see the docstring)."""
+def stepped(o: Observed) -> Observed:
+    """`o` one tick on, as the authors' env shows it to the vehicles behind it (that env steps
+    its vehicles front to back, so a vehicle ahead has moved when a CAV's shield runs): its
+    position moved at its speed along its course in effect, its lane there; the rest as is."""
+    x = o.x + o.speed * math.cos(o.course) * DT_S
+    y = o.y + o.speed * math.sin(o.course) * DT_S
+    return msgspec.structs.replace(o, x=x, y=y, lane=roadmap.closest_lane(x, y))
+
+
+def select(own: Observed, known: Iterable[Observed], stepped_ahead: bool = False) -> Slots:
+    """Reference `multi_agent_state`: the slots from what the CAV knows (see the docstring).
+    `stepped_ahead` (the `stepped-ahead=on` switch): the tests (distance, order, lanes, ahead
+    or behind, approaching) see every vehicle ahead of the ego at `stepped(o)`, as the
+    authors' env does; the slots keep what the CAV knows of it (their env's `state_hist[-2]`)."""
     near = []
     for o in known:
         if o.id < 0 or o.id == own.id:
             continue
-        if (o.x - own.x) ** 2 + (o.y - own.y) ** 2 < PERCEPTION_M ** 2:
-            near.append(o)
-    near.sort(key=lambda o: abs(o.x - own.x))
+        p = stepped(o) if stepped_ahead and o.x > own.x else o
+        if (p.x - own.x) ** 2 + (p.y - own.y) ** 2 < PERCEPTION_M ** 2:
+            near.append((p, o))
+    near.sort(key=lambda po: abs(po[0].x - own.x))
     ol = oa = oar = None
-    for o in near[:NEAREST]:
-        d = o.x - own.x
-        app = approaching(own, o)
-        if not app and adjacent(own.lane, o.lane):
+    for p, o in near[:NEAREST]:
+        d = p.x - own.x
+        app = approaching(own, p)
+        if not app and adjacent(own.lane, p.lane):
             if oar is None and d < 0.0:
                 oar = o
             elif oa is None and d >= 0.0:
                 oa = o
-        elif ol is None and (same_lane(own.lane, o.lane) or app) and d > 0.0:
+        elif ol is None and (same_lane(own.lane, p.lane) or app) and d > 0.0:
             ol = o
     for o in known:
         if o.id != OBSTACLE_ID or own.x > o.x:

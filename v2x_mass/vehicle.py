@@ -273,7 +273,8 @@ class VehicleCore:
         own = self.own if self.phase is not Phase.IDLE else None
         steer = 0.0
         if own is not None and 0 <= own.lane < roadmap.N_LANES:
-            steer = control.steering_control(own.lane, own.x, own.y, own.heading, own.speed)
+            steer = control.steering_control(own.lane, own.x, own.y, own.heading, own.speed,
+                                             self.formulation.paper_steering)
         self._enter("fail_safe")
         self.plan = None
         self.diagnostics = Diagnostics(fallback=reason)
@@ -400,7 +401,8 @@ class VehicleCore:
             t = control.Targets(t.lane, self.held_speed)
         self.known = self._knowledge()
         t = control.Targets(control.follow_road(t.lane, own.x), t.speed)
-        a, steer = control.nominal_command(t, own.x, own.y, own.heading, own.speed)
+        a, steer = control.nominal_command(t, own.x, own.y, own.heading, own.speed,
+                                           self.formulation.paper_steering)
         return self.formulation.prepare(self, own, t, a, steer)
 
     def resolve(self) -> tuple[tuple[float, float], SafeInput, GParam]:

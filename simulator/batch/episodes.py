@@ -28,7 +28,8 @@ permission at the safe input, g after the step; MASS level by level too).
 Episodes of different sizes share a batch: absent vehicles fill the last columns (`present`).
 Supported: light / moderate / dense pure CAV traffic, shields none, hss and mass of both
 profiles (the provable one with any sensing range, the paper one with at least its 180 m),
-the perfect channel, no insider; `unsupported(config)` says why a configuration is not (the
+the perfect channel, no insider, the paper switches but `steering=paper-time` and
+`stepped-ahead=on`; `unsupported(config)` says why a configuration is not (the
 caller then runs the scalar path). The provable profile's plausibility checks are not run: on a
 perfect channel with honest CAVs none fails (the equivalence test would see a report the batch
 missed, as a different digest or report count); the paper profile's are (`paper`: its announced
@@ -77,6 +78,9 @@ def unsupported(config) -> str | None:
     if config.profile.name == "paper" and config.sensing_range < ps.PERCEPTION_M:
         return (f"the paper profile with a sensing range of {config.sensing_range:g} m (batched: "
                 f"at least its {ps.PERCEPTION_M:g} m)")
+    sw = config.profile.switches
+    if sw.paper_steering or sw.stepped_ahead:
+        return "the paper switches steering=paper-time and stepped-ahead=on (scalar only)"
     spec = config.faults
     if not spec.perfect or spec.range_m is not None:
         return f"faults {spec.text!r} (batched: the perfect channel, unlimited radio range)"

@@ -99,7 +99,9 @@ def _add_profile_arg(p: argparse.ArgumentParser) -> None:
                         "of no collision and headway >= 0.5 s at every tick) | paper (the "
                         "paper-time HSS/MASS of the authors' code, whole: no braking barrier, "
                         "NO promise; paper:standstill-trap=off,unshielded-ticks=0 switches "
-                        "those paper-time behaviours off); default provable")
+                        "those paper-time behaviours off, paper:steering=paper-time,"
+                        "stepped-ahead=on makes the world step as the authors' env: "
+                        "scalar path only); default provable")
 
 
 def _add_awareness_args(p: argparse.ArgumentParser) -> None:

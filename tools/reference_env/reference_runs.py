@@ -3,6 +3,7 @@ paper profile (`v2x_mass.paper_shield`). Not part of the package; see README.md 
 
     python reference_runs.py compare POLICY SHIELD FIRST_SEED EPISODES > episodes.jsonl
     python reference_runs.py dump POLICY SHIELD FIRST_SEED EPISODES EVERY > calls.jsonl
+    python reference_runs.py trace POLICY SHIELD SEED > trace.jsonl
 
 POLICY: rule (LANE_LEFT on the merge lane, else FASTER: `v2x_mass.policy.RulePolicy`) or
 random (uniform over the 5 meta-actions, numpy Generator seeded with FIRST_SEED). SHIELD:
@@ -11,7 +12,9 @@ episode (mean speed m/s, merge %, min time headway s, crash, and the initial sce
 vehicle's lane, x, y [m], speed [m/s] and whether it is controlled, for `on_their_scenes.py`);
 `dump` prints the inputs and outputs of shield calls (every EVERY-th call, plus every call
 with the adjacent row on or with the lane change refused), in `v2x_mass.paper_shield.Scene`
-terms.
+terms. `trace` prints one episode's scene (as `compare`), then its state after every decision step (every vehicle, in
+the initial scene's order: x, y [m], heading [rad], speed [m/s]), for `on_their_scenes.py
+--trace`.
 """
 
 import json
@@ -142,9 +145,33 @@ def dump(policy: str, shield: str, first: int, n: int, every: int) -> None:
             calls.clear()
 
 
+def trace(policy: str, shield: str, seed: int) -> None:
+    env, rng = make_env(shield), np.random.default_rng(seed)
+    env.reset(is_training=False, testing_seeds=seed)
+    order = list(env.road.vehicles)
+    controlled = {id(v) for v in env.controlled_vehicles}
+    print(json.dumps({"seed": seed, "shield": shield, "policy": policy,
+                      "scene": [["-".join(map(str, v.lane_index)), float(v.position[0]),
+                                 float(v.position[1]), float(v.speed), id(v) in controlled]
+                                for v in order]}), flush=True)
+
+    def state(step):
+        return {"step": step, "vehicles": [[float(v.position[0]), float(v.position[1]),
+                                            float(v.heading), float(v.speed)] for v in order]}
+    print(json.dumps(state(0)), flush=True)
+    done, step = False, 0
+    while not done:
+        _, _, done, _ = env.step(actions(env, policy, rng))
+        step += 1
+        print(json.dumps(state(step)), flush=True)
+
+
 if __name__ == "__main__":
-    cmd, policy, shield, first, n = sys.argv[1:6]
+    cmd, policy, shield, first = sys.argv[1:5]
+    n = sys.argv[5] if len(sys.argv) > 5 else "1"
     if cmd == "compare":
         compare(policy, shield, int(first), int(n))
+    elif cmd == "trace":
+        trace(policy, shield, int(first))
     else:
         dump(policy, shield, int(first), int(n), int(sys.argv[6]))
