@@ -85,15 +85,22 @@ def test_agents_per_process_layout_gives_the_same_digests():
     assert dist["runtime"]["processes"] == math.ceil(most / 4)
 
 
-def test_the_paper_profile_runs_distributed_with_the_same_digests():
+@pytest.mark.parametrize("profile", ["paper", "paper:steering=paper-time,stepped-ahead=on"])
+def test_the_paper_profile_runs_distributed_with_the_same_digests(profile):
     """The paper-time MASS through real agents (its parents' SafeInput/GParam over Zenoh, under
-    loss): the same protocol machine, so the same digests as in-process."""
+    loss): the same protocol machine, so the same digests as in-process; with the switches that
+    step the world as the authors' env too (the agents' cores and the world process both take
+    them from the run's configuration: other digests than the default's)."""
     args = ["--episodes", "2", "--seed", "61", "--shield", "mass", "--policy", "random",
-            "--faults", FAULTS, "--profile", "paper"]
-    dist = _json(["run", "--agents-per-process", "4"] + args)
-    local = _json(["simulate"] + args)
+            "--faults", FAULTS]
+    dist = _json(["run", "--agents-per-process", "4", "--profile", profile] + args)
+    local = _json(["simulate", "--profile", profile] + args)
     assert [e["digest"] for e in dist["episodes"]] == [e["digest"] for e in local["episodes"]]
-    assert dist["profile"] == local["profile"] == "paper"
+    assert dist["profile"] == local["profile"] == profile
+    if profile != "paper":
+        default = _json(["simulate", "--profile", "paper"] + args)
+        assert [e["digest"] for e in default["episodes"]] != [e["digest"]
+                                                              for e in local["episodes"]]
 
 
 def test_realtime_mode_gives_the_same_digest_when_nothing_is_late():
