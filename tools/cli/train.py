@@ -34,8 +34,8 @@ def add_parser(sub, name: str) -> None:
     tr.add_argument("--batch", type=_positive, default=32, metavar="B",
                     help="run the rollouts and evaluations as arrays, B episodes at a time, in "
                          "this process (the batched simulator; the same weights, faster), where "
-                         "the controller's configuration allows (marl-cs, the paper profile and "
-                         "V2V faults use --workers processes instead); several runs (--seeds, "
+                         "the controller's configuration allows (marl-cs, V2V faults, an insider and "
+                         "the paper's env switches use --workers processes instead); several runs (--seeds, "
                          "several controllers) are then trained in lockstep, their episodes in "
                          "shared batches; 1: always --workers; default 32")
     tr.add_argument("--json", action="store_true")
