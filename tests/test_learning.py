@@ -143,18 +143,19 @@ def test_unknown_controller_is_one_line():
 
 
 def test_best_is_the_bundled_actor_of_the_runs_profile():
-    """"best" names MARL-MASS at the paper's budget for the run's shield profile where that
-    actor is shipped (the provable one is), else the 1,000-episode MARL-MASS actor; a run
-    records the concrete name, and its JSON says which."""
+    """"best" names MARL-MASS at the paper's budget for the run's shield profile (both
+    profiles' are shipped, with MARL-HSS's); a run records the concrete name, and its JSON
+    says which."""
     from v2x_mass.policy import budget_path, load_actor, make_policy, resolve
-    assert budget_path("marl-mass", "provable").is_file()
-    assert budget_path("marl-hss", "provable").is_file()
-    about = json.loads(budget_path("marl-mass", "provable").with_suffix(".json").read_text())
-    assert about["episodes_trained"] == 20_000 and about["profile"] == "provable"
-    assert about["evaluation"]["collisions"] == 0
     for profile in ("provable", "paper"):
-        shipped = budget_path("marl-mass", profile).is_file()
-        assert resolve("best", profile) == ("marl-mass@" + profile if shipped else "marl-mass")
+        for controller in ("marl-mass", "marl-hss"):
+            about = json.loads(budget_path(controller, profile).with_suffix(".json").read_text())
+            assert about["episodes_trained"] == 20_000 and about["profile"] == profile
+            assert about["controller"] == controller and about["evaluation"]["episodes"] == 100
+            assert budget_path(controller, profile).is_file()
+        assert resolve("best", profile) == "marl-mass@" + profile
+    about = json.loads(budget_path("marl-mass", "provable").with_suffix(".json").read_text())
+    assert about["evaluation"]["collisions"] == 0        # the promise: nothing to choose around
     a = make_policy("best", "provable")
     b = load_actor(budget_path("marl-mass", "provable"))
     assert all((wa == wb).all() and (ba == bb).all()
