@@ -231,7 +231,7 @@ def test_the_env_switches_parse_and_the_batch_leaves_them_to_the_scalar_path():
     from v2x_mass.simulator.batch.episodes import unsupported
     sw = Profile("paper:steering=paper-time,stepped-ahead=on").switches
     assert sw.paper_steering and sw.stepped_ahead and sw.standstill_trap
-    assert Profile("paper").switches.is_default()
+    assert Profile("paper").switches == ps.Switches()
     with pytest.raises(ps.ProfileError, match="steering=paper-time"):
         Profile("paper:steering=2020")
     assert "scalar only" in unsupported(EpisodeConfig(shield="mass",

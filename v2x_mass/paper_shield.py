@@ -99,9 +99,6 @@ class Switches:
     paper_steering: bool = False     # steering=paper-time: the steering angle is the slip command
     stepped_ahead: bool = False      # stepped-ahead=on: slot tests see vehicles ahead stepped
 
-    def is_default(self) -> bool:
-        return self == Switches()
-
 
 class ProfileError(UserError, ValueError):
     """A profile string that does not parse."""
