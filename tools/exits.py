@@ -9,6 +9,7 @@ removed). Anything else is a bug and keeps its traceback.
 
 from __future__ import annotations
 
+import asyncio
 import signal
 import sys
 
@@ -37,6 +38,16 @@ class Terminated(KeyboardInterrupt):
 
 def _on_sigterm(signum, frame):
     raise Terminated()
+
+
+def run_async(coro):
+    """`asyncio.run(coro)`, with the coroutine closed on the way out: a Ctrl-C or SIGTERM that
+    lands before the loop has started it leaves no "coroutine ... was never awaited" warning
+    beside the one line `guarded` prints."""
+    try:
+        return asyncio.run(coro)
+    finally:
+        coro.close()
 
 
 def guarded(main, announce_signals: bool = True) -> int:

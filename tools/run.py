@@ -21,6 +21,7 @@ from pathlib import Path
 from v2x_mass.simulator.metrics import summarise
 from v2x_mass import keyspace
 from v2x_mass.errors import UserError
+from v2x_mass.tools.exits import run_async
 
 
 PROFILE_ENV = "V2X_MASS_PROFILE"   # a folder: each agent process writes agent-<first>.prof there
@@ -192,7 +193,7 @@ def local_run(config, policy: str, seeds: list[int], processes: int | None = Non
             ends = [eps[k * routers // len(groups)] for k in range(len(groups))]
         return spawn_agents(run_id, ends, groups, timeout_s, keys)
     try:
-        doc = asyncio.run(world_main(
+        doc = run_async(world_main(
             config, policy, seeds, run_id, [endpoint], [], vehicles, timeout_s,
             start_agents=start, progress=progress, realtime=realtime, record=record,
             tick_progress=tick_progress, live=live, access=access, keys=keys,
@@ -303,7 +304,7 @@ def agent_process(run_id: str, vehicles: list[int], connect: list[str], timeout_
             security.load_signer(Path(keys), run_id, v)
         if (Path(keys) / access.ACCESS_FILE).is_file():   # else: signing keys only
             access.load_identity(Path(keys), access.agent_name(vehicles))
-    asyncio.run(agents_main(run_id, vehicles, [], connect, timeout_s, keys))
+    run_async(agents_main(run_id, vehicles, [], connect, timeout_s, keys))
     return 0
 
 

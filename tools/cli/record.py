@@ -6,7 +6,7 @@ import argparse
 import json
 
 from v2x_mass.tools.cli.common import _add_keys_args, command_group
-from v2x_mass.tools.exits import CliError
+from v2x_mass.tools.exits import CliError, run_async
 
 
 def _rate(text: str) -> float:
@@ -70,19 +70,17 @@ def _add_diff(sub) -> None:
 
 
 def cmd_record(args) -> int:
-    import asyncio
     from v2x_mass.tools import run as rt
     identity = None
     if args.keys:
         from v2x_mass import access
         identity = access.load_identity(args.keys, access.RECORDER)
-    n = asyncio.run(rt.record_main(args.run, args.connect, args.file, identity))
+    n = run_async(rt.record_main(args.run, args.connect, args.file, identity))
     print(f"recorded {n} messages to {args.file}")
     return 0
 
 
 def cmd_replay(args) -> int:
-    import asyncio
     from v2x_mass.tools import record
     from v2x_mass.tools import run as rt
 
@@ -100,8 +98,8 @@ def cmd_replay(args) -> int:
     if not args.listen and not args.connect:
         raise CliError("replay needs --listen ENDPOINT or --connect ENDPOINT (or --verify)")
     _, records = record.read_whole(args.file, "replay it")
-    n = asyncio.run(rt.replay_main(records, args.listen, args.connect, args.rate, args.t_from,
-                                   args.t_to, args.only))
+    n = run_async(rt.replay_main(records, args.listen, args.connect, args.rate, args.t_from,
+                                 args.t_to, args.only))
     print(json.dumps({"published": n, "complete": True}) if args.json else f"published {n} messages")
     return 0
 

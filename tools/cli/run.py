@@ -7,7 +7,7 @@ from v2x_mass.tools.cli.common import (command_group, _add_degraded_arg, _add_ke
                               _positive, _seconds, _vehicles)
 from v2x_mass.tools.cli.options import _access, _check_insiders, _config, _live, _resolve_policy, _what
 from v2x_mass.tools.cli.report import _emit, _exit_code, _progress, degradations
-from v2x_mass.tools.exits import CliError
+from v2x_mass.tools.exits import CliError, run_async
 
 
 def _add_run(sub) -> None:
@@ -131,17 +131,15 @@ def cmd_run(args) -> int:
 
 
 def cmd_world(args) -> int:
-    import asyncio
-
     from v2x_mass.tools import run as rt
 
     config = _config(args)
     args.policy = _resolve_policy(args.policy, config)
     seeds = [args.seed + k for k in range(args.episodes)]
     access = _access(args)
-    doc = asyncio.run(rt.world_main(config, args.policy, seeds, args.run, args.listen,
-                                    args.connect, _vehicles(args.vehicles), args.timeout,
-                                    live=_live(args), access=access))
+    doc = run_async(rt.world_main(config, args.policy, seeds, args.run, args.listen,
+                                  args.connect, _vehicles(args.vehicles), args.timeout,
+                                  live=_live(args), access=access))
     doc["runtime"]["degraded"] = degradations(doc["runtime"])
     _emit(doc, args, f"world run={args.run}")
     return _exit_code(doc["runtime"], args)
@@ -155,8 +153,6 @@ def cmd_spawn(args) -> int:
 
 
 def cmd_router(args) -> int:
-    import asyncio
-
     from v2x_mass.tools import run as rt
     access = None
     if args.keys:
@@ -164,7 +160,7 @@ def cmd_router(args) -> int:
         import dataclasses
         access = dataclasses.replace(acc.load_access(args.keys), relay=True)
         access.router_identity()           # present: fail here, in one line
-    asyncio.run(rt.router_main(args.listen, args.connect, access))
+    run_async(rt.router_main(args.listen, args.connect, access))
     return 0
 
 
