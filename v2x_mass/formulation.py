@@ -122,10 +122,14 @@ class Paper:
 
     def __init__(self, switches: paper_shield.Switches):
         self.switches = switches
-        self.paper_steering = switches.paper_steering
         self.collaborate_adj = False     # MASS: h_lona invariant at the last tick
         self.g_last = 1.0                # own g(x) after the last tick
         self.slots: tuple | None = None  # (Slots, constrain_adj) of this tick; None: unshielded
+
+    @property
+    def paper_steering(self) -> bool:
+        """`control.steering_control`'s paper-time form (the `steering=paper-time` switch)."""
+        return self.switches.paper_steering
 
     def links(self, core, own: Observed, known) -> tuple[int, ...]:
         """The vehicles among `known` that can be parents: the leader and adjacent leader

@@ -65,14 +65,14 @@ def trace(path: str, profile: str = "paper") -> dict:
     """Step our episode from their traced scene alongside their states (see the docstring)."""
     with open(path) as f:
         head, *theirs = [json.loads(line) for line in f if line.strip()]
-    states = []
+    def state(w: World) -> np.ndarray:
+        return np.stack([w.x, w.y, w.heading, w.speed], axis=1)
 
     def on_tick(ep):
-        w = ep.world
-        if w.tick % TICKS_PER_DECISION == 0:
-            states.append(np.stack([w.x, w.y, w.heading, w.speed], axis=1))
+        if ep.world.tick % TICKS_PER_DECISION == 0:
+            states.append(state(ep.world))
     world = World(spawns=spawns_of(head["scene"]))
-    states.append(np.stack([world.x, world.y, world.heading, world.speed], axis=1))
+    states = [state(world)]
     run_episode(head["seed"], EpisodeConfig(shield=SHIELD_OF[head["shield"]], profile=profile),
                 make_policy(head["policy"]), on_tick=on_tick, world=world)
     rows, first = [], None

@@ -12,9 +12,9 @@ episode (mean speed m/s, merge %, min time headway s, crash, and the initial sce
 vehicle's lane, x, y [m], speed [m/s] and whether it is controlled, for `on_their_scenes.py`);
 `dump` prints the inputs and outputs of shield calls (every EVERY-th call, plus every call
 with the adjacent row on or with the lane change refused), in `v2x_mass.paper_shield.Scene`
-terms. `trace` prints one episode's scene (as `compare`), then its state after every decision step (every vehicle, in
-the initial scene's order: x, y [m], heading [rad], speed [m/s]), for `on_their_scenes.py
---trace`.
+terms. `trace` prints one episode's scene (as `compare`), then its state after every decision
+step (every vehicle, in the initial scene's order: x, y [m], heading [rad], speed [m/s]), for
+`on_their_scenes.py --trace`.
 """
 
 import json
@@ -61,13 +61,18 @@ def actions(env, policy: str, rng) -> tuple:
     return tuple(out)
 
 
+def scene_of(env) -> list:
+    """The episode's initial scene: each vehicle's lane, x, y [m], speed [m/s], controlled."""
+    controlled = {id(v) for v in env.controlled_vehicles}
+    return [["-".join(map(str, v.lane_index)), float(v.position[0]), float(v.position[1]),
+             float(v.speed), id(v) in controlled] for v in env.road.vehicles]
+
+
 def compare(policy: str, shield: str, first: int, n: int) -> None:
     env, rng = make_env(shield), np.random.default_rng(first)
     for seed in range(first, first + n):
         env.reset(is_training=False, testing_seeds=seed)
-        controlled = {id(v) for v in env.controlled_vehicles}
-        scene = [["-".join(map(str, v.lane_index)), float(v.position[0]), float(v.position[1]),
-                  float(v.speed), id(v) in controlled] for v in env.road.vehicles]
+        scene = scene_of(env)
         done, steps, speed, min_headway = False, 0, 0.0, float("inf")
         while not done:
             _, _, done, info = env.step(actions(env, policy, rng))
@@ -149,11 +154,8 @@ def trace(policy: str, shield: str, seed: int) -> None:
     env, rng = make_env(shield), np.random.default_rng(seed)
     env.reset(is_training=False, testing_seeds=seed)
     order = list(env.road.vehicles)
-    controlled = {id(v) for v in env.controlled_vehicles}
     print(json.dumps({"seed": seed, "shield": shield, "policy": policy,
-                      "scene": [["-".join(map(str, v.lane_index)), float(v.position[0]),
-                                 float(v.position[1]), float(v.speed), id(v) in controlled]
-                                for v in order]}), flush=True)
+                      "scene": scene_of(env)}), flush=True)
 
     def state(step):
         return {"step": step, "vehicles": [[float(v.position[0]), float(v.position[1]),
