@@ -404,21 +404,28 @@ def train(config: TrainConfig, out: Path, progress=None, on_start=None, workers:
 
 
 def train_lockstep(runs: list[tuple[TrainConfig, Path]], progress=None, batch: int = 32,
-                   on_start=None) -> list[Path]:
+                   on_start=None, workers: int = 1) -> list[Path]:
     """Several runs (each resumable, as `train`) stepped together: each round collects every
     unfinished run's update episodes in one batched simulator (`simulator.batch`; the runs
     must differ only in controller (shield hss or mass, reward) and seed, on a configuration the
     batched simulator runs), then updates each run, then evaluates the runs that are due in one
     batch too. Each run's weights, files and metrics equal those of `train` on its own (the
-    batched rollouts equal the scalar ones). `progress(index, episodes, row)`; returns each
-    run's best actor path."""
+    batched rollouts equal the scalar ones). `workers` > 1: the runs are dealt over that many
+    processes, each stepping its share in lockstep (one core each; the same results).
+    `progress(index, episodes, row)` after each update of run `index`, `on_start(index,
+    episodes)` once its checkpoint, if any, is loaded; returns each run's best actor path."""
+    if any(not _batched(c) for c, _ in runs):
+        raise ValueError("lockstep training needs configurations the batched simulator runs")
+    if workers > 1 and len(runs) > 1:
+        _lockstep_processes(runs, progress, batch, on_start, min(workers, len(runs)))
+        return [out / "actor-best.npz" for _, out in runs]
     from .batch.episodes import run as run_batched
     from .batch.rollouts import rollouts
     from v2x_mass.policy import load_actor
 
-    rs = [_Run(Trainer(c, out, batch=batch), on_start) for c, out in runs]
-    if any(r.tr.batch == 1 for r in rs):
-        raise ValueError("lockstep training needs configurations the batched simulator runs")
+    rs = [_Run(Trainer(c, out, batch=batch),
+               None if on_start is None else (lambda tr, k=k: on_start(k, tr.state.episodes)))
+          for k, (c, out) in enumerate(runs)]
     try:
         while not all(r.finished for r in rs):
             live = [r for r in rs if not r.finished]
@@ -458,6 +465,83 @@ def train_lockstep(runs: list[tuple[TrainConfig, Path]], progress=None, batch: i
     for r in rs:
         plot_run(r.out)
     return [r.out / "actor-best.npz" for r in rs]
+
+
+def _lockstep_processes(runs, progress, batch: int, on_start, workers: int) -> None:
+    """`train_lockstep` over `workers` spawned processes, run k in process k % workers; their
+    starts and updates come back as events for `on_start` and `progress`. On the way out (done,
+    a failure, Ctrl-C, SIGTERM) every process is asked to stop and stops at its next
+    checkpoint; a process's error is raised here."""
+    import multiprocessing as mp
+    import os
+    import queue
+
+    ctx = mp.get_context("spawn")
+    events = ctx.Queue()
+    shares = [[(k, c, out) for k, (c, out) in enumerate(runs) if k % workers == w]
+              for w in range(workers)]
+    procs = [ctx.Process(target=_lockstep_share, args=(w, share, batch, events, os.getpid()),
+                         name=f"lockstep process {w}") for w, share in enumerate(shares)]
+    for p in procs:
+        p.start()
+    finished: set = set()
+    try:
+        while len(finished) < len(procs):
+            try:
+                kind, k, a, b = events.get(timeout=1.0)
+            except queue.Empty:         # every event of an ended process has arrived
+                gone = [p for w, p in enumerate(procs) if w not in finished and not p.is_alive()]
+                if gone:
+                    raise RuntimeError(f"lockstep training: {gone[0].name} ended with exit "
+                                       f"code {gone[0].exitcode}") from None
+                continue
+            if kind == "start" and on_start is not None:
+                on_start(k, a)
+            elif kind == "progress" and progress is not None:
+                progress(k, a, b)
+            elif kind == "done":
+                finished.add(k)
+            elif kind == "error":
+                raise a
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()           # SIGTERM: it stops after its next checkpoint
+        for p in procs:
+            p.join(timeout=600)
+            if p.is_alive():
+                p.kill()
+                p.join()
+
+
+def _lockstep_share(w: int, share, batch: int, events, parent: int) -> None:
+    """Process `w` of `_lockstep_processes`: its share of the runs, (index, config, out) each,
+    in lockstep. Ctrl-C is the parent's to handle; SIGTERM, or its parent gone, stops it after
+    the next checkpoint (a kill mid-write would leave half a CSV row)."""
+    import os
+    import pickle
+    import signal
+
+    stop = []
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+
+    def progress(j, done, row):
+        events.put(("progress", share[j][0], done, row))
+        if stop or os.getppid() != parent:
+            raise SystemExit(0)
+    try:
+        train_lockstep([(c, out) for _, c, out in share], progress, batch,
+                       lambda j, episodes: events.put(("start", share[j][0], episodes, None)))
+        events.put(("done", w, None, None))
+    except SystemExit:
+        pass
+    except BaseException as e:
+        try:
+            pickle.dumps(e)
+        except Exception:
+            e = RuntimeError(f"{type(e).__name__}: {e}")
+        events.put(("error", None, e, None))
 
 
 class _Run:

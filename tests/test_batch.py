@@ -132,7 +132,8 @@ def test_batched_equals_scalar_16_seeds(profile, shield, policy):
 def test_lockstep_training_equals_separate_runs(tmp_path):
     """Two runs (MARL-MASS seed 0, MARL-HSS seed 1) trained in lockstep, their rollouts and
     evaluations in shared batches, end with the same weights, metrics and evaluation rows as
-    each trained alone on the scalar path."""
+    each trained alone on the scalar path; so do they dealt over two processes (`train
+    --workers 2`), whose starts and updates come back to the caller."""
     import csv
 
     import numpy as np
@@ -146,17 +147,24 @@ def test_lockstep_training_equals_separate_runs(tmp_path):
     for c in configs:
         train(c, tmp_path / f"alone-{c.controller}", batch=1)
     train_lockstep([(c, tmp_path / f"lock-{c.controller}") for c in configs], batch=8)
+    events = []
+    train_lockstep([(c, tmp_path / f"split-{c.controller}") for c in configs], batch=8,
+                   workers=2, on_start=lambda k, done: events.append(("start", k, done)),
+                   progress=lambda k, done, row: events.append(("update", k, done)))
+    assert sorted(events) == [("start", 0, 0), ("start", 1, 0), ("update", 0, 4),
+                              ("update", 1, 4)]
 
     def rows(path, drop=("wall_s",)):
         with path.open(newline="") as f:
             return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(f)]
-    for c in configs:
-        a, b = tmp_path / f"alone-{c.controller}", tmp_path / f"lock-{c.controller}"
+    for c, how in [(c, how) for c in configs for how in ("lock", "split")]:
+        a, b = tmp_path / f"alone-{c.controller}", tmp_path / f"{how}-{c.controller}"
         assert rows(a / "metrics.csv") == rows(b / "metrics.csv")
         assert rows(a / "eval.csv") == rows(b / "eval.csv")
         ca, cb = load_checkpoint(a / "checkpoint.pt"), load_checkpoint(b / "checkpoint.pt")
         for k in ca["actor"]:
             assert np.array_equal(ca["actor"][k].numpy(), cb["actor"][k].numpy())
+        assert (a / "actor-best.npz").read_bytes() == (b / "actor-best.npz").read_bytes()
 
 
 def test_action_sampling_draws_what_generator_choice_draws():

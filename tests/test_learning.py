@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -106,6 +107,60 @@ def test_a_run_killed_mid_way_resumes_to_the_same_result(tmp_path):
     # the config is part of the run: another one in the same folder is refused
     with pytest.raises(CheckpointError, match="another config"):
         Trainer(TrainConfig(controller="marl-mass", seed=4, **SMALL), killed)
+
+
+def test_lockstep_processes_stop_at_a_checkpoint_on_sigterm_and_resume(tmp_path):
+    """`train` of two runs dealt over two processes, SIGTERM'd once a run has checkpointed:
+    one line, exit 143, no process left behind, every run's rows consistent with its
+    checkpoint; the same command finishes both with the weights of runs never interrupted."""
+    import os
+    import signal
+    import time
+
+    from v2x_mass.simulator.mappo import train_lockstep
+    args = ["train", "--controller", "marl-mass,marl-hss", "--seeds", "5", "--episodes", "24",
+            "--workers", "2", "--batch", "8", "--json"]
+    out = tmp_path / "killed"
+    p = subprocess.Popen(CLI + args + ["--out", str(out)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    ck = out / "marl-mass-s5" / "checkpoint.pt"
+    deadline = time.time() + 240
+    while not ck.exists() and p.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    children = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True,
+                              text=True).stdout.split()
+    assert len(children) >= 2                  # the two lockstep processes (and a tracker)
+    os.kill(p.pid, signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 143 and err.strip().splitlines()[-1] == "v2x-mass: terminated", err
+    assert "Traceback" not in err
+
+    def alive(pid):
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+        except FileNotFoundError:
+            return False
+    deadline = time.time() + 10                # (an orphan's exit may take a moment)
+    while [c for c in children if alive(c)] and time.time() < deadline:
+        time.sleep(0.05)
+    assert not [(c, Path(f"/proc/{c}/stat").read_text()) for c in children if alive(c)]
+    done = []
+    for run in ("marl-mass-s5", "marl-hss-s5"):
+        episodes = load_checkpoint(out / run / "checkpoint.pt")["state"]["episodes"]
+        rows = (out / run / "metrics.csv").read_text().strip().splitlines()[1:]
+        assert len(rows) == episodes // 4          # a row per checkpointed update, no more
+        done.append(episodes)
+    assert 0 < min(done) and max(done) < 24, "the SIGTERM did not land mid-way"
+    r = subprocess.run(CLI + args + ["--out", str(out)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert {x["resumed_at_episode"] for x in json.loads(r.stdout)["runs"]} == set(done)
+    configs = [TrainConfig(controller=c, seed=5, episodes=24) for c in ("marl-mass", "marl-hss")]
+    train_lockstep([(c, tmp_path / "straight" / f"{c.controller}-s5") for c in configs], batch=8)
+    for run in ("marl-mass-s5", "marl-hss-s5"):
+        a = _weights(tmp_path / "straight" / run / "actor-last.npz")
+        b = _weights(out / run / "actor-last.npz")
+        assert all(np.array_equal(x, y) for x, y in zip(a, b))
 
 
 def test_asking_for_more_episodes_extends_the_run(tmp_path):

@@ -505,18 +505,21 @@ def bench_train(controller: str = "marl-mass", updates: int = 3, profile: str = 
         out.update(batched=batched, batched_over_scalar=(
             scalar["wall_s_per_episode_with_evals"] / batched["wall_s_per_episode_with_evals"]),
             batched_memory=batch_memory(256),
-            lockstep=_lockstep_throughput(updates, target_episodes, batch=max(batch, 40)))
+            lockstep=_lockstep_throughput(updates, target_episodes, batch=max(batch, 40),
+                                          workers=workers))
         out["lockstep_over_scalar"] = (scalar["wall_s_per_episode_with_evals"]
                                        / out["lockstep"]["wall_s_per_episode_with_evals"])
     return out
 
 
 def _lockstep_throughput(updates: int, target_episodes: int, batch: int = 40,
-                         controllers=("marl-mass", "marl-hss"), seeds=range(5)) -> dict:
+                         controllers=("marl-mass", "marl-hss"), seeds=range(5),
+                         workers: int = 2) -> dict:
     """The paper budget's shape: MARL-MASS and MARL-HSS x 5 seeds trained in lockstep
-    (`mappo.train_lockstep`): the median wall time of a round (every run's update: rollouts
-    and learning), of an evaluation round (every run's `eval_episodes`, batched), and the
-    projection for every run to `target_episodes`."""
+    (`mappo.train_lockstep`, the runs dealt over `workers` processes as `train` does): the
+    median wall time of a round (every run's update: rollouts and learning, the processes at
+    once), of an evaluation round (one process's share of the runs' `eval_episodes`, batched,
+    in this process), and the projection for every run to `target_episodes`."""
     import shutil
     import tempfile
     from pathlib import Path
@@ -535,23 +538,29 @@ def _lockstep_throughput(updates: int, target_episodes: int, batch: int = 40,
         runs = [(TrainConfig(controller=c, seed=s, episodes=(updates + 1) * 4,
                              eval_every=10 ** 9), out / f"{c}-s{s}")
                 for c in controllers for s in seeds]
-        train_lockstep(runs, batch=batch)      # a round's wall time: one run's metrics rows
-        with (runs[0][1] / "metrics.csv").open(newline="") as f:
-            walls = [float(r["wall_s"]) for r in csv.DictReader(f)]
-        round_s = float(np.median(np.diff(walls)))
+        share = -(-len(runs) // workers)        # runs per process (the first's, the most)
+        train_lockstep(runs, batch=batch, workers=workers)
+        walls = []                              # a round's wall time: each process's rows
+        for _, out_k in runs[:workers]:
+            with (out_k / "metrics.csv").open(newline="") as f:
+                walls += list(np.diff([float(r["wall_s"]) for r in csv.DictReader(f)]))
+        round_s = float(np.median(walls))
     finally:
         shutil.rmtree(out, ignore_errors=True)
-    c = TrainConfig()                          # an evaluation round: every run's episodes
+    c = TrainConfig()                          # an evaluation round: a process's episodes
     n = len(controllers) * len(seeds)
     t0 = time.perf_counter()
-    batched.run(list(range(10_000_000, 10_000_000 + n * c.eval_episodes)),
+    batched.run(list(range(10_000_000, 10_000_000 + share * c.eval_episodes)),
                 EpisodeConfig(shield="mass"), make_policy("best"), batch,
-                reward=REWARDS["custom"], shields=["mass", "hss"] * (n * c.eval_episodes // 2))
+                reward=REWARDS["custom"],
+                shields=["mass", "hss"] * (share * c.eval_episodes // 2)
+                + ["mass"] * (share * c.eval_episodes % 2))
     eval_round_s = time.perf_counter() - t0
     per_episode = round_s / (c.episodes_per_update * n)
     evals = target_episodes // c.eval_every
     projected = target_episodes * n * per_episode + evals * max(eval_round_s, 0.0)
-    return {"runs": n, "batch": batch, "rounds": updates, "round_s": round_s,
+    return {"runs": n, "processes": workers, "batch": batch, "rounds": updates,
+            "round_s": round_s,
             "run_episodes_per_s": 1.0 / per_episode,
             "eval_round_s": eval_round_s,
             "wall_s_per_episode_with_evals": projected / (target_episodes * n),

@@ -100,7 +100,10 @@ def save_actor(path: str | Path, layers: list[tuple[np.ndarray, np.ndarray]]) ->
     arrays = {"format": np.array(FORMAT)}
     for k, (w, b) in enumerate(layers):
         arrays[f"w{k}"], arrays[f"b{k}"] = w, b
-    np.savez(path, **arrays)
+    tmp = Path(path).with_suffix(".tmp")
+    with tmp.open("wb") as f:
+        np.savez(f, **arrays)
+    tmp.replace(path)               # atomic: a kill never leaves half a policy file
 
 
 def load_actor(path: str | Path, greedy: bool = True) -> ActorPolicy:

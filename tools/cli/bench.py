@@ -37,7 +37,8 @@ def add_parser(sub, name: str) -> None:
                     help="the run length to project")
     _add_profile_arg(bt)
     bt.add_argument("--workers", type=_positive, default=2,
-                    help="rollout workers of the scalar baseline (default 2)")
+                    help="rollout workers of the scalar baseline, and the processes the "
+                         "10-run lockstep is dealt over (as train does; default 2)")
     bt.add_argument("--batch", type=_positive, default=32, metavar="B",
                     help="episodes at a time of the batched run measured beside the baseline "
                          "(1: the baseline only; default 32)")

@@ -29,8 +29,10 @@ def add_parser(sub, name: str) -> None:
                          "evaluations as Ray tasks")
     _add_awareness_args(tr)
     tr.add_argument("--workers", type=_positive, default=2,
-                    help="processes collecting each update's episodes and the evaluations "
-                         "(the trained weights do not depend on it)")
+                    help="processes collecting each update's episodes and the evaluations; "
+                         "runs trained in lockstep are dealt over this many processes instead, "
+                         "each stepping its share (the trained weights depend on neither); "
+                         "default 2")
     tr.add_argument("--batch", type=_positive, default=32, metavar="B",
                     help="run the rollouts and evaluations as arrays, B episodes at a time, in "
                          "this process (the batched simulator; the same weights, faster), where "
@@ -148,10 +150,10 @@ def _train_lockstep(runs, args) -> list[dict]:
     with _progress(total, f"train {len(runs)} runs in lockstep", True, "episodes") as prog:
         task = prog.add_task("train", total=total)
 
-        def on_start(tr):
-            started[tr.out] = tr.state.episodes
-            if tr.state.episodes and not args.json:
-                print(f"resuming {tr.out} at episode {tr.state.episodes}", file=sys.stderr)
+        def on_start(k, episodes):
+            started[runs[k][1]] = episodes
+            if episodes and not args.json:
+                print(f"resuming {runs[k][1]} at episode {episodes}", file=sys.stderr)
 
         def hook(k, episodes, row):
             done[k] = episodes
@@ -160,7 +162,7 @@ def _train_lockstep(runs, args) -> list[dict]:
                 description=f"{runs[k][0].controller} s{runs[k][0].seed}: r {row['reward']:.1f} "
                             f"v {row['speed']:.1f} m/s merge {row['merge']:.0f}%")
         try:
-            bests = train_lockstep(runs, hook, args.batch, on_start)
+            bests = train_lockstep(runs, hook, args.batch, on_start, args.workers)
         except CheckpointError as e:
             raise CliError(str(e)) from None
     wall = time.perf_counter() - t0
