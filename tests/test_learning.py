@@ -163,6 +163,22 @@ def test_lockstep_processes_stop_at_a_checkpoint_on_sigterm_and_resume(tmp_path)
         assert all(np.array_equal(x, y) for x, y in zip(a, b))
 
 
+def test_several_controllers_train_in_lockstep_groups(tmp_path):
+    """Unshielded and shielded runs cannot share a batch: `train` steps each kind in lockstep,
+    one group after the other, and reports the runs in the order asked for."""
+    p = subprocess.run(CLI + ["train", "--controller", "unsafe,marl-hss", "--seeds", "0-1",
+                              "--episodes", "4", "--out", str(tmp_path), "--json"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    runs = json.loads(p.stdout)["runs"]
+    assert [(r["controller"], r["seed"]) for r in runs] == [
+        ("unsafe", 0), ("unsafe", 1), ("marl-hss", 0), ("marl-hss", 1)]
+    assert p.stderr.count("train 2 runs in lockstep episodes: 8/8 (100 %)") == 2
+    for r in runs:
+        assert load_checkpoint(tmp_path / f"{r['controller']}-s{r['seed']}" / "checkpoint.pt")[
+            "state"]["episodes"] == 4
+
+
 def test_asking_for_more_episodes_extends_the_run(tmp_path):
     """The same command with a larger --episodes continues the run to the new length (the
     same weights as a run started with it); fewer than already trained is refused, saying why."""

@@ -34,12 +34,13 @@ def add_parser(sub, name: str) -> None:
                          "each stepping its share (the trained weights depend on neither); "
                          "default 2")
     tr.add_argument("--batch", type=_positive, default=32, metavar="B",
-                    help="run the rollouts and evaluations as arrays, B episodes at a time, in "
-                         "this process (the batched simulator; the same weights, faster), where "
+                    help="run the rollouts and evaluations as arrays, B episodes at a time, on "
+                         "this machine (the batched simulator; the same weights, faster), where "
                          "the controller's configuration allows (marl-cs, V2V faults, an insider and "
                          "the paper's env switches use --workers processes instead); several runs (--seeds, "
                          "several controllers) are then trained in lockstep, their episodes in "
-                         "shared batches; 1: always --workers; default 32")
+                         "shared batches (the shielded runs, then the unshielded ones); 1: "
+                         "always --workers; default 32")
     tr.add_argument("--json", action="store_true")
 
 
@@ -70,8 +71,14 @@ def main(args) -> int:
     t0 = time.perf_counter()
     if len(runs) > 1 and args.cluster:
         results = _train_on_cluster(runs, args)
-    elif len(runs) > 1 and args.batch > 1 and _lockstep_ok(runs):
-        results = _train_lockstep(runs, args)
+    elif len(runs) > 1 and args.batch > 1:
+        results = [None] * len(runs)
+        for group in _lockstep_groups(runs):
+            sub = [runs[k] for k in group]
+            done = (_train_lockstep(sub, args) if len(sub) > 1
+                    else [_train_one(*sub[0], args)])
+            for k, r in zip(group, done):
+                results[k] = r
     else:
         results = [_train_one(config, out, args) for config, out in runs]
     for r in results:
@@ -128,14 +135,19 @@ def _train_one(config, out, args) -> dict:
     return _run_result(config, out, best, time.perf_counter() - t0, started.get("from", 0))
 
 
-def _lockstep_ok(runs) -> bool:
-    """Whether several runs can be stepped together in one batched simulator (their episodes
-    differ only in the shield, hss or mass, and the reward)."""
-    from v2x_mass.simulator.batch.rollouts import episode_config, supported
+def _lockstep_groups(runs) -> list[list[int]]:
+    """The runs' indices in the groups trained one after another: the runs the batched
+    simulator steps together (their episodes differ only in the shield, hss or mass, and the
+    reward; so the shielded runs, and the unshielded ones), each in lockstep; every run it
+    cannot step (MARL-CS, V2V faults, ...) on its own, on --workers processes."""
+    from v2x_mass.simulator.batch.rollouts import supported
 
-    shielded = {episode_config(c).shield != "none" for c, _ in runs}
-    base = {(c.faults, c.sensing_range, c.profile) for c, _ in runs}
-    return len(base) == 1 and shielded == {True} and all(supported(c) for c, _ in runs)
+    groups: dict = {}
+    for k, (c, _) in enumerate(runs):
+        key = ((c.shield != "none", c.faults, c.sensing_range, c.profile) if supported(c)
+               else ("alone", k))
+        groups.setdefault(key, []).append(k)
+    return list(groups.values())
 
 
 def _train_lockstep(runs, args) -> list[dict]:
