@@ -77,6 +77,11 @@ class CheckpointError(UserError, ValueError):
     """A checkpoint that cannot be loaded: missing, corrupt, truncated or incompatible."""
 
 
+class LockstepError(UserError, RuntimeError):
+    """A process of a lockstep training ended (killed, or stopped by a SIGTERM of its own)
+    before its runs finished: each run keeps its last checkpoint."""
+
+
 def _torch():
     import torch
     torch.set_num_threads(1)
@@ -404,7 +409,7 @@ def train(config: TrainConfig, out: Path, progress=None, on_start=None, workers:
 
 
 def train_lockstep(runs: list[tuple[TrainConfig, Path]], progress=None, batch: int = 32,
-                   on_start=None, workers: int = 1) -> list[Path]:
+                   on_start=None, workers: int = 1, stop=None) -> list[Path]:
     """Several runs (each resumable, as `train`) stepped together: each round collects every
     unfinished run's update episodes in one batched simulator (`simulator.batch`; the runs
     must differ only in controller (shield hss or mass, reward) and seed, on a configuration the
@@ -413,7 +418,8 @@ def train_lockstep(runs: list[tuple[TrainConfig, Path]], progress=None, batch: i
     batched rollouts equal the scalar ones). `workers` > 1: the runs are dealt over that many
     processes, each stepping its share in lockstep (one core each; the same results).
     `progress(index, episodes, row)` after each update of run `index`, `on_start(index,
-    episodes)` once its checkpoint, if any, is loaded; returns each run's best actor path."""
+    episodes)` once its checkpoint, if any, is loaded; `stop()` true after a round (every run
+    checkpointed) ends it there. Returns each run's best actor path."""
     if any(not _batched(c) for c, _ in runs):
         raise ValueError("lockstep training needs configurations the batched simulator runs")
     if workers > 1 and len(runs) > 1:
@@ -459,6 +465,8 @@ def train_lockstep(runs: list[tuple[TrainConfig, Path]], progress=None, batch: i
                 if r in live:
                     r.save(None if progress is None else
                            (lambda done, row, k=k: progress(k, done, row)))
+            if stop is not None and stop():
+                break
     finally:
         for r in rs:
             r.tr.close()
@@ -470,8 +478,8 @@ def train_lockstep(runs: list[tuple[TrainConfig, Path]], progress=None, batch: i
 def _lockstep_processes(runs, progress, batch: int, on_start, workers: int) -> None:
     """`train_lockstep` over `workers` spawned processes, run k in process k % workers; their
     starts and updates come back as events for `on_start` and `progress`. On the way out (done,
-    a failure, Ctrl-C, SIGTERM) every process is asked to stop and stops at its next
-    checkpoint; a process's error is raised here."""
+    a failure, Ctrl-C, SIGTERM) every process is asked to stop and stops once its round's runs
+    have checkpointed; a process's error is raised here."""
     import multiprocessing as mp
     import os
     import queue
@@ -492,8 +500,9 @@ def _lockstep_processes(runs, progress, batch: int, on_start, workers: int) -> N
             except queue.Empty:         # every event of an ended process has arrived
                 gone = [p for w, p in enumerate(procs) if w not in finished and not p.is_alive()]
                 if gone:
-                    raise RuntimeError(f"lockstep training: {gone[0].name} ended with exit "
-                                       f"code {gone[0].exitcode}") from None
+                    raise LockstepError(f"lockstep training: {gone[0].name} ended with exit "
+                                        f"code {gone[0].exitcode} before its runs finished; "
+                                        "the same command resumes them") from None
                 continue
             if kind == "start" and on_start is not None:
                 on_start(k, a)
@@ -501,12 +510,15 @@ def _lockstep_processes(runs, progress, batch: int, on_start, workers: int) -> N
                 progress(k, a, b)
             elif kind == "done":
                 finished.add(k)
+            elif kind == "stopped":
+                raise LockstepError(f"lockstep training: {procs[k].name} was stopped (SIGTERM) "
+                                    "before its runs finished; the same command resumes them")
             elif kind == "error":
                 raise a
     finally:
         for p in procs:
             if p.is_alive():
-                p.terminate()           # SIGTERM: it stops after its next checkpoint
+                p.terminate()           # SIGTERM: it stops after its round's checkpoints
         for p in procs:
             p.join(timeout=600)
             if p.is_alive():
@@ -516,26 +528,22 @@ def _lockstep_processes(runs, progress, batch: int, on_start, workers: int) -> N
 
 def _lockstep_share(w: int, share, batch: int, events, parent: int) -> None:
     """Process `w` of `_lockstep_processes`: its share of the runs, (index, config, out) each,
-    in lockstep. Ctrl-C is the parent's to handle; SIGTERM, or its parent gone, stops it after
-    the next checkpoint (a kill mid-write would leave half a CSV row)."""
+    in lockstep. Ctrl-C is the parent's to handle; SIGTERM, or its parent gone, stops it once
+    every run of the round has checkpointed (a kill mid-write would leave half a CSV row)."""
     import os
     import pickle
     import signal
 
-    stop = []
+    asked = []
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
-
-    def progress(j, done, row):
-        events.put(("progress", share[j][0], done, row))
-        if stop or os.getppid() != parent:
-            raise SystemExit(0)
+    signal.signal(signal.SIGTERM, lambda *_: asked.append(True))
     try:
-        train_lockstep([(c, out) for _, c, out in share], progress, batch,
-                       lambda j, episodes: events.put(("start", share[j][0], episodes, None)))
-        events.put(("done", w, None, None))
-    except SystemExit:
-        pass
+        train_lockstep([(c, out) for _, c, out in share],
+                       lambda j, done, row: events.put(("progress", share[j][0], done, row)),
+                       batch,
+                       lambda j, episodes: events.put(("start", share[j][0], episodes, None)),
+                       stop=lambda: bool(asked) or os.getppid() != parent)
+        events.put(("stopped" if asked else "done", w, None, None))
     except BaseException as e:
         try:
             pickle.dumps(e)

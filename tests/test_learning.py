@@ -110,9 +110,11 @@ def test_a_run_killed_mid_way_resumes_to_the_same_result(tmp_path):
 
 
 def test_lockstep_processes_stop_at_a_checkpoint_on_sigterm_and_resume(tmp_path):
-    """`train` of two runs dealt over two processes, SIGTERM'd once a run has checkpointed:
-    one line, exit 143, no process left behind, every run's rows consistent with its
-    checkpoint; the same command finishes both with the weights of runs never interrupted."""
+    """`train` of two runs dealt over two processes. One of the processes SIGTERM'd: it stops
+    after its round, and the command says so in one line (exit 2). The command SIGTERM'd once
+    a run has checkpointed: one line, exit 143, no process left behind, every run's rows
+    consistent with its checkpoint. The same command then finishes both runs with the weights
+    of runs never interrupted."""
     import os
     import signal
     import time
@@ -121,15 +123,29 @@ def test_lockstep_processes_stop_at_a_checkpoint_on_sigterm_and_resume(tmp_path)
     args = ["train", "--controller", "marl-mass,marl-hss", "--seeds", "5", "--episodes", "24",
             "--workers", "2", "--batch", "8", "--json"]
     out = tmp_path / "killed"
-    p = subprocess.Popen(CLI + args + ["--out", str(out)], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
     ck = out / "marl-mass-s5" / "checkpoint.pt"
-    deadline = time.time() + 240
-    while not ck.exists() and p.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-    children = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True,
-                              text=True).stdout.split()
-    assert len(children) >= 2                  # the two lockstep processes (and a tracker)
+
+    def started():
+        p = subprocess.Popen(CLI + args + ["--out", str(out)], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+        before = ck.stat().st_mtime_ns if ck.exists() else 0
+        deadline = time.time() + 240
+        while ((ck.stat().st_mtime_ns if ck.exists() else 0) == before and p.poll() is None
+               and time.time() < deadline):
+            time.sleep(0.02)
+        children = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True,
+                                  text=True).stdout.split()
+        lockstep = [c for c in children
+                    if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
+        assert p.poll() is None and len(lockstep) == 2, (p.poll(), children)
+        return p, lockstep
+
+    p, lockstep = started()                     # one lockstep process stopped from outside
+    os.kill(int(lockstep[-1]), signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 2 and "was stopped (SIGTERM) before its runs finished" in err, err
+    assert "Traceback" not in err
+    p, children = started()                     # the command stopped
     os.kill(p.pid, signal.SIGTERM)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 143 and err.strip().splitlines()[-1] == "v2x-mass: terminated", err
