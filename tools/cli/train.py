@@ -39,8 +39,8 @@ def add_parser(sub, name: str) -> None:
                          "the controller's configuration allows (marl-cs, V2V faults, an insider and "
                          "the paper's env switches use --workers processes instead); several runs (--seeds, "
                          "several controllers) are then trained in lockstep, their episodes in "
-                         "shared batches (the shielded runs, then the unshielded ones); 1: "
-                         "always --workers; default 32")
+                         "shared batches (the shielded runs together, the unshielded ones "
+                         "together, one group after the other); 1: always --workers; default 32")
     tr.add_argument("--json", action="store_true")
 
 
@@ -136,10 +136,11 @@ def _train_one(config, out, args) -> dict:
 
 
 def _lockstep_groups(runs) -> list[list[int]]:
-    """The runs' indices in the groups trained one after another: the runs the batched
-    simulator steps together (their episodes differ only in the shield, hss or mass, and the
-    reward; so the shielded runs, and the unshielded ones), each in lockstep; every run it
-    cannot step (MARL-CS, V2V faults, ...) on its own, on --workers processes."""
+    """The runs' indices in the groups trained one after another, in the order of their first
+    run: the runs the batched simulator steps together (their episodes differ only in the
+    shield, hss or mass, and the reward: the shielded runs, and the unshielded ones), each
+    group in lockstep; every run it cannot step (MARL-CS, V2V faults, ...) on its own, on
+    --workers processes."""
     from v2x_mass.simulator.batch.rollouts import supported
 
     groups: dict = {}
