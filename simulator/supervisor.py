@@ -31,15 +31,26 @@ from .rewards import headway_distances, neighbours
 HORIZON_TICKS = 24
 
 
-def _rollout(x, y, h, v, targets: control.Targets, ticks: int) -> list[tuple]:
+def _rollout(x, y, h, v, targets: control.Targets, ticks: int,
+             paper_steering: bool = False) -> list[tuple]:
+    """(x [m], y [m], heading [rad], speed [m/s]) after each of `ticks` ticks of the nominal
+    controller (`paper_steering`: the world's steering form, `World.paper_steering`)."""
     out = []
     for _ in range(ticks):
         t = control.Targets(control.follow_road(targets.lane, x), targets.speed)
         targets = t
-        a, d = control.nominal_command(t, x, y, h, v)
+        a, d = control.nominal_command(t, x, y, h, v, paper_steering)
         x, y, h, v = (float(z) for z in bicycle_step(x, y, h, v, a, d, DT_S))
         out.append((x, y, h, v))
     return out
+
+
+def prediction(world, j: int, targets: control.Targets,
+               ticks: int = HORIZON_TICKS) -> list[tuple]:
+    """Vehicle `j`'s predicted (x [m], y [m], heading [rad], speed [m/s]) after each of the
+    next `ticks` ticks under `targets`, stepped as the world steps an unshielded CAV."""
+    return _rollout(float(world.x[j]), float(world.y[j]), float(world.heading[j]),
+                    float(world.speed[j]), targets, ticks, world.paper_steering)
 
 
 def _available(targets: control.Targets, x, y, speed) -> list[int]:
@@ -81,8 +92,7 @@ class PrioritySupervisor:
                                                                      float(world.speed[j]))
 
         def predict(j, action=None):
-            return _rollout(float(world.x[j]), float(world.y[j]), float(world.heading[j]),
-                            float(world.speed[j]), targets_of(j, action), HORIZON_TICKS)
+            return prediction(world, j, targets_of(j, action))
 
         for i in sorted(world.cav_ids, key=lambda k: prio[k]):
             neigh = [j for j in neighbours(world, i) if j != i]
