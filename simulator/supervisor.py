@@ -32,7 +32,7 @@ HORIZON_TICKS = 24
 
 
 def _rollout(x, y, h, v, targets: control.Targets, ticks: int,
-             paper_steering: bool = False) -> list[tuple]:
+             paper_steering: bool) -> list[tuple]:
     """(x [m], y [m], heading [rad], speed [m/s]) after each of `ticks` ticks of the nominal
     controller (`paper_steering`: the world's steering form, `World.paper_steering`)."""
     out = []
